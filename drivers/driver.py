@@ -48,8 +48,8 @@ from threadpoolctl import threadpool_limits
 from drivers.backends.base import MotorBackend, WheelFeedback
 from drivers.localization import LocalizedPose, PoseSource, make_pose_source
 from fleetd.config import FleetConfig
-from fleetd.control.kinematics import to_wheels
 from fleetd.errors import ConfigError, MessageError
+from fleetd.kinematics import to_wheels
 from fleetd.runtime.keys import (
     MAX_POINTS,
     CmdMsg,

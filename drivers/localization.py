@@ -32,8 +32,8 @@ import numpy as np
 
 from drivers.backends.base import MotorBackend, WheelFeedback
 from fleetd.config import FleetConfig, LocalizationConfig
-from fleetd.control.kinematics import from_wheels, integrate_unicycle, wrap_angle
 from fleetd.errors import ConfigError, MessageError
+from fleetd.kinematics import from_wheels, integrate_unicycle, wrap_angle
 from fleetd.runtime.keys import Keys, PoseMsg, parse
 
 HISTORY_S = 5.0

@@ -41,8 +41,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd import kinematics as kin
 from fleetd.config import FleetConfig
-from fleetd.control import kinematics as kin
 from fleetd.errors import ControlError
 from fleetd.sim import FleetGeometry
 

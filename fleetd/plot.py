@@ -30,12 +30,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd import kinematics as kin
 from fleetd.config import FleetConfig, parse_config
-from fleetd.control import kinematics as kin
-from fleetd.control.geometry import Circle, Obstacle
 from fleetd.errors import FleetError
+from fleetd.geometry import Circle, Obstacle, closest_many
 from fleetd.runtime.record import Record, read_record
-from fleetd.sim import FleetGeometry, closest_many
+from fleetd.sim import FleetGeometry
 
 if TYPE_CHECKING:
     from matplotlib.artist import Artist

@@ -3,7 +3,7 @@
 Each tick ``k`` (``t_k = k / rate`` [s]) the simulator
 
 1. reads the robots' true poses (exact unicycle kinematics, eq. 3, integrated with
-   :func:`fleetd.control.kinematics.integrate_unicycle` over the piecewise-constant commands);
+   :func:`fleetd.kinematics.integrate_unicycle` over the piecewise-constant commands);
 2. builds what the controller receives (``measured``): the true poses ``latency_ms`` old
    (exact, from the command history), stamped with the time they are true for, plus Gaussian
    position noise of standard deviation ``pose_noise`` [m] per axis (seeded: a run is a pure
@@ -67,11 +67,11 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd import kinematics as kin
 from fleetd.config import FleetConfig, load_config, parse_config
-from fleetd.control import kinematics as kin
 from fleetd.control.filter import PosePipeline
-from fleetd.control.geometry import Circle, Obstacle
 from fleetd.errors import ConfigError, ControlError, FleetError
+from fleetd.geometry import closest_all, sensed
 
 Array = NDArray[np.float64]
 Goal = tuple[float, float, float]
@@ -90,9 +90,6 @@ EXIT_CODES: dict[str, int] = {
 }
 """Exit status of ``fleetd sim`` per outcome (``failure``: e.g. the record cannot be written;
 ``bad_input``: invalid config, goal or arguments, like argparse's usage error)."""
-
-LIDAR_MERGE = 1e-3
-"""Obstacle points closer than this to one already reported are merged [m]."""
 
 WHEEL_TOLERANCE = 1e-6
 """A wheel speed beyond its limit by more than this share of the limit range is a violation."""
@@ -470,90 +467,6 @@ def check_goal(config: FleetConfig, goal: Goal, what: str = "goal") -> None:
             )
 
 
-def closest_many(obstacle: Obstacle, pts: Array) -> Array:
-    """Closest point of ``obstacle`` to each of ``pts`` ``(k, 2)`` (the point itself inside) [m].
-
-    The vectorised twin of ``Circle.closest_point`` / ``Polygon.closest_point`` of
-    :mod:`fleetd.control.geometry` (same results; the simulator and the plots call it for many
-    points a tick).
-    """
-    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
-    if isinstance(obstacle, Circle):
-        c = np.asarray(obstacle.center, dtype=float)
-        d = pts - c
-        r = np.linalg.norm(d, axis=1)
-        inside = r <= obstacle.radius
-        scale = np.where(inside, 1.0, obstacle.radius / np.where(inside, 1.0, r))
-        return np.asarray(np.where(inside[:, None], pts, c + d * scale[:, None]))
-    v = np.asarray(obstacle.vertices, dtype=float)
-    a, b = v, np.roll(v, -1, axis=0)
-    ab = b - a  # (e, 2)
-    t = np.einsum("kej,ej->ke", pts[:, None, :] - a[None], ab) / np.maximum(
-        np.einsum("ej,ej->e", ab, ab), 1e-18
-    )
-    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]  # (k, e, 2)
-    best = np.argmin(np.linalg.norm(q - pts[:, None, :], axis=2), axis=1)
-    out = q[np.arange(len(pts)), best]
-    # Even-odd inside test, as Polygon.contains.
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    x1, y1, x2, y2 = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
-    crosses = (y1 > y) != (y2 > y)
-    dy = np.where(crosses, y2 - y1, 1.0)
-    xc = x1 + (y - y1) * (x2 - x1) / dy
-    inside = (np.sum(crosses & (x < xc), axis=1) % 2) == 1
-    out[inside] = pts[inside]
-    return np.asarray(out)
-
-
-def _closest_all(obstacles: list[Obstacle], pts: Array) -> tuple[Array, Array]:
-    """Closest points ``(o, k, 2)`` and distances ``(o, k)`` of every obstacle to ``pts``."""
-    cp = np.stack([closest_many(o, pts) for o in obstacles])
-    return cp, np.linalg.norm(cp - pts[None], axis=2)
-
-
-def _merge(pts: Array) -> Array:
-    # The same spot seen twice (e.g. by a robot on the line from the centroid to the obstacle)
-    # is reported once: points within LIDAR_MERGE of an earlier one are dropped.
-    keep = [0]
-    for k in range(1, len(pts)):
-        if float(np.min(np.linalg.norm(pts[keep] - pts[k], axis=1))) > LIDAR_MERGE:
-            keep.append(k)
-    return np.asarray(pts[keep])
-
-
-def _lidar(cp: Array, dist: Array, sensing_range: float) -> Array | None:
-    """Lidar points from closest points ``(o, q, 2)``: query-major order, in range, merged."""
-    cpq = np.swapaxes(cp, 0, 1).reshape(-1, 2)
-    ok = np.swapaxes(dist, 0, 1).reshape(-1) <= sensing_range
-    if not ok.any():
-        return None
-    return _merge(cpq[ok])
-
-
-def lidar_points(
-    obstacles: list[Obstacle], points: Array, centroid: Array, sensing_range: float
-) -> Array | None:
-    """Return the ideal lidar's points: closest obstacle points to each offset point and centroid.
-
-    Args:
-        obstacles: the world's obstacles.
-        points: offset points ``(n, 2)`` [m].
-        centroid: formation centroid ``(2,)`` [m].
-        sensing_range: points farther than this from their query point are dropped [m].
-
-    Returns:
-        ``(k, 2)`` world points [m] (for each query point, robots first, then the centroid, one
-        per obstacle in range; a point within 1 mm of an earlier one is dropped), or None when
-        none is in range.
-
-    """
-    if not obstacles:
-        return None
-    query = np.vstack([points, np.asarray(centroid, dtype=float).reshape(1, 2)])
-    cp, dist = _closest_all(obstacles, query)
-    return _lidar(cp, dist, sensing_range)
-
-
 def override_config(config: FleetConfig, assignments: Sequence[str]) -> FleetConfig:
     """Return ``config`` with ``PATH=VALUE`` assignments applied and validated again.
 
@@ -794,7 +707,7 @@ def simulate(
             obs: Array | None = None
             if obstacles:
                 query = np.vstack([pts, cen[None, :], true[:, :2]])  # (2n + 1, 2) [m]
-                cp, dist = _closest_all(obstacles, query)
+                cp, dist = closest_all(obstacles, query)
                 near = dist.min(axis=0)
                 cl_p, tick_team, cl_c = near[: geo.n], float(near[geo.n]), near[geo.n + 1 :]
                 min_clear = min(min_clear, float(cl_p.min()))
@@ -802,7 +715,7 @@ def simulate(
                 min_team = min(min_team, tick_team)
                 worst = np.minimum(cl_p, cl_c)
                 tick_clear = float(worst.min())
-                obs = _lidar(cp[:, : geo.n + 1], dist[:, : geo.n + 1], config.safety.sensing_range)
+                obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1], config.safety.sensing_range)
                 bad = np.flatnonzero((worst < half_safety) | (worst <= 0.0))
                 if len(bad):
                     i = int(bad[0])

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from fleetd.config import FleetConfig, parse_config
-from fleetd.control.kinematics import offset_points
+from fleetd.kinematics import offset_points
 
 SQUARE4 = [[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]]
 """The paper's square of 2 m sides [m]."""

@@ -11,9 +11,9 @@ import pytest
 
 from fleetd.config import FleetConfig, load_config
 from fleetd.control import Controller, StepResult
-from fleetd.control.geometry import clearance, closest_points
-from fleetd.control.kinematics import integrate_unicycle, offset_points
 from fleetd.errors import ControlError
+from fleetd.geometry import clearance, sense
+from fleetd.kinematics import integrate_unicycle, offset_points
 from tests.fleets import make_config, poses_on_shape, random_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -27,9 +27,7 @@ def lidar(cfg: FleetConfig, poses: np.ndarray, offset: np.ndarray) -> np.ndarray
     obst = cfg.obstacle_shapes()
     pts = offset_points(poses, offset)
     rng_ = cfg.safety.sensing_range
-    found = [closest_points(obst, p, rng_) for p in pts]
-    found.append(closest_points(obst, pts.mean(axis=0), rng_))
-    return np.vstack(found)
+    return sense(obst, np.vstack([pts, pts.mean(axis=0)]), rng_)
 
 
 def run(

@@ -16,7 +16,7 @@ import zenoh
 
 from fleetd.config import FleetConfig, load_config, parse_config
 from fleetd.control import Controller
-from fleetd.control.kinematics import integrate_unicycle
+from fleetd.kinematics import integrate_unicycle
 from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Daemon, GoalGate
 from fleetd.runtime.notify import Notifier

@@ -15,7 +15,7 @@ import pytest
 import zenoh
 
 from fleetd.config import FleetConfig, load_config
-from fleetd.control.kinematics import integrate_unicycle, wrap_angle
+from fleetd.kinematics import integrate_unicycle, wrap_angle
 from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Daemon
 from fleetd.runtime.record import read_record

@@ -20,8 +20,8 @@ import zenoh
 from drivers.backends.fake import FakeBackend
 from drivers.driver import Driver
 from fleetd.config import FleetConfig, parse_config
-from fleetd.control.kinematics import to_wheels
 from fleetd.errors import ConfigError
+from fleetd.kinematics import to_wheels
 from fleetd.runtime.keys import DriverStateMsg, Keys, ObstaclesMsg, PoseMsg, WheelsMsg, parse
 from tests.zenoh_util import client_conf, free_port, router
 

@@ -17,7 +17,7 @@ import pytest
 import yaml
 import zenoh
 
-from fleetd.control.kinematics import to_wheels
+from fleetd.kinematics import to_wheels
 from fleetd.runtime.keys import DriverStateMsg, Keys, PoseMsg, parse
 from tests.zenoh_util import client_conf, endpoint, free_port, router
 

@@ -10,9 +10,9 @@ import pytest
 
 from fleetd.config import FleetConfig, parse_config
 from fleetd.control.filter import PoseFilter
-from fleetd.control.kinematics import integrate_unicycle, wrap_angle
 from fleetd.control.predict import StatePredictor
 from fleetd.errors import ControlError
+from fleetd.kinematics import integrate_unicycle, wrap_angle
 
 DT = 0.02  # [s]
 T0 = 500.0  # [s]

@@ -1,4 +1,4 @@
-"""Planar obstacle geometry: closest points of circles and polygons."""
+"""Planar obstacle geometry and the sensor model: closest points of circles and polygons."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from fleetd.control.geometry import Circle, Obstacle, Polygon, clearance, closest_points
+from fleetd.geometry import Circle, Obstacle, Polygon, clearance, closest_many, sense
 
 
 def brute_boundary_distance(poly: Polygon, p: np.ndarray, k: int = 4000) -> float:
@@ -47,17 +47,62 @@ def test_polygon_contains_and_closest_point_match_brute_force() -> None:
     assert poly.contains(np.array([3.0, -1.0]))
 
 
-def test_closest_points_respects_the_range() -> None:
-    """One point per obstacle within max_range; none when all are farther."""
+def test_sense_respects_the_range() -> None:
+    """One point per obstacle within the range of one query point; none when all are farther."""
     obs: list[Obstacle] = [
         Circle(center=(5.0, 0.0), radius=1.0),
         Polygon(vertices=((0, 3), (1, 3), (1, 4))),
     ]
-    pts = closest_points(obs, np.array([0.0, 0.0]), max_range=4.5)
-    np.testing.assert_allclose(pts, [[4.0, 0.0], [0.0, 3.0]])
-    near = closest_points(obs, np.array([0.0, 0.0]), max_range=3.5)
-    np.testing.assert_allclose(near, [[0.0, 3.0]])
-    assert closest_points(obs, np.array([0.0, 0.0]), max_range=1.0).shape == (0, 2)
+    origin = np.array([[0.0, 0.0]])
+    np.testing.assert_allclose(sense(obs, origin, 4.5), [[4.0, 0.0], [0.0, 3.0]])
+    np.testing.assert_allclose(sense(obs, origin, 3.5), [[0.0, 3.0]])
+    assert sense(obs, origin, 1.0).shape == (0, 2)
+    assert sense([], origin, 10.0).shape == (0, 2)
+
+
+def test_sense_from_several_query_points_merges_the_same_spot() -> None:
+    """Each obstacle's closest point to every query point, query-major; one spot reported once."""
+    obstacles: list[Obstacle] = [
+        Circle(center=(3.0, 0.0), radius=0.5),
+        Polygon(vertices=((0, 5), (1, 5), (1, 6))),
+    ]
+    pts = np.array([[0.0, 0.0], [2.0, 0.0]])
+    query = np.vstack([pts, pts.mean(axis=0)])
+    # The circle is seen from all three query points at the same spot: reported once; the
+    # polygon (>= 5 m away) from none.
+    np.testing.assert_allclose(sense(obstacles, query, 4.0), [[2.5, 0.0]])
+    np.testing.assert_allclose(sense(obstacles, query, 1.0), [[2.5, 0.0]])  # only from (2, 0)
+    off = np.array([[0.0, 1.0], [2.0, -1.0]])  # distinct spots for distinct query points
+    q2 = np.vstack([off, off.mean(axis=0)])
+    seen = sense(obstacles, q2, 3.5)
+    assert len(seen) == 3
+    c, r = np.array([3.0, 0.0]), 0.5
+    ref = [c + (p - c) * r / np.linalg.norm(p - c) for p in q2]  # the rim towards each point
+    np.testing.assert_allclose(seen, ref)
+    assert sense(obstacles, query, 0.1).shape == (0, 2)
+
+
+def test_closest_many_matches_brute_force_inside_points_included() -> None:
+    """The vectorised closest points match a dense sampling of the boundary; inside: the point."""
+    rng = np.random.default_rng(11)
+    shapes: list[Obstacle] = [
+        Circle(center=(1.0, -2.0), radius=0.7),
+        Polygon(vertices=((0, 0), (2, 0), (2, 1), (1, 0.4), (0, 1))),  # non-convex
+        Polygon(vertices=((5, 5), (5.7, 5.7), (5, 6.4), (4.3, 5.7))),
+    ]
+    for o in shapes:
+        pts = rng.uniform(-1.0, 6.5, size=(200, 2))
+        got = closest_many(o, pts)
+        for p, q in zip(pts, got, strict=True):
+            if isinstance(o, Circle):
+                inside = np.linalg.norm(p - np.asarray(o.center)) <= o.radius
+                ref = 0.0 if inside else np.linalg.norm(p - o.center) - o.radius
+            else:
+                inside = o.contains(p)
+                ref = 0.0 if inside else brute_boundary_distance(o, p, 800)
+            if inside:
+                np.testing.assert_array_equal(q, p)
+            assert abs(np.linalg.norm(q - p) - ref) < 2e-3
 
 
 def test_clearance_is_the_nearest_obstacle_distance() -> None:

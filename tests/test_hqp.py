@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from fleetd.config import FleetConfig
 from fleetd.control import Controller, HQPSolver, Level, build_problem
-from fleetd.control.kinematics import integrate_unicycle, jx
 from fleetd.control.tasks import FleetState
+from fleetd.kinematics import integrate_unicycle, jx
 from tests.fleets import offsets, poses_on_shape, random_config, rotation
 
 TOL = 1e-6

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from fleetd.control.kinematics import (
+from fleetd.kinematics import (
     b_matrices,
     block_diag,
     from_wheels,

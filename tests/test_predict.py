@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from fleetd.config import FleetConfig, parse_config
-from fleetd.control.kinematics import integrate_unicycle, wrap_angle
 from fleetd.control.predict import MAX_ENTRIES, CommandHistory, StatePredictor
 from fleetd.errors import ConfigError, ControlError
+from fleetd.kinematics import integrate_unicycle, wrap_angle
 
 DT = 0.02  # tick at 50 Hz [s]
 T0 = 1000.0  # an arbitrary clock origin [s]

@@ -13,18 +13,15 @@ import numpy as np
 import pytest
 import yaml
 
+from fleetd import kinematics as kin
 from fleetd.config import load_config, parse_config
 from fleetd.control import Controller
-from fleetd.control import kinematics as kin
-from fleetd.control.geometry import Circle, Polygon
 from fleetd.errors import ConfigError, ControlError
 from fleetd.runtime.record import read_record
 from fleetd.sim import (
     EXIT_CODES,
     FleetGeometry,
     FleetPlant,
-    closest_many,
-    lidar_points,
     override_config,
     simulate,
 )
@@ -108,44 +105,6 @@ def test_fleet_geometry_agrees_with_the_controller():
     assert np.allclose(geo.formation_error(pts), 0.0, atol=1e-12)
     assert np.allclose(geo.centroid(pts), goal[:2])
     assert geo.heading(pts) == pytest.approx(goal[2])
-
-
-def test_lidar_returns_closest_points_within_range():
-    """The ideal lidar: each obstacle's closest point to every offset point and to the centroid."""
-    obstacles = [Circle(center=(3.0, 0.0), radius=0.5), Polygon(vertices=((0, 5), (1, 5), (1, 6)))]
-    pts = np.array([[0.0, 0.0], [2.0, 0.0]])
-    cen = pts.mean(axis=0)
-    got = lidar_points(obstacles, pts, cen, sensing_range=4.0)
-    # The circle is seen from all three query points at the same spot: reported once; the
-    # polygon (>= 5 m away) from none.
-    assert got is not None and np.allclose(got, [[2.5, 0.0]])
-    near = lidar_points(obstacles, pts, cen, sensing_range=1.0)
-    assert near is not None and np.allclose(near, [[2.5, 0.0]])  # only from (2, 0)
-    off = np.array([[0.0, 1.0], [2.0, -1.0]])  # distinct spots for distinct query points
-    seen = lidar_points(obstacles, off, off.mean(axis=0), sensing_range=3.5)
-    assert seen is not None and len(seen) == 3
-    ref = [obstacles[0].closest_point(p) for p in (*off, off.mean(axis=0))]
-    assert np.allclose(seen, ref)
-    assert lidar_points(obstacles, pts, cen, sensing_range=0.1) is None
-    assert lidar_points([], pts, cen, sensing_range=4.0) is None
-
-
-def test_closest_many_matches_the_geometry_module():
-    """The vectorised closest points equal Circle/Polygon.closest_point, inside points included."""
-    rng = np.random.default_rng(11)
-    shapes = [
-        Circle(center=(1.0, -2.0), radius=0.7),
-        Polygon(vertices=((0, 0), (2, 0), (2, 1), (1, 0.4), (0, 1))),  # non-convex
-        Polygon(vertices=((5, 5), (5.7, 5.7), (5, 6.4), (4.3, 5.7))),
-    ]
-    for o in shapes:
-        pts = rng.uniform(-1.0, 6.5, size=(300, 2))
-        got = closest_many(o, pts)
-        ref = np.array([o.closest_point(p) for p in pts])
-        assert np.allclose(got, ref, atol=1e-12)
-    inner = np.array([[1.0, -2.0], [1.2, -1.7], [0.5, 0.3]])  # inside the circle, the polygon
-    assert np.array_equal(closest_many(shapes[0], inner[:2]), inner[:2])
-    assert np.array_equal(closest_many(shapes[1], inner[2:]), inner[2:])
 
 
 def test_override_config_sets_fields_and_validates():

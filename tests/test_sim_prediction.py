@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from fleetd import kinematics as kin
 from fleetd.config import FleetConfig, load_config
 from fleetd.control import Controller
-from fleetd.control import kinematics as kin
 from fleetd.errors import ConfigError
 from fleetd.runtime.record import read_record
 from fleetd.sim import FleetPlant, SimResult, override_config, sim_config, simulate

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from fleetd.control.graph import all_pairs, minimally_rigid
-from fleetd.control.kinematics import b_matrices, integrate_unicycle, jx, wrap_angle
 from fleetd.control.tasks import (
     FleetState,
     FormationTask,
@@ -21,6 +20,7 @@ from fleetd.control.tasks import (
 )
 from fleetd.control.tasks.formation import EIGH_MAX_ROBOTS
 from fleetd.errors import ControlError
+from fleetd.kinematics import b_matrices, integrate_unicycle, jx, wrap_angle
 from tests.fleets import (
     make_config,
     poses_on_shape,

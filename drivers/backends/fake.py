@@ -1,10 +1,10 @@
 """The loopback fake backend: a simulated robot in place of the motors (registered as ``fake``).
 
-It integrates the unicycle exactly (:func:`fleetd.control.kinematics.integrate_unicycle` on
-:func:`~fleetd.control.kinematics.from_wheels`) over each driver tick from the wheel speeds it was
+It integrates the unicycle exactly (:func:`fleetd.kinematics.integrate_unicycle` on
+:func:`~fleetd.kinematics.from_wheels`) over each driver tick from the wheel speeds it was
 given, starting at the robot's ``start`` pose, and simulates an ideal 2-D lidar against the
 config's obstacles: the closest point of each obstacle within ``safety.sensing_range`` of the
-robot centre (:func:`fleetd.control.geometry.closest_points`).
+robot centre (:func:`fleetd.geometry.sense`, the sensor model of the simulator and the daemon).
 
 Test options (``config.fake``, overridden by keyword options / the CLI):
 
@@ -33,9 +33,9 @@ import numpy as np
 
 from drivers.backends.base import BackendStatus, MotorBackend, WheelFeedback, register_backend
 from fleetd.config import FleetConfig
-from fleetd.control.geometry import closest_points
-from fleetd.control.kinematics import from_wheels, integrate_unicycle
 from fleetd.errors import ConfigError
+from fleetd.geometry import sense
+from fleetd.kinematics import from_wheels, integrate_unicycle
 
 
 @register_backend("fake")
@@ -175,7 +175,7 @@ class FakeBackend(MotorBackend):
     def scan(self) -> np.ndarray:
         """Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``."""
         x, y, _ = self.true_pose
-        return closest_points(self._obstacles, np.array([x, y]), self._range)
+        return sense(self._obstacles, np.array([[x, y]]), self._range)
 
     def lose_command(self) -> bool:
         """Whether a received command is lost (probability ``loss_pct`` / 100); counts both."""

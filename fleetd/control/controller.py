@@ -23,7 +23,6 @@ import numpy as np
 
 from fleetd.control import stages as st
 from fleetd.control.hqp import HQPSolver, Level, build_problem
-from fleetd.control.kinematics import wrap_angle
 from fleetd.control.progress import ProgressMonitor
 from fleetd.control.tasks.base import Array, FleetState
 from fleetd.control.tasks.formation import FormationTask
@@ -31,6 +30,7 @@ from fleetd.control.tasks.navigation import NavigationTask, wrap
 from fleetd.control.tasks.obstacles import IndividualObstacles, TeamObstacles
 from fleetd.control.tasks.wheel_limits import WheelSpeedLimit
 from fleetd.errors import ControlError
+from fleetd.kinematics import wrap_angle
 
 if TYPE_CHECKING:
     from fleetd.config import FleetConfig

@@ -3,7 +3,7 @@
 State of robot ``i``: its pose ``(x, y, theta)`` [m, m, rad] at its own time ``t_i`` [s] (the
 time of its last measurement). Process: the unicycle of eq. 3 driven by the commanded (or
 measured) ``(v, omega)``, integrated exactly with
-:func:`~fleetd.control.kinematics.integrate_unicycle`; the speed and turn rate the robot really
+:func:`~fleetd.kinematics.integrate_unicycle`; the speed and turn rate the robot really
 drives differ from the input by white noise of densities ``filter.process_v_sigma`` [m/sqrt(s)]
 and ``filter.process_omega_sigma`` [rad/sqrt(s)]. Measurement: the pose itself, with noise
 ``filter.position_sigma`` [m] per axis and ``filter.heading_sigma_deg`` [deg]; the heading
@@ -49,7 +49,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fleetd.config import FleetConfig
-from fleetd.control.kinematics import Array, integrate_unicycle, wrap_angle
 from fleetd.control.predict import (
     CommandHistory,
     Prediction,
@@ -57,6 +56,7 @@ from fleetd.control.predict import (
     observed_to_daemon_time,
 )
 from fleetd.errors import ControlError
+from fleetd.kinematics import Array, integrate_unicycle, wrap_angle
 
 __all__ = ["MAX_STEP", "Estimate", "FilterStats", "PoseFilter", "PosePipeline"]
 

@@ -12,7 +12,7 @@ command latency ``L`` (``timing.cmd_latency_ms``) [s]::
     pose stamped t_i ... now: tick, solve, publish ... now + L: the command acts ... now + L + dt
 
 The target time is ``now + L + dt / 2``. Each pose is rolled forward from its own time ``t_i`` to
-the target with :func:`~fleetd.control.kinematics.integrate_unicycle`, exactly, piecewise over the
+the target with :func:`~fleetd.kinematics.integrate_unicycle`, exactly, piecewise over the
 :class:`CommandHistory` (each command acts from its effective time, publish time + ``L``, until
 the next one's). Beyond the newest command the newest one is held (zero-order hold), which is what
 the robots do until the next command arrives.
@@ -46,8 +46,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetd.config import FleetConfig, TimingConfig
-from fleetd.control.kinematics import Array, integrate_unicycle
 from fleetd.errors import ConfigError, ControlError
+from fleetd.kinematics import Array, integrate_unicycle
 
 __all__ = [
     "CommandHistory",

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fleetd.control.kinematics import wrap_angle
+from fleetd.kinematics import wrap_angle
 
 if TYPE_CHECKING:
     from fleetd.config import Stages

@@ -46,9 +46,9 @@ from threadpoolctl import threadpool_limits
 
 from fleetd.config import RESERVED_ID, FleetConfig
 from fleetd.control.filter import PosePipeline
-from fleetd.control.geometry import clearance
-from fleetd.control.kinematics import wrap_angle
 from fleetd.errors import FleetError, MessageError
+from fleetd.geometry import clearance
+from fleetd.kinematics import wrap_angle
 from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier

@@ -31,8 +31,8 @@ import numpy as np
 from proxsuite import proxqp
 
 from fleetd.control.hqp import HQPProblem
-from fleetd.control.kinematics import block_diag
 from fleetd.control.tasks.base import Array
+from fleetd.kinematics import block_diag
 
 FEAS_TOL = 1e-9
 """Rows violated by more than this at the level-1 answer trigger the slack level [m/s]."""

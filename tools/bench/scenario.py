@@ -19,8 +19,8 @@ import numpy as np
 
 from fleetd.config import FleetConfig, parse_config
 from fleetd.control import Controller, StepResult
-from fleetd.control.kinematics import integrate_unicycle
 from fleetd.control.tasks.base import Array
+from fleetd.kinematics import integrate_unicycle
 
 GOAL = (15.0, 0.0, np.radians(20.0))
 """Goal of the centroid and team heading ``(x [m], y [m], theta [rad])``: far enough that the

@@ -12,9 +12,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fleetd.control.kinematics import wheel_matrix
 from fleetd.control.tasks.base import Array
 from fleetd.errors import ControlError
+from fleetd.kinematics import wheel_matrix
 
 if TYPE_CHECKING:
     from fleetd.config import FleetConfig

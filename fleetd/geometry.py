@@ -1,0 +1,174 @@
+"""Planar obstacle geometry and the sensor model: closest points of circles and polygons.
+
+A leaf module (numpy only): the control core, the daemon, the simulator, the drivers' fake lidar
+and goal validation all use it, so there is one copy of the sensor geometry
+(:func:`sense`, :func:`closest_all`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A round obstacle.
+
+    Attributes:
+        center: ``(x, y)`` [m], world frame.
+        radius: [m], > 0.
+    """
+
+    center: tuple[float, float]
+    radius: float
+
+    def closest_point(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Closest point of the obstacle to ``p`` (``p`` itself when inside) [m]."""
+        return closest_many(self, np.asarray(p, dtype=float).reshape(1, 2))[0]
+
+    def distance(self, p: NDArray[np.float64]) -> float:
+        """Distance from ``p`` to the obstacle, 0 inside [m]."""
+        c = np.asarray(self.center, dtype=float)
+        return max(0.0, float(np.linalg.norm(np.asarray(p, dtype=float) - c)) - self.radius)
+
+
+@dataclass(frozen=True)
+class Polygon:
+    """A polygonal obstacle (simple polygon, either orientation).
+
+    Attributes:
+        vertices: ``((x, y), ...)`` [m], world frame, at least 3.
+    """
+
+    vertices: tuple[tuple[float, float], ...]
+
+    def _array(self) -> NDArray[np.float64]:
+        return np.asarray(self.vertices, dtype=float)
+
+    def contains(self, p: NDArray[np.float64]) -> bool:
+        """Whether ``p`` lies inside the polygon (even-odd rule)."""
+        v = self._array()
+        x, y = float(p[0]), float(p[1])
+        inside = False
+        for k in range(len(v)):
+            x1, y1 = v[k]
+            x2, y2 = v[(k + 1) % len(v)]
+            if (y1 > y) != (y2 > y):
+                xc = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+                if x < xc:
+                    inside = not inside
+        return inside
+
+    def closest_point(self, p: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Closest point of the polygon's boundary to ``p`` (``p`` itself when inside) [m]."""
+        return closest_many(self, np.asarray(p, dtype=float).reshape(1, 2))[0]
+
+    def distance(self, p: NDArray[np.float64]) -> float:
+        """Distance from ``p`` to the polygon, 0 inside [m]."""
+        return float(np.linalg.norm(self.closest_point(p) - np.asarray(p, dtype=float)))
+
+
+Obstacle = Circle | Polygon
+
+
+SENSOR_MERGE = 1e-3
+"""Sensed points closer than this to one already reported are merged [m]."""
+
+
+def closest_many(obstacle: Obstacle, pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Closest point of ``obstacle`` to each of ``pts`` ``(k, 2)`` (the point itself inside) [m]."""
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    if isinstance(obstacle, Circle):
+        c = np.asarray(obstacle.center, dtype=float)
+        d = pts - c
+        r = np.linalg.norm(d, axis=1)
+        inside = r <= obstacle.radius
+        scale = np.where(inside, 1.0, obstacle.radius / np.where(inside, 1.0, r))
+        return np.asarray(np.where(inside[:, None], pts, c + d * scale[:, None]))
+    v = np.asarray(obstacle.vertices, dtype=float)
+    a, b = v, np.roll(v, -1, axis=0)
+    ab = b - a  # (e, 2)
+    t = np.einsum("kej,ej->ke", pts[:, None, :] - a[None], ab) / np.maximum(
+        np.einsum("ej,ej->e", ab, ab), 1e-18
+    )
+    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]  # (k, e, 2)
+    best = np.argmin(np.linalg.norm(q - pts[:, None, :], axis=2), axis=1)
+    out = q[np.arange(len(pts)), best]
+    # Even-odd inside test, as Polygon.contains.
+    x, y = pts[:, 0:1], pts[:, 1:2]
+    x1, y1, x2, y2 = a[:, 0], a[:, 1], b[:, 0], b[:, 1]
+    crosses = (y1 > y) != (y2 > y)
+    dy = np.where(crosses, y2 - y1, 1.0)
+    xc = x1 + (y - y1) * (x2 - x1) / dy
+    inside = (np.sum(crosses & (x < xc), axis=1) % 2) == 1
+    out[inside] = pts[inside]
+    return np.asarray(out)
+
+
+def closest_all(
+    obstacles: list[Obstacle], pts: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Closest points ``(o, k, 2)`` and distances ``(o, k)`` of every obstacle to ``pts`` [m]."""
+    pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+    if not obstacles:
+        return np.zeros((0, len(pts), 2)), np.zeros((0, len(pts)))
+    cp = np.stack([closest_many(o, pts) for o in obstacles])
+    return cp, np.linalg.norm(cp - pts[None], axis=2)
+
+
+def _merge(pts: NDArray[np.float64]) -> NDArray[np.float64]:
+    # The same spot seen twice (e.g. by a robot on the line from the centroid to the obstacle)
+    # is reported once: points within SENSOR_MERGE of an earlier one are dropped.
+    keep = [0]
+    for k in range(1, len(pts)):
+        if float(np.min(np.linalg.norm(pts[keep] - pts[k], axis=1))) > SENSOR_MERGE:
+            keep.append(k)
+    return np.asarray(pts[keep])
+
+
+def sensed(
+    cp: NDArray[np.float64], dist: NDArray[np.float64], sensing_range: float
+) -> NDArray[np.float64]:
+    """Sensor points from :func:`closest_all`'s ``(o, q, 2)`` points and ``(o, q)`` distances.
+
+    Query-major order (all obstacles of the first query point, then the next), only those within
+    ``sensing_range`` [m] of their query point, a point within 1 mm of an earlier one dropped.
+    Returns ``(k, 2)`` [m], possibly empty.
+    """
+    cpq = np.swapaxes(cp, 0, 1).reshape(-1, 2)
+    ok = np.swapaxes(dist, 0, 1).reshape(-1) <= sensing_range
+    if not ok.any():
+        return np.zeros((0, 2))
+    return _merge(cpq[ok])
+
+
+def sense(
+    obstacles: list[Obstacle], queries: NDArray[np.float64], sensing_range: float
+) -> NDArray[np.float64]:
+    """The ideal 2-D sensor: the closest point of every obstacle to every query point in range.
+
+    The one sensor model of fleetd: the simulator and the daemon query it from each robot's
+    offset point and from the formation centroid (the ``p_o`` and ``p_o_t`` of eq. 17), the fake
+    driver's lidar from its robot's centre.
+
+    Args:
+        obstacles: the obstacles (world frame).
+        queries: query points ``(q, 2)`` [m].
+        sensing_range: a closest point farther than this from its query point is not sensed [m].
+
+    Returns:
+        ``(k, 2)`` world points [m], query-major, a point within 1 mm of an earlier one dropped;
+        empty when nothing is in range.
+    """
+    if not obstacles:
+        return np.zeros((0, 2))
+    cp, dist = closest_all(obstacles, queries)
+    return sensed(cp, dist, sensing_range)
+
+
+def clearance(obstacles: list[Obstacle], p: NDArray[np.float64]) -> float:
+    """Distance from ``p`` to the nearest obstacle, ``inf`` when there is none [m]."""
+    return min((o.distance(p) for o in obstacles), default=float("inf"))
