@@ -36,9 +36,9 @@ from pydantic import (
     model_validator,
 )
 
-from fleetd.control.graph import resolve_edges
 from fleetd.errors import ConfigError
 from fleetd.geometry import Circle, Obstacle, Polygon
+from fleetd.graph import resolve_edges
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
 """Robot ids and fleet names appear in Zenoh keys: letters, digits, ``_`` and ``-`` only."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleetd.control.graph import (
+from fleetd.graph import (
     all_pairs,
     is_infinitesimally_rigid,
     minimally_rigid,

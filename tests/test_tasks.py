@@ -7,7 +7,6 @@ import math
 import numpy as np
 import pytest
 
-from fleetd.control.graph import all_pairs, minimally_rigid
 from fleetd.control.tasks import (
     FleetState,
     FormationTask,
@@ -20,6 +19,7 @@ from fleetd.control.tasks import (
 )
 from fleetd.control.tasks.formation import EIGH_MAX_ROBOTS
 from fleetd.errors import ControlError
+from fleetd.graph import all_pairs, minimally_rigid
 from fleetd.kinematics import b_matrices, integrate_unicycle, jx, wrap_angle
 from tests.fleets import (
     make_config,

@@ -26,7 +26,7 @@ class FormationTask(Task):
 
     Args:
         edges: ``(m, 2)`` robot index pairs ``(i, j)``, ``i < j`` (see
-            :mod:`fleetd.control.graph`).
+            :mod:`fleetd.graph`).
         d_star: ``(m,)`` desired edge lengths [m].
         gain: ``lambda_f`` [1/s].
         n: number of robots.
