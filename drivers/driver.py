@@ -364,9 +364,11 @@ class Driver:
         with self._backend_lock:  # the e-stop callback waits at most one tick's backend calls
             if self._closed:
                 return
+            hw_estop: str | None = None
             try:
                 self.backend.step(mono)
-                status_fault = self.backend.status().fault
+                bstatus = self.backend.status()
+                status_fault, hw_estop = bstatus.fault, bstatus.estop
             except Exception as exc:
                 status_fault = f"backend error: {exc}"
             if status_fault is not None:
@@ -376,7 +378,9 @@ class Driver:
             deadman = cmd is None or mono >= cmd.expires
             with self._lock:
                 self._deadman = deadman
-            if estopped or fault is not None or cmd is None or deadman:
+            # The robot's own e-stop: command zero too, so that nothing moves when it is released
+            # (the daemon holds the fleet and re-forms once the robot is healthy again).
+            if estopped or fault is not None or cmd is None or deadman or hw_estop is not None:
                 left, right = 0.0, 0.0
             else:
                 left, right = cmd.left, cmd.right
@@ -466,9 +470,12 @@ class Driver:
         with self._lock:
             counters = dict(self.counters)
             estopped, fault, deadman = self._estopped, self._fault, self._deadman
+        hw_estop: str | None = None
+        warnings: list[str] = []
         try:
             bstatus = self.backend.status()
             counters.update({f"backend_{k}": int(v) for k, v in bstatus.counters.items()})
+            hw_estop, warnings = bstatus.estop, list(bstatus.warnings)
         except Exception:
             pass
         counters.update({f"localization_{k}": int(v) for k, v in self.pose_source.counters.items()})
@@ -481,11 +488,20 @@ class Driver:
             estopped=estopped,
             localization_stale=self.pose_source.stale,
             counters=counters,
+            hardware_estop=hw_estop,
+            warnings=warnings,
         )
 
     def _publish_state(self, mono: float, force: bool = False) -> None:
         st = self.state()
-        key = (st.fault, st.deadman, st.estopped, st.localization_stale)
+        key = (
+            st.fault,
+            st.deadman,
+            st.estopped,
+            st.localization_stale,
+            st.hardware_estop,
+            tuple(st.warnings),
+        )
         with self._lock:
             due = force or key != self._last_state or mono - self._last_state_mono >= STATE_PERIOD_S
             if not due or self._closed:

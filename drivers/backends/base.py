@@ -51,10 +51,16 @@ class BackendStatus:
     Attributes:
         fault: None when healthy, else a human-readable reason (the robot must not move).
         counters: named event counters (e.g. ``crc_errors``, ``resends``, ``emcy``).
+        estop: None, or why the robot's own e-stop (MCU or drive input) holds it; published in
+            the driver's ``state`` as ``hardware_estop`` (the daemon holds the fleet).
+        warnings: standing conditions an operator must know that do not stop the robot
+            (published in ``state.warnings``).
     """
 
     fault: str | None = None
     counters: dict[str, int] = field(default_factory=dict)
+    estop: str | None = None
+    warnings: list[str] = field(default_factory=list)
 
 
 class MotorBackend(ABC):

@@ -284,6 +284,11 @@ class FleetInputs:
         if state is not None and state.msg.fault is not None:
             fault = state.msg.fault
             return f"robot {slot.id}: drive fault: {fault} (put on {self._resume} to clear)"
+        if state is not None and state.msg.hardware_estop is not None:
+            return (
+                f"robot {slot.id}: its own e-stop is engaged ({state.msg.hardware_estop}); "
+                "release it on the robot"
+            )
         if state is not None and state.msg.estopped:
             return f"robot {slot.id}: its driver is e-stopped (put on {self._resume} to release)"
         for leaf, n in slot.bad_in_row.items():

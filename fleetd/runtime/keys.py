@@ -183,6 +183,12 @@ class DriverStateMsg(_Stamped):
     estopped: bool = False
     localization_stale: bool = False
     counters: dict[str, int] = {}
+    hardware_estop: str | None = None
+    """The robot's own e-stop (an MCU's or drive's e-stop input) is engaged, and why; the robot
+    cannot move until it is released on the robot."""
+    warnings: list[str] = []
+    """Standing conditions that do not stop the robot but that an operator must know (e.g. a
+    drive without its host watchdog)."""
 
 
 class GoalPose(_Msg):
