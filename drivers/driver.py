@@ -62,6 +62,7 @@ from fleetd.runtime.keys import (
     parse,
 )
 from fleetd.runtime.rate import RateTimer
+from fleetd.safety.latch import ESTOP, FAULT, SafetyLatch
 
 log = logging.getLogger(__name__)
 
@@ -169,8 +170,9 @@ class Driver:
         self._record_lock = threading.Lock()
         self._stop = threading.Event()
         self._cmd: Command | None = None
-        self._estopped = False
-        self._fault: str | None = None
+        # The one e-stop / fault latch (fleetd/safety/latch.py): a resume clears only the trips
+        # older than itself, so an e-stop that lands during a slow fault reset stays latched.
+        self.latch = SafetyLatch()
         self._sent = (0.0, 0.0)
         self._deadman = True  # as decided at the last tick
         self._closed = False
@@ -266,7 +268,7 @@ class Driver:
             expires=recv + self.cmd_timeout_s - max(0.0, age),
         )
         with self._lock:
-            if self._estopped or self._fault is not None:
+            if self.latch.latched:
                 self.counters["cmd_ignored"] += 1
                 return False
             if self._cmd is not None and msg.t < self._cmd.t:
@@ -284,7 +286,7 @@ class Driver:
     def estop(self) -> None:
         """Zero the wheels now and latch the e-stop until :meth:`resume`."""
         with self._lock:
-            self._estopped = True
+            self.latch.trip(ESTOP, f"put on {self.keys.estop}")
             self._cmd = None
             self._deadman = True
             self.counters["estops"] += 1
@@ -299,15 +301,16 @@ class Driver:
     def resume(self) -> None:
         """Release the e-stop latch and try to clear a latched backend fault.
 
+        Only the trips latched before this resume arrived are cleared (an e-stop received while
+        the backend's fault reset runs stays latched), the fault only when the reset succeeded.
         The robot moves again only on a command received afterwards.
         """
+        ticket = self.latch.begin_resume()
         cleared = True
         with self._backend_lock:
             if self._closed:
                 return
-            with self._lock:
-                faulted = self._fault is not None
-            if faulted:
+            if self.latch.fault is not None:
                 try:
                     cleared = bool(self.backend.clear_fault()) and (
                         self.backend.status().fault is None
@@ -316,11 +319,9 @@ class Driver:
                     log.warning("clear_fault failed: %s", exc)
                     cleared = False
         with self._lock:
-            self._estopped = False
+            self.latch.finish_resume(ticket, faults_cleared=cleared)
             self._cmd = None
             self._deadman = True
-            if cleared:
-                self._fault = None
             self.counters["resumes"] += 1
         self._publish_state(time.monotonic())
 
@@ -336,9 +337,8 @@ class Driver:
 
     def _latch_fault(self, reason: str) -> None:
         with self._lock:
-            new = self._fault is None
+            new = self.latch.trip(FAULT, reason)
             if new:
-                self._fault = reason
                 self.counters["faults"] += 1
                 self._cmd = None
         if new:
@@ -374,13 +374,13 @@ class Driver:
             if status_fault is not None:
                 self._latch_fault(status_fault)
             with self._lock:
-                cmd, estopped, fault = self._cmd, self._estopped, self._fault
+                cmd, latched = self._cmd, self.latch.latched
             deadman = cmd is None or mono >= cmd.expires
             with self._lock:
                 self._deadman = deadman
             # The robot's own e-stop: command zero too, so that nothing moves when it is released
             # (the daemon holds the fleet and re-forms once the robot is healthy again).
-            if estopped or fault is not None or cmd is None or deadman or hw_estop is not None:
+            if latched or cmd is None or deadman or hw_estop is not None:
                 left, right = 0.0, 0.0
             else:
                 left, right = cmd.left, cmd.right
@@ -469,7 +469,7 @@ class Driver:
         """Return the driver's current state (what ``robot/<id>/state`` carries)."""
         with self._lock:
             counters = dict(self.counters)
-            estopped, fault, deadman = self._estopped, self._fault, self._deadman
+            estopped, fault, deadman = self.latch.estopped, self.latch.fault, self._deadman
         hw_estop: str | None = None
         warnings: list[str] = []
         try:
@@ -530,7 +530,7 @@ class Driver:
         applied = getattr(self.backend, "applied_wheels", None)
         measured = [fb.left, fb.right] if fb is not None else None
         with self._lock:
-            estopped, fault = self._estopped, self._fault
+            estopped, fault = self.latch.estopped, self.latch.fault
             if deadman is None:
                 deadman = self._deadman
             sent = list(self._sent)

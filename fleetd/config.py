@@ -183,6 +183,9 @@ class FakeConfig(_Model):
     time) [ms]."""
     seed: int | None = None
     """Random seed of noise and loss; None = from the OS."""
+    lidar: bool = True
+    """Simulate the ideal lidar against the configured obstacles; false = publish no obstacle
+    points, like a backend without a sensor (CAN, serial): a stand-in for hardware in tests."""
 
 
 class RobotEntry(_Model):
@@ -231,6 +234,22 @@ class Safety(_Model):
     """``d_s_t``: least distance of the formation centroid to an obstacle point [m]."""
     sensing_range: Positive = 4.0
     """Obstacle points farther than this are ignored [m]."""
+
+
+class Sensing(_Model):
+    """How the daemon builds each tick's obstacle points (``fleetd/safety/obstacles.py``)."""
+
+    known_obstacles: bool = True
+    """Add the configured ``obstacles`` to the drivers' points every tick (the closest point of
+    each shape to each offset point and to the centroid, within ``safety.sensing_range``), so
+    the map binds on backends that sense nothing (CAN, serial); false only for tests of the
+    drivers' own sensing."""
+    max_age_ms: Positive = 500.0
+    """A driver's obstacle points older than this are dropped [ms]."""
+    sectors: Annotated[int, Field(ge=0, le=720)] = 16
+    """Reduction: around each offset point and the centroid only the nearest point of each of
+    this many angular sectors is kept, so that dense scans cost at most ``sectors x (n + 1)``
+    QP rows; 0 = no reduction [-]."""
 
 
 class Stages(_Model):
@@ -443,6 +462,7 @@ class FleetConfig(_Model):
     formation: FormationConfig
     gains: Gains = Gains()
     safety: Safety = Safety()
+    sensing: Sensing = Sensing()
     stages: Stages = Stages()
     obstacles: list[ObstacleEntry] = []
     workspace: Workspace | None = None

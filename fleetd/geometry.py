@@ -172,3 +172,46 @@ def sense(
 def clearance(obstacles: list[Obstacle], p: NDArray[np.float64]) -> float:
     """Distance from ``p`` to the nearest obstacle, ``inf`` when there is none [m]."""
     return min((o.distance(p) for o in obstacles), default=float("inf"))
+
+
+def nearest_per_sector(
+    points: NDArray[np.float64],
+    queries: NDArray[np.float64],
+    sensing_range: float,
+    sectors: int,
+) -> NDArray[np.int64]:
+    """Indices of the points kept when a dense cloud is reduced for the obstacle tasks.
+
+    Around every query point the plane is cut into ``sectors`` equal angular sectors; in each,
+    only the point nearest to the query point (within ``sensing_range``) is kept. An avoidance row
+    ``n^T v >= -gain (d - d_s)`` can only bind for the nearest points of a direction, so the
+    reduced cloud gives the obstacle tasks (eq. 17-20) the same constraints where they matter, in
+    a number of rows bounded by ``sectors x queries`` whatever the scan density.
+
+    Args:
+        points: candidate points ``(k, 2)`` [m].
+        queries: query points ``(q, 2)`` [m] (the offset points and the centroid).
+        sensing_range: points farther than this from a query point are ignored for it [m].
+        sectors: angular sectors per query point (>= 1).
+
+    Returns:
+        Sorted unique indices into ``points``.
+    """
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    qs = np.asarray(queries, dtype=float).reshape(-1, 2)
+    if len(pts) == 0 or len(qs) == 0:
+        return np.zeros(0, dtype=np.int64)
+    diff = pts[None, :, :] - qs[:, None, :]  # (q, k, 2)
+    dist = np.hypot(diff[..., 0], diff[..., 1])  # (q, k)
+    qi, pi = np.nonzero(dist <= sensing_range)
+    if len(qi) == 0:
+        return np.zeros(0, dtype=np.int64)
+    d = dist[qi, pi]
+    ang = np.arctan2(diff[qi, pi, 1], diff[qi, pi, 0])  # (-pi, pi]
+    sector = np.minimum(((ang + np.pi) * (sectors / (2.0 * np.pi))).astype(np.int64), sectors - 1)
+    key = qi.astype(np.int64) * sectors + sector
+    order = np.lexsort((d, key))
+    ks = key[order]
+    first = np.ones(len(ks), dtype=bool)
+    first[1:] = ks[1:] != ks[:-1]
+    return np.unique(pi[order[first]]).astype(np.int64)

@@ -14,6 +14,7 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 - ``loss_pct`` [%]: share of received commands lost at random; the driver asks
   :meth:`FakeBackend.lose_command` once per received ``cmd`` message.
 - ``seed``: seed of the noise and loss generator (None: from the OS).
+- ``lidar`` (config only): false = the lidar sees nothing, like a hardware backend.
 - ``clock``: the clock that stamps commands, ``time.monotonic`` by default; it must be the clock
   of the ``now`` passed to :meth:`~drivers.backends.base.MotorBackend.step`.
 
@@ -75,7 +76,7 @@ class FakeBackend(MotorBackend):
         self._now: float | None = None  # time of the last step [s]
         self._fault: str | None = None
         self._counters = {"commands": 0, "commands_lost": 0}
-        self._obstacles = config.obstacle_shapes()
+        self._obstacles = config.obstacle_shapes() if fake.lidar else []
         self._range = config.safety.sensing_range
 
     # --- hooks --------------------------------------------------------------------------

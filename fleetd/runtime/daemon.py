@@ -55,6 +55,15 @@ from fleetd.runtime.notify import Notifier
 from fleetd.runtime.rate import RateTimer, percentile
 from fleetd.runtime.record import RecordWriter, encode_line, jsonable
 from fleetd.runtime.state import Pose, SavedState, StateFile
+from fleetd.safety import (
+    ESTOP,
+    RESTART,
+    STOPPED,
+    HoldPolicy,
+    ObstacleMap,
+    SafetyLatch,
+    TickHealth,
+)
 
 log = logging.getLogger("fleetd.daemon")
 
@@ -229,10 +238,21 @@ class Daemon:
         self._lock = threading.Lock()  # operator events
         self._pub_lock = threading.Lock()  # e-stop latch + command publishing
         self._pred_lock = threading.Lock()  # the pipeline's command history (after _pub_lock)
-        self._estop = False
-        self._restart_hold = False
+        # The safety policy, pure and clock-injected (fleetd/safety/): the e-stop / restart latch,
+        # the hold and recovery rules, the loop's own health, the tick's obstacle points.
+        self.latch = SafetyLatch(clock)
+        self.hold = HoldPolicy(self.ids, config.watchdog.recover_s, self.keys.resume)
+        self.health = TickHealth()
+        self.obstacle_map = ObstacleMap(
+            config.obstacle_shapes(),
+            np.array([config.robot_params(i).offset for i in range(self.n)]),
+            config.safety.sensing_range,
+            config.sensing.sectors,
+            known=config.sensing.known_obstacles,
+        )
+        self._obstacle_stats: dict[str, int] | None = None
         self._restart_note = ""
-        self._need_reform = False
+        self._record_errors = 0
         self._pending_goal: tuple[bool, list[Pose] | None] | None = None
         self._confirms = 0
         self._last_rejected: dict[str, Any] | None = None
@@ -246,6 +266,9 @@ class Daemon:
             "callback_errors": 0,
             "tick_errors": 0,
             "stalls": 0,
+            "record_errors": 0,
+            "obstacle_points_old": 0,
+            "obstacle_points_reduced": 0,
         }
         self._stalled = False
         self._goal: list[Pose] | None = None  # the full goal (all waypoints)
@@ -349,8 +372,7 @@ class Daemon:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         with self._pub_lock:
-            first = not self._estop
-            self._estop = True
+            first = self.latch.trip(ESTOP, f"put on {self.keys.estop}")
             self.counters["estops"] += 1
             self._publish(np.zeros((self.n, 2)), np.zeros((self.n, 2)), [None] * self.n)
         if first:
@@ -360,9 +382,8 @@ class Daemon:
         if sample.kind != zenoh.SampleKind.PUT:
             return
         with self._pub_lock:
-            was = self._estop or self._restart_hold
-            self._estop = False
-            self._restart_hold = False
+            was = self.latch.latched
+            self.latch.resume()
             self.counters["resumes"] += 1
         if was:
             log.info("resume received")
@@ -386,7 +407,7 @@ class Daemon:
                 self.gate.check(saved.goal)
         except FleetError as exc:
             log.error("%s; starting without a goal, in HOLD", exc)
-            self._restart_hold = True
+            self.latch.trip(RESTART, f"state file not used: {exc}")
             self._restart_note = f" (state file not used: {exc})"
             return
         if saved is None or saved.remaining() is None:
@@ -394,7 +415,7 @@ class Daemon:
         self._goal = list(saved.goal or [])
         self._wp_offset = min(max(saved.waypoint_index, 0), len(self._goal) - 1)
         self._wp_index = self._wp_offset
-        self._restart_hold = True
+        self.latch.trip(RESTART, f"restarted with the goal of {self.state_file.path}")
         self._saved = (self._goal_key(), self._wp_index)
         log.warning(
             "restarted with goal %s (waypoint %d) from %s: HOLD until a put on %s",
@@ -448,26 +469,6 @@ class Daemon:
         rest = self._goal[self._wp_offset :]
         return rest[0] if len(rest) == 1 else rest
 
-    def _hold_reason(self, snap: Snapshot) -> tuple[str, str] | None:
-        """``(stage, reason)`` when the fleet must not move, else None."""
-        if self._estop:
-            return "STOPPED", f"e-stop latched: put on {self.keys.resume} to release"
-        if self._restart_hold:
-            return "HOLD", (
-                f"restarted: waiting for resume (put on {self.keys.resume}){self._restart_note}"
-            )
-        if snap.problems:
-            return "HOLD", "; ".join(snap.problems[r] for r in self.ids if r in snap.problems)
-        if snap.recovering:
-            parts = [
-                f"robot {r} back, fresh for {snap.recovering[r]:.1f} of "
-                f"{self.config.watchdog.recover_s:g} s"
-                for r in self.ids
-                if r in snap.recovering
-            ]
-            return "HOLD", "recovering: " + "; ".join(parts)
-        return None
-
     def _moving_reason(self, stage: str, res: Any) -> str:
         f = self.keys
         reasons = {
@@ -506,28 +507,37 @@ class Daemon:
         filtered: np.ndarray | None = None
         t_obs = self._observation_times(snap, wall_now)
         self._fuse(snap, t_obs)
-        hold = self._hold_reason(snap)
+        has_goal = self._goal is not None
+        hold = self.hold.decide(
+            self.latch.trips(),
+            snap.problems,
+            snap.recovering,
+            has_goal=has_goal,
+            restart_note=self._restart_note,
+        )
+        self._obstacle_stats = None
         if hold is not None:
-            stage, reason = hold
-            if self._goal is not None:
-                self._need_reform = True
+            stage, reason = hold.stage, hold.reason
         else:
-            if self._need_reform and self.ctrl.stage in MOVING_STAGES:
+            if self.hold.take_reform() and self.ctrl.stage in MOVING_STAGES:
                 self.ctrl.reform()
                 log.info("fleet back: re-forming (S1)")
-            self._need_reform = False
             try:
                 with self._pred_lock:
                     pred, filtered = self.pipeline.predict(snap.poses, t_obs, wall_now)
-                res = self.ctrl.step(
-                    pred.poses, goal=self._controller_goal(), obstacles=snap.obstacles
-                )
+                # The map's obstacles bind on every backend: known shapes + the drivers' points,
+                # reduced, seen from the poses the controller is given (fleetd/safety/obstacles.py).
+                points, ostats = self.obstacle_map.points(pred.poses, snap.obstacles)
+                self._obstacle_stats = ostats.as_dict()
+                self.counters["obstacle_points_reduced"] += ostats.reduced
+                res = self.ctrl.step(pred.poses, goal=self._controller_goal(), obstacles=points)
                 stage = str(res.stage)
                 reason = self._moving_reason(stage, res)
             except FleetError as exc:
                 res = None
                 stage, reason = "HOLD", f"control error: {exc}"
-                self._need_reform = self._goal is not None
+                self.hold.note_error(has_goal)
+        self.counters["obstacle_points_old"] += snap.obstacles_old
         u = np.zeros((self.n, 2))
         wheels = np.zeros((self.n, 2))
         if res is not None:
@@ -538,8 +548,9 @@ class Daemon:
             else:
                 stage, reason = "HOLD", "control error: non-finite or misshaped command"
         with self._pub_lock:
-            if self._estop and stage != "STOPPED":
-                stage, reason = "STOPPED", f"e-stop latched: put on {self.keys.resume} to release"
+            if self.latch.estopped and stage != STOPPED:
+                # an e-stop received during this tick: nothing that moves leaves after it
+                stage, reason = STOPPED, f"e-stop latched: put on {self.keys.resume} to release"
                 u, wheels = np.zeros((self.n, 2)), np.zeros((self.n, 2))
             self._publish(u, wheels, snap.pose_seq)
         self.timer.done()
@@ -695,13 +706,31 @@ class Daemon:
     def _emit(self, line: dict[str, Any]) -> None:
         self._view = line
         text = encode_line(line)
-        if self.recorder is not None:
-            self.recorder.write_encoded(text)
+        self._write_record(text)
         self._telemetry_pub.put(text.encode())
         if self.tick_count % self._status_every == 0:
             self._status_bytes = K.encode(self.build_status())
             self._status_pub.put(self._status_bytes)
         self._save_state()
+
+    def _write_record(self, text: str) -> None:
+        """Write one record line; a record that cannot be written never stops the loop."""
+        if self.recorder is None:
+            return
+        try:
+            self.recorder.write_encoded(text)
+        except (OSError, FleetError) as exc:
+            self._record_errors += 1
+            self.counters["record_errors"] = self._record_errors
+            if self._record_errors == 1 or self._record_errors % 500 == 0:
+                log.error("record %s not written (%s): the loop goes on", self.recorder.path, exc)
+
+    @property
+    def record_state(self) -> str | None:
+        """None without a record, ``"ok"``, or ``"degraded"`` once a line was not written."""
+        if self.recorder is None:
+            return None
+        return "degraded" if self._record_errors else "ok"
 
     # ------------------------------------------------------------------ status
     def build_status(self) -> dict[str, Any]:
@@ -736,8 +765,10 @@ class Daemon:
                 "centroid": v.get("centroid"),
                 "heading_deg": None if heading is None else math.degrees(heading),
                 "heading_error_deg": None if herr is None else math.degrees(herr),
-                "estop": self._estop,
-                "restart_hold": self._restart_hold,
+                "estop": self.latch.estopped,
+                "restart_hold": self.latch.restart_hold,
+                "record": self.record_state,
+                "obstacle_points": self._obstacle_stats,
                 "robots": self.inputs.robots_status(),
                 "dropped_unknown_robot": self.inputs.unknown_status(),
                 "last_rejected": last_rejected,
@@ -779,10 +810,9 @@ class Daemon:
                         self.inputs.wait_fresh(start - 0.5 * self.timer.period, start + wait_s)
                     try:
                         self.tick()
-                    except Exception:
-                        self.counters["tick_errors"] += 1
-                        log.exception("tick failed; commanding zero")
-                        self._safe_zero()
+                        self.health.ok()
+                    except Exception as exc:
+                        self._tick_failed(exc)
                         continue
                     self.notifier.ready(f"{self.stage}: {self.reason}")
                     self.notifier.watchdog()
@@ -792,6 +822,20 @@ class Daemon:
                         self.notifier.status(f"{self.stage}: {self.reason}")
             finally:
                 self.close()
+
+    def _tick_failed(self, exc: BaseException) -> None:
+        """A tick raised: zero commands, and a status that says FAULT (not the last stage)."""
+        self.counters["tick_errors"] += 1
+        log.exception("tick failed; commanding zero")
+        self._safe_zero()
+        fault = self.health.failed(exc)
+        self.hold.note_error(self._goal is not None)
+        self.stage, self.reason = fault.stage, fault.reason
+        try:
+            self._status_bytes = K.encode(self.build_status())
+            self._status_pub.put(self._status_bytes)
+        except Exception:
+            log.exception("cannot publish the status")
 
     def _safe_zero(self) -> None:
         try:

@@ -61,6 +61,8 @@ class _Latest:
     """Receipt time [s, daemon monotonic clock]."""
     age_at_rx: float
     """Age of the message when it was received [s] (>= 0)."""
+    points: np.ndarray | None = None
+    """``obstacles`` only: the points as an ``(k, 2)`` array [m], converted once at receipt."""
 
 
 @dataclass
@@ -110,10 +112,13 @@ class Snapshot:
         pose_seq: the poses' ``seq`` (None when missing).
         pose_age: ``(n,)`` pose ages [s]; NaN when missing.
         wheels: ``(n, 2)`` latest measured wheel speeds [rad/s]; NaN when missing.
-        obstacles: ``(k, 2)`` every robot's latest obstacle points, world frame [m].
+        obstacles: ``(k, 2)`` every robot's latest obstacle points no older than
+            ``sensing.max_age_ms``, world frame [m].
         problems: robot id -> why it is unhealthy (only the unhealthy ones).
         recovering: robot id -> time it has been healthy so far [s], for robots healthy for less
             than ``recover_s``.
+        obstacles_old: obstacle points left out because their message was older than
+            ``sensing.max_age_ms``.
 
     """
 
@@ -126,6 +131,7 @@ class Snapshot:
     obstacles: np.ndarray
     problems: dict[str, str]
     recovering: dict[str, float]
+    obstacles_old: int = 0
 
     @property
     def healthy(self) -> bool:
@@ -161,6 +167,7 @@ class FleetInputs:
         self.unknown_total = 0
         self.unknown: dict[str, int] = {}
         self._resume = K.Keys(config.fleet).resume
+        self.max_points_age = config.sensing.max_age_ms / 1e3  # [s]
 
     # ---------------------------------------------------------------- callbacks (any thread)
     def on_sample(self, leaf: str, robot_id: str, payload: bytes) -> str | None:
@@ -177,22 +184,30 @@ class FleetInputs:
         """
         rx_mono, rx_wall = self.clock(), self.wall()
         model = LEAVES.get(leaf)
-        with self.lock:
-            slot = self.slots.get(robot_id)
-            if slot is None or model is None:
+        if robot_id not in self.slots or model is None:
+            with self.lock:
                 self.unknown_total += 1
                 if robot_id in self.unknown or len(self.unknown) < MAX_UNKNOWN_IDS:
                     self.unknown[robot_id] = self.unknown.get(robot_id, 0) + 1
-                return "unknown_robot"
-            try:
-                msg: Any = K.parse(model, payload)
-            except MessageError:
+            return "unknown_robot"
+        # Parse outside the lock: a flood of big payloads must not hold up the loop's snapshot.
+        msg: Any = None
+        points: np.ndarray | None = None
+        try:
+            msg = K.parse(model, payload)
+            if leaf == "obstacles":
+                points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
+        except MessageError:
+            msg = None
+        with self.lock:
+            slot = self.slots[robot_id]
+            if msg is None:
                 return self._drop(slot, leaf, "invalid")
             reason = self._check(slot, leaf, msg, rx_mono, rx_wall)
             if reason is not None:
                 return self._drop(slot, leaf, reason)
             age = self._age_at_rx(float(msg.t), rx_wall)
-            slot.latest[leaf] = _Latest(msg=msg, rx_mono=rx_mono, age_at_rx=age)
+            slot.latest[leaf] = _Latest(msg=msg, rx_mono=rx_mono, age_at_rx=age, points=points)
             slot.bad_in_row[leaf] = 0
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
             if leaf == "pose":
@@ -315,6 +330,7 @@ class FleetInputs:
         wheels = np.full((n, 2), np.nan)
         seqs: list[int | None] = [None] * n
         pts: list[np.ndarray] = []
+        old_points = 0
         problems: dict[str, str] = {}
         recovering: dict[str, float] = {}
         with self.lock:
@@ -330,8 +346,12 @@ class FleetInputs:
                 if w is not None:
                     wheels[i] = (w.msg.left, w.msg.right)
                 o = slot.latest.get("obstacles")
-                if o is not None and o.msg.points:
-                    pts.append(np.asarray(o.msg.points, dtype=float).reshape(-1, 2))
+                if o is not None and o.points is not None and len(o.points):
+                    o_age = slot.age("obstacles", now)
+                    if o_age is not None and o_age > self.max_points_age:
+                        old_points += len(o.points)
+                    else:
+                        pts.append(o.points)
                 problem = self._problem(slot, now)
                 if problem is not None:
                     problems[rid] = problem
@@ -355,6 +375,7 @@ class FleetInputs:
             obstacles=obstacles,
             problems=problems,
             recovering=recovering,
+            obstacles_old=old_points,
         )
 
     def robots_status(self, now: float | None = None) -> dict[str, dict[str, Any]]:

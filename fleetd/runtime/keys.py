@@ -5,9 +5,10 @@ Payloads are JSON objects (UTF-8) whatever the Zenoh encoding says, since ``zeno
 none. Every message carries ``t``, the sender's wall clock (``time.time()``) [s], and ``seq``, a
 per-sender counter; operator messages (``goal``, ``confirm``, ``estop``, ``resume``) may omit both.
 
-Parsing is strict: malformed JSON, a wrong type, a missing or unknown field, NaN or infinity
-raise :class:`fleetd.errors.MessageError` with the reason; the caller drops the sample, counts it,
-and changes nothing else.
+Parsing is strict: malformed JSON, a wrong type, a missing or unknown field, NaN or infinity, and
+anything else a payload makes the parser raise (an integer of 5000 digits, nesting too deep) raise
+:class:`fleetd.errors.MessageError` with the reason; the caller drops the sample, counts it, and
+changes nothing else.
 """
 
 from __future__ import annotations
@@ -266,6 +267,8 @@ def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:
         raise
     except (json.JSONDecodeError, RecursionError) as exc:
         raise MessageError(f"malformed JSON: {exc}") from None
+    except Exception as exc:  # e.g. ValueError: an integer of more than 4300 digits
+        raise MessageError(f"unusable JSON: {type(exc).__name__}: {exc}"[:300]) from None
 
 
 def parse(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
@@ -282,7 +285,9 @@ def parse(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
     except ValidationError as exc:
         e = exc.errors()[0]
         where = ".".join(str(p) for p in e["loc"]) or "<payload>"
-        raise MessageError(f"{where}: {e['msg']}") from None
+        raise MessageError(f"{where}: {e['msg']}"[:300]) from None
+    except Exception as exc:  # anything a hostile payload makes the validator raise
+        raise MessageError(f"invalid payload: {type(exc).__name__}"[:300]) from None
 
 
 def encode(msg: BaseModel | dict[str, Any]) -> bytes:

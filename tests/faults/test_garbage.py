@@ -132,6 +132,10 @@ class Fault:
             )
         if self.kind == "nonfinite":
             return dumps({**msg, self.field: RAW}, str(self.value))
+        if self.kind == "bigint":  # Python's int() refuses more than 4300 digits (ValueError)
+            return dumps({**msg, self.field: RAW}, "9" * int(self.amount))
+        if self.kind == "hugearray":  # a big array in place of any field, within the size limit
+            return dumps({**msg, self.field: [0.5] * int(self.amount)})
         if self.kind == "wrong_type":
             return dumps({**msg, self.field: self.value})
         if self.kind == "missing":
@@ -162,6 +166,10 @@ def faults_for(leaf: str) -> st.SearchStrategy[Fault]:
                   amount=st.integers(50, 100_000)),
         st.builds(Fault, st.just("nonfinite"), field=st.sampled_from(num),
                   value=st.sampled_from(["NaN", "Infinity", "-Infinity", "1e999", "-1e999"])),
+        st.builds(Fault, st.just("bigint"), field=st.sampled_from(num),
+                  amount=st.integers(4301, 20_000)),
+        st.builds(Fault, st.just("hugearray"), field=st.sampled_from(req),
+                  amount=st.integers(K.MAX_POINTS + 1, 150_000)),
         st.builds(Fault, st.just("wrong_type"), field=st.sampled_from(TYPED[leaf]),
                   value=wrong_values),
         st.builds(Fault, st.just("missing"), field=st.sampled_from(req)),
@@ -199,6 +207,8 @@ def grid(leaf: str) -> list[Fault]:
         Fault("huge", amount=K.MAX_PAYLOAD_BYTES + 10),
         Fault("deep", amount=50_000),
         Fault("nonfinite", field=NUMBERS[leaf][-1], value="NaN"),
+        Fault("bigint", field=NUMBERS[leaf][0], amount=5000),
+        Fault("hugearray", field=REQUIRED[leaf][-1], amount=100_000),
         Fault("wrong_type", field=TYPED[leaf][-1], value="abc"),
         Fault("wrong_type", field=TYPED[leaf][0], value=True),
         Fault("missing", field=REQUIRED[leaf][-1]),

@@ -1,0 +1,104 @@
+"""The obstacle points of one tick: the map's known obstacles plus what the drivers sensed.
+
+Hardware backends (CAN drives, a Husky MCU) sense nothing, so the configured ``obstacles:`` must
+bind on their own: every tick the daemon adds, to the points the drivers published, the closest
+point of every configured shape to every robot's offset point and to the formation centroid
+within ``safety.sensing_range`` -- :func:`fleetd.geometry.sense`, the very sensor model of the
+simulator and of the fake driver's lidar. Then the cloud is reduced before it becomes QP rows:
+around every query point only the nearest point of each of ``sensing.sectors`` angular sectors
+is kept (:func:`fleetd.geometry.nearest_per_sector`), so a 1000-point scan per robot costs the
+controller at most ``sectors x (n + 1)`` rows. (The drivers' points older than
+``sensing.max_age_ms`` are dropped before, in :class:`~fleetd.runtime.inputs.FleetInputs`.)
+
+Pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleetd.geometry import Obstacle, nearest_per_sector, sense
+from fleetd.kinematics import offset_points
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ObstacleStats:
+    """What :meth:`ObstacleMap.points` did this tick (counts of points).
+
+    Attributes:
+        sensed: points from the drivers (fresh ones).
+        known: points of the configured obstacles.
+        kept: points given to the controller.
+        reduced: points dropped by the reduction (``sensed + known - kept``).
+    """
+
+    sensed: int
+    known: int
+    kept: int
+    reduced: int
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts as a JSON object."""
+        return {
+            "sensed": self.sensed,
+            "known": self.known,
+            "kept": self.kept,
+            "reduced": self.reduced,
+        }
+
+
+class ObstacleMap:
+    """Builds each tick's obstacle points from the known shapes and the sensed points.
+
+    Args:
+        shapes: the configured obstacles (``FleetConfig.obstacle_shapes()``), world frame.
+        offsets: ``l`` per robot ``(n,)`` [m].
+        sensing_range: ``safety.sensing_range`` [m].
+        sectors: ``sensing.sectors`` per query point; 0 = no reduction.
+        known: add the known shapes' points (``sensing.known_obstacles``).
+    """
+
+    def __init__(
+        self,
+        shapes: list[Obstacle],
+        offsets: Array,
+        sensing_range: float,
+        sectors: int,
+        known: bool = True,
+    ) -> None:
+        self.shapes = list(shapes) if known else []
+        self.offsets = np.asarray(offsets, dtype=float)
+        self.sensing_range = float(sensing_range)
+        self.sectors = int(sectors)
+
+    def queries(self, poses: Array) -> Array:
+        """The sensor's query points ``(n + 1, 2)``: every offset point, then the centroid [m]."""
+        pts = offset_points(np.asarray(poses, dtype=float), self.offsets)
+        return np.vstack([pts, pts.mean(axis=0, keepdims=True)])
+
+    def points(self, poses: Array, sensed: Array) -> tuple[Array, ObstacleStats]:
+        """The obstacle points for ``Controller.step`` and what was done to get them.
+
+        Args:
+            poses: ``(n, 3)`` the poses the controller is given [m, m, rad] (finite).
+            sensed: ``(k, 2)`` the drivers' fresh points, world frame [m].
+
+        Returns:
+            ``(points (j, 2) [m], stats)``.
+        """
+        sensed = np.asarray(sensed, dtype=float).reshape(-1, 2)
+        q = self.queries(poses)
+        known = sense(self.shapes, q, self.sensing_range)
+        cloud = np.vstack([known, sensed]) if len(sensed) else known
+        if self.sectors > 0 and len(cloud):
+            cloud = cloud[nearest_per_sector(cloud, q, self.sensing_range, self.sectors)]
+        total = len(known) + len(sensed)
+        return cloud, ObstacleStats(len(sensed), len(known), len(cloud), total - len(cloud))
+
+
+__all__ = ["ObstacleMap", "ObstacleStats"]
