@@ -615,3 +615,83 @@ def test_unusable_state_file_holds_without_goal(
     finally:
         d.close()
         s.close()
+
+
+class FailingController(StallingController):
+    """The real controller, but step() raises a non-fleet error while ``fail`` is set."""
+
+    def __init__(self, cfg: FleetConfig) -> None:
+        super().__init__(cfg)
+        self.fail = threading.Event()
+
+    def step(self, *a: Any, **kw: Any) -> Any:
+        if self.fail.is_set():
+            raise RuntimeError("solver exploded")
+        return self.inner.step(*a, **kw)
+
+
+def test_a_failing_tick_says_fault_and_commands_zero_then_recovers(
+    harness: Callable[..., Harness],
+) -> None:
+    """Ticks that raise: status FAULT with the error and tick_errors, zero commands; then S1."""
+    ctrl = FailingController(config())
+    h = harness(controller=ctrl)
+    h.wait_stage("IDLE")
+    h.put(h.keys.goal, json.dumps(GOAL))
+    h.wait_stage(("S1", "S2"))
+    wait_for(h.fleet.moving, 5.0, what="motion")
+    ctrl.fail.set()
+    st = wait_for(
+        lambda: (s := h.status())["stage"] == "FAULT" and s, 5.0, what="stage FAULT in the status"
+    )
+    assert "RuntimeError: solver exploded" in st["reason"] and st["counters"]["tick_errors"] >= 1
+    wait_for(lambda: not h.fleet.moving(), 2.0, what="zero commands while ticks fail")
+    ctrl.fail.clear()
+    h.wait_stage(("S1", "S2"), 5.0)
+    wait_for(h.fleet.moving, 5.0, what="motion after the ticks work again")
+    assert h.status()["stage"] in ("S1", "S2")
+
+
+def test_a_record_that_cannot_be_written_never_stops_the_loop(
+    harness: Callable[..., Harness],
+) -> None:
+    """Disk full under the record (/dev/full): status record degraded, the fleet goes on."""
+    h = harness()
+    h.wait_stage("IDLE")
+    assert h.status()["record"] == "ok"
+    rec = h.daemon.recorder
+    assert rec is not None
+    full = open("/dev/full", "w", encoding="utf-8")  # every flush: ENOSPC
+    old, rec._file = rec._file, full
+    try:
+        h.put(h.keys.goal, json.dumps(GOAL))
+        h.wait_stage(("S1", "S2"))
+        wait_for(h.fleet.moving, 5.0, what="motion with a failing record")
+        st = wait_for(lambda: (s := h.status())["record"] == "degraded" and s, 5.0)
+        assert st["counters"]["record_errors"] >= 1 and st["counters"]["tick_errors"] == 0
+        n = len(h.telemetry)
+        wait_for(lambda: len(h.telemetry) > n + 10, 5.0, what="telemetry going on")
+    finally:
+        rec._file = old
+        try:
+            full.close()
+        except OSError:
+            pass
+
+
+def test_known_obstacles_reach_the_controller_without_driver_points(
+    harness: Callable[..., Harness],
+) -> None:
+    """The fake robots publish no obstacle points; the map's obstacle still binds (status)."""
+    cfg = config(obstacles=[{"circle": {"center": [4.0, 1.2], "radius": 0.3}}])
+    h = harness(cfg)
+    h.wait_stage("IDLE")
+    h.put(h.keys.goal, json.dumps(GOAL))
+    h.wait_stage(("S1", "S2"))
+    st = wait_for(
+        lambda: (s := h.status())["obstacle_points"] and s["obstacle_points"]["known"] > 0 and s,
+        5.0,
+        what="known obstacle points in the status",
+    )
+    assert st["obstacle_points"]["sensed"] == 0 and st["obstacle_points"]["kept"] > 0
+    assert h.last()["obstacles"] > 0

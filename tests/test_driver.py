@@ -566,3 +566,41 @@ def test_random_bytes_never_move(net: tuple[zenoh.Session, zenoh.Session]) -> No
     assert backend.true_pose == start
     assert driver.counters["cmd_ok"] == 0
     driver.shutdown()
+
+
+def test_an_estop_during_a_slow_resume_stays_latched_and_nothing_moves(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """A resume whose fault reset blocks; an e-stop put meanwhile must survive the resume."""
+    s, op = net
+    in_reset, release = threading.Event(), threading.Event()
+
+    class SlowReset(SpyBackend):
+        def clear_fault(self) -> bool:
+            in_reset.set()
+            release.wait(10.0)  # a drive's fault reset taking its time
+            return super().clear_fault()
+
+    backend = SlowReset(CFG, 0)
+    driver = Driver(CFG, "r1", backend, s)
+    connected(driver, op)
+    backend.inject_fault("overcurrent")
+    driver.tick()
+    resumer = threading.Thread(target=driver.resume)
+    resumer.start()
+    assert in_reset.wait(5.0)
+    op.put(KEYS.estop, b"")  # lands while the reset runs (the callback waits for the backend)
+    assert wait_until(lambda: driver.counters["estops"] == 1)
+    release.set()
+    resumer.join(10.0)
+    assert driver.state().estopped and driver.state().fault is None
+    op.put(KEYS.cmd("r1"), cmd(0.5, 0.0))
+    assert wait_until(lambda: driver.counters["cmd_ignored"] >= 1)
+    driver.tick()
+    assert backend.calls[-1][:2] == (0.0, 0.0)
+    op.put(KEYS.resume, b"")
+    assert wait_until(lambda: not driver.state().estopped)
+    assert put_cmd(driver, op, cmd(0.5, 0.0))
+    driver.tick()
+    assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.5, 0.0))
+    driver.shutdown()

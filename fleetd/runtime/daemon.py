@@ -672,6 +672,7 @@ class Daemon:
             dist = float(math.hypot(centroid[0] - final[0], centroid[1] - final[1]))
         fe_max = None if fe is None or len(fe) == 0 else float(np.max(np.abs(fe)))
         t = self.timer
+        ostats = self._obstacle_stats
         return {
             "t": snap.now - self._t_start,
             "wall": self.wall(),
@@ -692,7 +693,9 @@ class Daemon:
             "final_goal": None if final is None else list(final),
             "waypoint_index": self._wp_index if self._goal is not None else None,
             "distance_to_goal": dist,
-            "obstacles": len(snap.obstacles),
+            # points given to the controller (known + sensed, reduced); the counts behind them
+            "obstacles": len(snap.obstacles) if ostats is None else ostats["kept"],
+            "obstacle_points": self._obstacle_stats,
             "pose_age_ms": snap.pose_age * 1e3,
             "step_us": step_us,
             "tick_us": None if t.last_work is None else t.last_work * 1e6,
