@@ -8,7 +8,7 @@ export OPENBLAS_NUM_THREADS := 1
 export OMP_NUM_THREADS := 1
 export MKL_NUM_THREADS := 1
 
-.PHONY: venv test lint demo bench clean
+.PHONY: venv test test-slow lint demo bench clean
 
 venv: $(STAMP)
 
@@ -24,6 +24,10 @@ lint: $(STAMP)
 
 test: lint
 	$(BIN)/pytest -q -m "not slow and not hardware"
+
+# Everything but the hardware checks, slow ones included, with hypothesis drawing new examples.
+test-slow: lint
+	HYPOTHESIS_PROFILE=explore $(BIN)/pytest -q -m "not hardware"
 
 demo: $(STAMP)
 	$(BIN)/fleetd demo --config config/square4.yaml

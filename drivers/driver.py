@@ -21,7 +21,8 @@ wheel speeds; everything that keeps the robot safe lives here:
   succeeded and a fresh command arrives.
 - **Publishing** every tick: ``robot/<id>/pose`` (the localized pose, ``t`` = when it was
   measured, see :mod:`drivers.localization`), ``robot/<id>/wheels`` (measured [rad/s]),
-  ``robot/<id>/obstacles`` (world-frame points [m]); ``robot/<id>/state``
+  ``robot/<id>/obstacles`` (world-frame points [m], only from a backend with a sensor: one
+  whose ``scan()`` is not None); ``robot/<id>/state``
   (:class:`~fleetd.runtime.keys.DriverStateMsg`) at 5 Hz and on every change; the liveliness
   token ``alive/<id>`` while the driver runs.
 - **Shutdown** (:meth:`Driver.stop`, e.g. from SIGINT): the loop ends within one tick, the wheels
@@ -429,7 +430,9 @@ class Driver:
             if payload is not None:
                 self._put(self._pub_wheels, payload)
         try:
-            pts = np.asarray(self.backend.scan(), dtype=float).reshape(-1, 2)[:MAX_POINTS]
+            scan = self.backend.scan()  # None: no sensor, the key is left to a sensor process
+            pts = None if scan is None else np.asarray(scan, dtype=float).reshape(-1, 2)
+            pts = None if pts is None else pts[:MAX_POINTS]
         except Exception as exc:
             log.warning("scan failed: %s", exc)
             pts = None

@@ -201,17 +201,22 @@ def nearest_per_sector(
     qs = np.asarray(queries, dtype=float).reshape(-1, 2)
     if len(pts) == 0 or len(qs) == 0:
         return np.zeros(0, dtype=np.int64)
-    diff = pts[None, :, :] - qs[:, None, :]  # (q, k, 2)
-    dist = np.hypot(diff[..., 0], diff[..., 1])  # (q, k)
-    qi, pi = np.nonzero(dist <= sensing_range)
+    # Cheap first cut: the box around the query points grown by the range.
+    lo, hi = qs.min(axis=0) - sensing_range, qs.max(axis=0) + sensing_range
+    cand = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+    if len(cand) == 0:
+        return np.zeros(0, dtype=np.int64)
+    diff = pts[cand][None, :, :] - qs[:, None, :]  # (q, c, 2)
+    dist = np.hypot(diff[..., 0], diff[..., 1])  # (q, c)
+    qi, ci = np.nonzero(dist <= sensing_range)
     if len(qi) == 0:
         return np.zeros(0, dtype=np.int64)
-    d = dist[qi, pi]
-    ang = np.arctan2(diff[qi, pi, 1], diff[qi, pi, 0])  # (-pi, pi]
+    d = dist[qi, ci]
+    ang = np.arctan2(diff[qi, ci, 1], diff[qi, ci, 0])  # [-pi, pi]
     sector = np.minimum(((ang + np.pi) * (sectors / (2.0 * np.pi))).astype(np.int64), sectors - 1)
     key = qi.astype(np.int64) * sectors + sector
-    order = np.lexsort((d, key))
-    ks = key[order]
-    first = np.ones(len(ks), dtype=bool)
-    first[1:] = ks[1:] != ks[:-1]
-    return np.unique(pi[order[first]]).astype(np.int64)
+    # The nearest of each (query, sector) without sorting: the least distance per key, then the
+    # points that reach it (ties keep both).
+    best = np.full(len(qs) * sectors, np.inf)
+    np.minimum.at(best, key, d)
+    return np.unique(cand[ci[d <= best[key]]]).astype(np.int64)

@@ -604,3 +604,20 @@ def test_an_estop_during_a_slow_resume_stays_latched_and_nothing_moves(
     driver.tick()
     assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.5, 0.0))
     driver.shutdown()
+
+
+def test_a_backend_without_a_sensor_publishes_no_obstacle_points(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """scan() None: nothing on robot/<id>/obstacles (the key is left to a sensor process)."""
+    s, op = net
+    cfg = make_config(fake={"lidar": False})
+    obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
+    poses = Collector(op, KEYS.pose("r1"), PoseMsg)
+    driver = Driver(cfg, "r1", FakeBackend(cfg, 0), s)
+    connected(driver, op)
+    for _ in range(10):
+        driver.tick()
+    assert wait_until(lambda: len(poses.msgs) >= 10)
+    assert obstacles.msgs == []
+    driver.shutdown()

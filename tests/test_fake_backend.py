@@ -286,3 +286,14 @@ def test_close_zeroes_wheels() -> None:
     advance(b, clock, 0.1)
     assert b.applied_wheels == (0.0, 0.0)
     b.close()
+
+
+def test_lidar_off_is_a_backend_without_a_sensor() -> None:
+    """fake.lidar false: scan() is None (no sensor), even next to an obstacle."""
+    cfg = make_config(
+        obstacles=[{"circle": {"center": [3.35, 0.2], "radius": 0.3}}], fake={"lidar": False}
+    )
+    b, _ = fake(cfg, 0)
+    assert b.scan() is None
+    on, _ = fake(make_config(obstacles=[{"circle": {"center": [3.35, 0.2], "radius": 0.3}}]), 0)
+    assert on.scan() is not None and len(on.scan()) == 1

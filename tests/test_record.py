@@ -122,3 +122,21 @@ def test_unwritable_path_is_a_fleet_error(tmp_path: Path) -> None:
     blocker.write_text("x")
     with pytest.raises(FleetError, match="cannot write record"):
         RecordWriter(blocker / "rec.jsonl", CONFIG)
+
+
+def test_a_second_writer_on_the_same_path_keeps_the_first_record(tmp_path: Path) -> None:
+    """A restarted daemon never truncates the last run's record: it is renamed aside, intact."""
+    path = tmp_path / "run.jsonl"
+    with RecordWriter(path, CONFIG, source="first") as rec:
+        rec.write_tick({"t": 0.0, "stage": "IDLE"})
+    assert rec.kept is None
+    with RecordWriter(path, CONFIG, source="second") as rec2:
+        rec2.write_tick({"t": 0.0, "stage": "S1"})
+    assert rec2.kept is not None and rec2.kept.parent == tmp_path
+    assert rec2.kept.name.startswith("run.") and rec2.kept.suffix == ".jsonl"
+    old, new = read_record(rec2.kept), read_record(path)
+    assert old.header["source"] == "first" and old.ticks[0]["stage"] == "IDLE"
+    assert new.header["source"] == "second" and new.ticks[0]["stage"] == "S1"
+    with RecordWriter(path, CONFIG, source="third"):
+        pass
+    assert len(list(tmp_path.glob("run.*.jsonl"))) == 2  # every earlier run kept

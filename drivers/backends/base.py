@@ -112,9 +112,14 @@ class MotorBackend(ABC):
         """
         return None
 
-    def scan(self) -> np.ndarray:
-        """Obstacle points seen by the robot's sensor, world frame ``(k, 2)`` [m]."""
-        return np.zeros((0, 2))
+    def scan(self) -> np.ndarray | None:
+        """Obstacle points seen by the robot's sensor, world frame ``(k, 2)`` [m].
+
+        None (the default) when the backend has no sensor: the driver then publishes nothing on
+        ``robot/<id>/obstacles``, which leaves the key to a separate sensor process (and the
+        daemon adds the configured obstacles itself). An empty array means "nothing seen".
+        """
+        return None
 
     def status(self) -> BackendStatus:
         """Fault state and counters."""

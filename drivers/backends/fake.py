@@ -14,7 +14,8 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 - ``loss_pct`` [%]: share of received commands lost at random; the driver asks
   :meth:`FakeBackend.lose_command` once per received ``cmd`` message.
 - ``seed``: seed of the noise and loss generator (None: from the OS).
-- ``lidar`` (config only): false = the lidar sees nothing, like a hardware backend.
+- ``lidar`` (config only): false = no lidar (``scan()`` is None, the driver publishes no
+  obstacle points), like a hardware backend.
 - ``clock``: the clock that stamps commands, ``time.monotonic`` by default; it must be the clock
   of the ``now`` passed to :meth:`~drivers.backends.base.MotorBackend.step`.
 
@@ -76,7 +77,8 @@ class FakeBackend(MotorBackend):
         self._now: float | None = None  # time of the last step [s]
         self._fault: str | None = None
         self._counters = {"commands": 0, "commands_lost": 0}
-        self._obstacles = config.obstacle_shapes() if fake.lidar else []
+        self._obstacles = config.obstacle_shapes()
+        self._lidar = fake.lidar
         self._range = config.safety.sensing_range
 
     # --- hooks --------------------------------------------------------------------------
@@ -173,8 +175,13 @@ class FakeBackend(MotorBackend):
             x, y = x + float(dx), y + float(dy)
         return (x, y, th)
 
-    def scan(self) -> np.ndarray:
-        """Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``."""
+    def scan(self) -> np.ndarray | None:
+        """Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``.
+
+        None with ``fake.lidar: false`` (no sensor, like a hardware backend).
+        """
+        if not self._lidar:
+            return None
         x, y, _ = self.true_pose
         return sense(self._obstacles, np.array([[x, y]]), self._range)
 

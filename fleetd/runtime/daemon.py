@@ -232,6 +232,8 @@ class Daemon:
         self._prediction_view: dict[str, Any] = {}
         self.notifier = notifier if notifier is not None else Notifier()
         self.recorder = RecordWriter(record, config, source="daemon") if record else None
+        if self.recorder is not None and self.recorder.kept is not None:
+            log.warning("the previous record at %s was kept as %s", record, self.recorder.kept)
         sf = state_file if state_file is not None else config.state_file
         self.state_file = StateFile(sf) if sf else None
 

@@ -70,11 +70,39 @@ def encode_line(obj: dict[str, Any]) -> str:
     return json.dumps(jsonable(obj), separators=(",", ":"), allow_nan=False)
 
 
+def keep_previous(path: Path) -> Path | None:
+    """Move an existing non-empty record at ``path`` aside; return its new path (None: none).
+
+    The new name is ``<stem>.<modification time as YYYYmmddTHHMMSS.ffffffZ><suffix>`` beside it
+    (a counter is added if that name is taken too). An empty file is simply replaced.
+
+    Raises:
+        OSError: the file cannot be renamed.
+    """
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    if st.st_size == 0:
+        path.unlink()
+        return None
+    stamp = datetime.fromtimestamp(st.st_mtime, UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+    target = path.with_name(f"{path.stem}.{stamp}{path.suffix}")
+    k = 1
+    while target.exists():
+        target = path.with_name(f"{path.stem}.{stamp}-{k}{path.suffix}")
+        k += 1
+    path.rename(target)
+    return target
+
+
 class RecordWriter:
     """Writes a record: the header at construction, then one line per :meth:`write_tick`.
 
     Args:
-        path: the ``.jsonl`` file (parent folders are created; an existing file is replaced).
+        path: the ``.jsonl`` file (parent folders are created). An existing file is never
+            truncated: it is first renamed to ``<stem>.<its modification time, UTC>.jsonl``
+            (:func:`keep_previous`), so a restarted daemon keeps the last run's record.
         config: the resolved fleet config written into the header.
         source: who writes the record (``"daemon"``, ``"sim"``, ...), kept in the header.
         extra: more header fields (e.g. the command line).
@@ -94,9 +122,12 @@ class RecordWriter:
     ) -> None:
         self.path = Path(path)
         self.lines = 0
+        self.kept: Path | None = None
+        """Where an earlier record found at ``path`` was moved (None: there was none)."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file: IO[str] | None = self.path.open("w", encoding="utf-8")
+            self.kept = keep_previous(self.path)
+            self._file: IO[str] | None = self.path.open("x", encoding="utf-8")
         except OSError as exc:
             raise FleetError(f"cannot write record {self.path}: {exc.strerror}") from None
         header: dict[str, Any] = dict(config.model_dump(mode="json"))
