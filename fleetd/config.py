@@ -252,6 +252,20 @@ class Sensing(_Model):
     QP rows; 0 = no reduction [-]."""
 
 
+class SiteConfig(_Model):
+    """Several teams on one site: each daemon avoids the other teams' robots."""
+
+    avoid_teams: Literal["all"] | list[Annotated[str, Field(pattern=ID_PATTERN)]] = "all"
+    """Whose robots this daemon takes as obstacles: ``all`` other fleets under the same router,
+    or a list of fleet names (``[]``: none). Their published poses become obstacle points."""
+    footprint_radius: Positive = 0.6
+    """Radius of another team's robot around its published centre [m] (Husky A200: 0.6)."""
+    footprint_points: Annotated[int, Field(ge=1, le=64)] = 8
+    """Points on that circle (plus its centre) per robot [-]."""
+    max_age_ms: Positive = 500.0
+    """Another team's robot whose last pose is older than this is forgotten [ms]."""
+
+
 class Stages(_Model):
     """The S1/S2 state machine thresholds."""
 
@@ -463,6 +477,7 @@ class FleetConfig(_Model):
     gains: Gains = Gains()
     safety: Safety = Safety()
     sensing: Sensing = Sensing()
+    site: SiteConfig = SiteConfig()
     stages: Stages = Stages()
     obstacles: list[ObstacleEntry] = []
     workspace: Workspace | None = None

@@ -54,6 +54,7 @@ from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.rate import RateTimer, percentile
 from fleetd.runtime.record import RecordWriter, encode_line, jsonable
+from fleetd.runtime.site import POSE_WILDCARD, OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
 from fleetd.safety import (
     ESTOP,
@@ -253,6 +254,7 @@ class Daemon:
             known=config.sensing.known_obstacles,
         )
         self._obstacle_stats: dict[str, int] | None = None
+        self.others = OtherTeams(config, clock)  # site.avoid_teams: the other teams' robots
         self._restart_note = ""
         self._record_errors = 0
         self._pending_goal: tuple[bool, list[Pose] | None] | None = None
@@ -313,6 +315,10 @@ class Daemon:
                 s.declare_subscriber(k.estop, self._guard(self._on_estop)),
                 s.declare_subscriber(k.resume, self._guard(self._on_resume)),
             ]
+            if self.others.enabled:
+                self._subs.append(
+                    s.declare_subscriber(POSE_WILDCARD, self._guard(self._on_other_team))
+                )
             self._alive_sub = s.liveliness().declare_subscriber(
                 k.alive_wildcard, self._guard(self._on_alive), history=True
             )
@@ -341,6 +347,10 @@ class Daemon:
             self.inputs.on_sample(leaf, rid, sample.payload.to_bytes())
 
         return cb
+
+    def _on_other_team(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.others.offer(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         rid = self.keys.robot_id_of(str(sample.key_expr))
@@ -529,7 +539,11 @@ class Daemon:
                     pred, filtered = self.pipeline.predict(snap.poses, t_obs, wall_now)
                 # The map's obstacles bind on every backend: known shapes + the drivers' points,
                 # reduced, seen from the poses the controller is given (fleetd/safety/obstacles.py).
-                points, ostats = self.obstacle_map.points(pred.poses, snap.obstacles)
+                sensed = snap.obstacles
+                others = self.others.points(now) if self.others.enabled else sensed[:0]
+                if len(others):  # the other teams' robots, with their footprint
+                    sensed = np.vstack([sensed, others])
+                points, ostats = self.obstacle_map.points(pred.poses, sensed)
                 self._obstacle_stats = ostats.as_dict()
                 self.counters["obstacle_points_reduced"] += ostats.reduced
                 res = self.ctrl.step(pred.poses, goal=self._controller_goal(), obstacles=points)
@@ -774,6 +788,7 @@ class Daemon:
                 "restart_hold": self.latch.restart_hold,
                 "record": self.record_state,
                 "obstacle_points": self._obstacle_stats,
+                "site": {"teams": self.others.seen(), "dropped": self.others.dropped},
                 "robots": self.inputs.robots_status(),
                 "dropped_unknown_robot": self.inputs.unknown_status(),
                 "last_rejected": last_rejected,

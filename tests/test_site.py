@@ -1,0 +1,156 @@
+"""Several teams on one router (fleetd/runtime/site.py and the daemon's use of it).
+
+Two daemons with different fleet names on one loopback router, each with its own in-process fake
+robots over real Zenoh sessions: they never see each other's robots, goals, e-stops or status,
+and each takes the other team's robots as obstacles (``site.avoid_teams``), so teams whose paths
+cross keep their robots apart.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fleetd.config import FleetConfig, load_config, parse_config
+from fleetd.runtime.site import OtherTeams
+from tests.conftest import Loopback, wait_for
+from tests.test_daemon import Harness
+
+ROOT = Path(__file__).resolve().parents[1]
+BASE = load_config(ROOT / "config" / "square4.yaml").model_dump()
+
+
+def team(name: str, centre: tuple[float, float], heading_deg: float, **over: Any) -> FleetConfig:
+    """A square4 team named ``name`` with its centroid at ``centre`` facing ``heading_deg``."""
+    th = math.radians(heading_deg)
+    c, s = math.cos(th), math.sin(th)
+    robots = []
+    for k, (fx, fy) in enumerate([(1, 1), (1, -1), (-1, -1), (-1, 1)]):
+        x = centre[0] + c * fx - s * fy - 0.3 * c
+        y = centre[1] + s * fx + c * fy - 0.3 * s
+        robots.append({"id": f"r{k + 1}", "start": {"x": x, "y": y, "theta_deg": heading_deg}})
+    data = {**BASE, "fleet": name, "robots": robots, "obstacles": [], "workspace": None}
+    data["watchdog"] = {**data["watchdog"], "recover_s": 0.4}
+    data.update(over)
+    return parse_config(data)
+
+
+def test_other_teams_become_footprint_points_and_own_team_is_ignored() -> None:
+    """Poses of other fleets -> centre + ring points; own fleet, unwatched, stale: ignored."""
+    now = [10.0]
+    cfg = team("alpha", (0, 0), 0, site={"avoid_teams": ["beta"], "footprint_points": 4})
+    ot = OtherTeams(cfg, clock=lambda: now[0])
+    pose = json.dumps({"t": 1.0, "seq": 1, "x": 5.0, "y": 1.0, "theta": 0.0}).encode()
+    assert ot.offer("fleet/beta/robot/r1/pose", pose)
+    assert not ot.offer("fleet/alpha/robot/r1/pose", pose)  # our own robot
+    assert not ot.offer("fleet/gamma/robot/r1/pose", pose)  # not watched
+    assert not ot.offer("fleet/beta/robot/r2/pose", b'{"t": 1, "seq": 1, "x": 1e999}')
+    assert ot.dropped == 1
+    pts = ot.points()
+    assert pts.shape == (5, 2)
+    np.testing.assert_allclose(pts[0], [5.0, 1.0])
+    np.testing.assert_allclose(np.linalg.norm(pts[1:] - [5.0, 1.0], axis=1), 0.6)
+    assert ot.seen() == {"beta": 1}
+    now[0] += 1.0  # older than site.max_age_ms
+    assert ot.points().shape == (0, 2) and ot.seen() == {}
+    off = OtherTeams(team("alpha", (0, 0), 0, site={"avoid_teams": []}))
+    assert not off.enabled
+
+
+class Recorder:
+    """Samples both teams' true poses at 50 Hz (the fake robots' own state)."""
+
+    def __init__(self, a: Harness, b: Harness) -> None:
+        self.a, self.b = a, b
+        self.least = math.inf
+        self.stop_ev = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stop_ev.wait(0.02):
+            with self.a.fleet.lock:
+                pa = self.a.fleet.poses[:, :2].copy()
+            with self.b.fleet.lock:
+                pb = self.b.fleet.poses[:, :2].copy()
+            d = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
+            self.least = min(self.least, float(d.min()))
+
+    def close(self) -> None:
+        self.stop_ev.set()
+        self.thread.join(2)
+
+
+@pytest.fixture
+def two_teams(loopback: Loopback, tmp_path: Path) -> Iterator[tuple[Harness, Harness]]:
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    a = Harness(loopback, team("alpha", (0.0, 0.0), 0.0), tmp_path / "a")
+    b = Harness(loopback, team("beta", (6.0, -6.0), 90.0), tmp_path / "b")
+    try:
+        yield a, b
+    finally:
+        a.close()
+        b.close()
+
+
+def test_two_teams_on_one_router_never_see_each_others_goals_estops_or_status(
+    two_teams: tuple[Harness, Harness],
+) -> None:
+    """A goal to alpha leaves beta IDLE; alpha's e-stop leaves beta moving; statuses apart."""
+    a, b = two_teams
+    a.wait_stage("IDLE")
+    b.wait_stage("IDLE")
+    sa, sb = a.status(), b.status()
+    assert sa["fleet"] == "alpha" and sb["fleet"] == "beta"
+    assert set(sa["robots"]) == set(sb["robots"]) == {"r1", "r2", "r3", "r4"}
+    assert sa["dropped_unknown_robot"]["total"] == 0 == sb["dropped_unknown_robot"]["total"]
+    a.put(a.keys.goal, json.dumps({"x": 2.0, "y": 0.0, "theta_deg": 0.0}))
+    a.wait_stage(("S1", "S2"))
+    time.sleep(0.5)
+    assert b.last()["stage"] == "IDLE" and not b.fleet.moving()
+    assert b.status()["goal"] is None
+    b.put(b.keys.goal, json.dumps({"x": 6.0, "y": -4.0, "theta_deg": 90.0}))
+    b.wait_stage(("S1", "S2"))
+    a.put(a.keys.estop, b"")
+    a.wait_stage("STOPPED", 5.0)
+    time.sleep(0.5)
+    assert b.last()["stage"] in ("S1", "S2", "ARRIVED") and not b.status()["estop"]
+    seen_a = a.status()["site"]["teams"]
+    assert seen_a == {"beta": 4}, seen_a  # the other team's robots, as obstacles only
+
+
+def test_teams_whose_paths_cross_keep_their_robots_apart(
+    two_teams: tuple[Harness, Harness],
+) -> None:
+    """Team alpha goes east, beta north, across each other: no robot pair within the safety."""
+    a, b = two_teams
+    a.wait_stage("IDLE")
+    b.wait_stage("IDLE")
+    rec = Recorder(a, b)
+    try:
+        a.put(a.keys.goal, json.dumps({"x": 12.0, "y": 0.0, "theta_deg": 0.0}))
+        b.put(b.keys.goal, json.dumps({"x": 6.0, "y": 6.0, "theta_deg": 90.0}))
+        a.wait_stage(("S1", "S2"))
+        b.wait_stage(("S1", "S2"))
+        wait_for(
+            lambda: (a.last().get("centroid") or [0])[0] > 9.0
+            or (b.last().get("centroid") or [0, 0])[1] > 3.0,
+            60.0,
+            what="one team past the crossing",
+        )
+        time.sleep(3.0)
+    finally:
+        rec.close()
+    least = rec.least
+    print(f"least distance between robots of the two teams: {least:.3f} m")
+    assert least >= a.cfg.safety.individual, least
+    assert a.status()["obstacle_points"] is not None or b.status()["obstacle_points"] is not None
