@@ -1,12 +1,19 @@
-"""``fleet-driver``: one driver process per robot.
+"""``fleet-driver``: the driver of one robot, or of several robots in one process.
 
 Usage::
 
-    fleet-driver --config C --robot ID [--backend fake|can|serial] [--connect ENDPOINT]
+    fleet-driver --config C (--robot ID | --robots ID,ID,... | --all)
+                 [--backend fake|can|serial] [--connect ENDPOINT]
                  [--zenoh-config FILE.json5] [--rate HZ] [--record FILE.jsonl]
                  [--simulate] [--port PORT] [--channel CH] [--interface IF]        (can / serial)
                  [--pose-noise M] [--latency MS] [--loss PCT] [--seed N]
                  [--pose-latency MS]                                               (fake)
+
+With ``--robots`` or ``--all`` one process (one Zenoh session, one loop thread) runs every
+listed robot's driver, each with its own backend, deadman, e-stop, localization, ``state`` and
+liveliness token (a robot whose backend faults stops alone); ``--record F.jsonl`` then writes
+``F-<id>.jsonl`` per robot (or expands ``{robot}`` in the name), and the per-device options
+(``--port``, ``--channel``, ``--interface``) are refused: put them in each robot's config entry.
 
 Exit codes: 0 after SIGINT/SIGTERM (wheels zeroed, backend and session closed, within 2 s);
 2 for a bad config, an unknown robot, a bad option or a backend that is not available (one-line
@@ -18,10 +25,11 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
 from typing import Any
 
-from drivers.backends.base import get_backend
-from drivers.driver import Driver
+from drivers.backends.base import MotorBackend, get_backend
+from drivers.driver import Driver, run_drivers
 from fleetd.cli import add_zenoh_config
 from fleetd.config import load_config
 from fleetd.errors import ConfigError, DriverError, FleetError
@@ -47,7 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run one robot's driver: loop, deadman, e-stop, publishing over Zenoh.",
     )
     p.add_argument("--config", required=True, help="fleet config (YAML)")
-    p.add_argument("--robot", required=True, help="robot id in the config")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robot", help="robot id in the config")
+    who.add_argument(
+        "--robots", metavar="ID,ID,...", help="several robots of the config in one process"
+    )
+    who.add_argument("--all", action="store_true", help="every robot of the config, one process")
     p.add_argument(
         "--backend",
         choices=["fake", "can", "serial"],
@@ -101,6 +114,37 @@ def backend_options(args: argparse.Namespace, backend: str) -> dict[str, Any]:
     return opts
 
 
+def robot_ids(args: argparse.Namespace, all_ids: list[str]) -> list[str]:
+    """The robot ids this process drives (``--robot``, ``--robots`` or ``--all``).
+
+    Raises:
+        ConfigError: an empty or repeated id in ``--robots``.
+    """
+    if args.all:
+        return list(all_ids)
+    if args.robots is not None:
+        ids = [r.strip() for r in str(args.robots).split(",")]
+        if not ids or any(not r for r in ids):
+            raise ConfigError(f"--robots must be comma-separated ids, got {args.robots!r}")
+        dup = sorted({r for r in ids if ids.count(r) > 1})
+        if dup:
+            raise ConfigError(f"--robots repeats {dup}")
+        return ids
+    return [str(args.robot)]
+
+
+def record_path(record: str | None, robot: str, several: bool) -> str | None:
+    """Robot ``robot``'s record file: ``{robot}`` expanded, or ``-<id>`` before the suffix."""
+    if record is None:
+        return None
+    if "{robot}" in record:
+        return record.replace("{robot}", robot)
+    if not several:
+        return record
+    p = Path(record)
+    return str(p.with_name(f"{p.stem}-{robot}{p.suffix}"))
+
+
 def _dest(name: str) -> str:
     return {"latency_ms": "latency", "loss_pct": "loss"}.get(name, name)
 
@@ -116,26 +160,37 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING,
         format="%(asctime)s fleet-driver %(levelname)s %(message)s",
     )
-    driver: Driver | None = None
+    stop = stop_on_signals()
+    backends: list[tuple[str, MotorBackend]] = []
 
-    def on_stop() -> None:
-        if driver is not None:
-            driver.stop()
-
-    stop = stop_on_signals(on_stop)
+    def close_backends() -> None:
+        for _, b in backends:
+            try:
+                b.close()
+            except Exception as exc:
+                print(f"fleet-driver: error closing a backend: {_one_line(exc)}", file=sys.stderr)
 
     try:
         config = load_config(args.config)
         zc = with_zenoh_file(config.zenoh, args.zenoh_config)
-        index = config.index_of(args.robot)
+        ids = robot_ids(args, config.robot_ids())
+        indices = [config.index_of(r) for r in ids]
+        several = args.robot is None
         backend_name = args.backend or config.driver.backend
         options = backend_options(args, backend_name)
+        if several and any(options.get(k) is not None for k in ("port", "channel", "interface")):
+            raise ConfigError(
+                "--port, --channel and --interface name one device: with --robots / --all put "
+                "them in each robot's config entry (robots[i].can / robots[i].serial)"
+            )
         backend_cls = get_backend(backend_name)
         if args.rate is not None and not (0.0 < args.rate <= 1000.0):
             raise ConfigError(f"--rate must be in (0, 1000] Hz, got {args.rate}")
-        backend = backend_cls(config, index, **options)
+        for rid, index in zip(ids, indices, strict=True):
+            backends.append((rid, backend_cls(config, index, **options)))
     except FleetError as exc:  # ConfigError, BackendUnavailable
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
+        close_backends()
         return 2
 
     try:
@@ -144,44 +199,46 @@ def main(argv: list[str] | None = None) -> int:
         )
     except ConfigError as exc:
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
-        backend.close()
+        close_backends()
         return 2
     except FleetError as exc:
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
-        backend.close()
+        close_backends()
         return 1
     if session is None:  # SIGINT/SIGTERM while waiting for the router: nothing ever moved
-        backend.close()
+        close_backends()
         return 0
 
     code = 0
+    drivers: list[Driver] = []
     try:
         try:
-            driver = Driver(
-                config,
-                args.robot,
-                backend,
-                session,
-                rate_hz=args.rate,
-                record=args.record,
-                pose_latency_ms=args.pose_latency,
-            )
-        except ConfigError as exc:
+            for rid, backend in backends:
+                drivers.append(
+                    Driver(
+                        config,
+                        rid,
+                        backend,
+                        session,
+                        rate_hz=args.rate,
+                        record=record_path(args.record, rid, several),
+                        pose_latency_ms=args.pose_latency,
+                    )
+                )
+        except (ConfigError, DriverError, FleetError, OSError) as exc:
             print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
-            return 2
-        except (DriverError, FleetError, OSError) as exc:
-            print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
-            return 1
-        if stop.is_set():
-            driver.stop()
-        driver.run()  # returns after stop(), wheels zeroed and backend closed
+            for d in drivers:
+                d.shutdown()
+            close_backends()
+            return 2 if isinstance(exc, ConfigError) else 1
+        rate = args.rate if args.rate is not None else config.driver.rate_hz
+        run_drivers(drivers, rate, stop)  # returns after the stop, wheels zeroed, closed
     except Exception as exc:  # last line of defence: stop the wheels and say why
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
         code = 1
-        if driver is not None:
-            driver.shutdown()
-        else:
-            backend.close()
+        for d in drivers:
+            d.shutdown()
+        close_backends()
     finally:
         ignore_signals()  # a second Ctrl-C during shutdown must not turn exit 0 into -SIGINT
         try:

@@ -561,25 +561,8 @@ class Driver:
                 self._record.flush()
 
     def run(self) -> None:
-        """Tick at ``rate_hz`` until :meth:`stop`, then :meth:`shutdown`.
-
-        Ticks start on the wall clock's period boundaries (:class:`RateTimer` with phase 0), so
-        every driver on one clock publishes its pose at the same instant and the daemon, ticking
-        just after, computes from fresh poses. A tick more than a period behind skips the
-        missed slots (no burst of catch-up ticks); late ticks are counted in ``late_ticks``.
-        """
-        timer = RateTimer(self.rate_hz, phase=0.0)
-        try:
-            with threadpool_limits(1):
-                while not self._stop.is_set():
-                    now = timer.wait(self._stop)
-                    if self._stop.is_set():
-                        break
-                    self.tick(now)
-                    if timer.done():
-                        self._count("late_ticks")
-        finally:
-            self.shutdown()
+        """Tick at ``rate_hz`` until :meth:`stop`, then :meth:`shutdown` (:func:`run_drivers`)."""
+        run_drivers([self], self.rate_hz, self._stop)
 
     def stop(self) -> None:
         """Ask :meth:`run` to end (safe from a signal handler); it shuts down within a tick."""
@@ -642,3 +625,43 @@ class Driver:
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
+
+
+def run_drivers(drivers: list[Driver], rate_hz: float, stop: threading.Event) -> None:
+    """Tick several drivers in one loop at ``rate_hz`` until ``stop``, then shut each down.
+
+    One process, one Zenoh session and one thread for many robots (``fleet-driver --robots`` /
+    ``--all``): each :class:`Driver` keeps its own backend, deadman, e-stop latch, localization,
+    ``state`` and liveliness token, so a robot whose backend faults stops alone. Ticks start on
+    the wall clock's period boundaries (:class:`RateTimer` with phase 0), so every driver on one
+    clock publishes its pose at the same instant and the daemon, ticking just after, computes
+    from fresh poses. A tick more than a period behind skips the missed slots (no burst of
+    catch-up ticks); late ticks are counted in each driver's ``late_ticks``. A driver whose own
+    :meth:`Driver.stop` was called leaves the loop alone (it is shut down at once).
+    """
+    timer = RateTimer(rate_hz, phase=0.0)
+    active = list(drivers)
+    try:
+        with threadpool_limits(1):
+            while active and not stop.is_set():
+                now = timer.wait(stop)
+                if stop.is_set():
+                    break
+                for d in list(active):
+                    if d.stopping:
+                        d.shutdown()
+                        active.remove(d)
+                        continue
+                    try:
+                        d.tick(now)
+                    except Exception:  # one robot's bug must not stop the others' loop
+                        log.exception("robot %s: tick failed; zeroing its wheels", d.robot_id)
+                        d._latch_fault("driver tick failed (see the log)")
+                        d._zero_now()
+                late = timer.done()
+                for d in active:
+                    if late:
+                        d._count("late_ticks")
+    finally:
+        for d in drivers:
+            d.shutdown()

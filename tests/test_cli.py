@@ -191,7 +191,10 @@ def test_progress_plain_lines_when_not_a_tty() -> None:
 
 
 def test_demo_runs_to_arrival(tmp_path: Path) -> None:
-    """``fleetd demo`` (short goal): real processes, ARRIVED, exit 0, record written."""
+    """``fleetd demo`` (short goal, every driver in one process): ARRIVED, exit 0, records.
+
+    The other fleet tests start one driver process per robot (the demo's default).
+    """
     out = tmp_path / "demo"
     res = fleetd(
         "demo",
@@ -204,6 +207,8 @@ def test_demo_runs_to_arrival(tmp_path: Path) -> None:
         "--out",
         str(out),
         "--no-plots",
+        "--drivers",
+        "one-process",
         timeout=150.0,
     )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]

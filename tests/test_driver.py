@@ -18,7 +18,7 @@ import yaml
 import zenoh
 
 from drivers.backends.fake import FakeBackend
-from drivers.driver import Driver
+from drivers.driver import Driver, run_drivers
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import ConfigError
 from fleetd.kinematics import to_wheels
@@ -621,3 +621,32 @@ def test_a_backend_without_a_sensor_publishes_no_obstacle_points(
     assert wait_until(lambda: len(poses.msgs) >= 10)
     assert obstacles.msgs == []
     driver.shutdown()
+
+
+def test_several_drivers_in_one_loop_a_faulted_robot_stops_alone(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """run_drivers: one loop for r1 and r2; r2's backend faults, r1 goes on moving."""
+    s, op = net
+    b1, b2 = SpyBackend(CFG, 0), SpyBackend(CFG, 1)
+    d1, d2 = Driver(CFG, "r1", b1, s), Driver(CFG, "r2", b2, s)
+    connected(d1, op)
+    connected(d2, op)
+    stop = threading.Event()
+    th = threading.Thread(target=run_drivers, args=([d1, d2], 50.0, stop), daemon=True)
+    th.start()
+    try:
+        assert put_cmd(d1, op, cmd(0.5, 0.0)) and put_cmd(d2, op, cmd(0.5, 0.0))
+        assert wait_until(lambda: b1.calls[-1][0] > 0 and b2.calls[-1][0] > 0)
+        b2.inject_fault("overcurrent")
+        assert wait_until(lambda: d2.state().fault == "overcurrent")
+        n = len(b1.calls)
+        op.put(KEYS.cmd("r1"), cmd(0.6, 0.0))
+        assert wait_until(lambda: len(b1.calls) > n + 5)
+        assert b1.calls[-1][:2] == pytest.approx(wheels_of(0.6, 0.0))
+        assert b2.calls[-1][:2] == (0.0, 0.0) and d1.state().fault is None
+    finally:
+        stop.set()
+        th.join(5.0)
+    assert not th.is_alive()
+    assert b1.closed and b2.closed and b1.calls[-1][:2] == (0.0, 0.0)

@@ -196,6 +196,9 @@ def write_config(tmp_path: Path, **changes: Any) -> Path:
         "bad rate",
         "missing zenoh config",
         "bad zenoh config",
+        "unknown robot in --robots",
+        "repeated robot in --robots",
+        "device option with --all",
     ],
 )
 def test_bad_input_exits_2_with_one_line(case: str, tmp_path: Path) -> None:
@@ -223,6 +226,13 @@ def test_bad_input_exits_2_with_one_line(case: str, tmp_path: Path) -> None:
         args += ["--config", str(SQUARE4), "--rate", "0"]
     elif case == "missing zenoh config":
         args += ["--config", str(SQUARE4), "--zenoh-config", str(tmp_path / "nope.json5")]
+    elif case == "unknown robot in --robots":
+        args = ["--config", str(SQUARE4), "--robots", "r1,r9", "--connect", endpoint(port)]
+    elif case == "repeated robot in --robots":
+        args = ["--config", str(SQUARE4), "--robots", "r1,r1", "--connect", endpoint(port)]
+    elif case == "device option with --all":
+        args = ["--config", str(SQUARE4), "--all", "--backend", "can", "--channel", "can0",
+                "--connect", endpoint(port)]  # fmt: skip
     elif case == "bad zenoh config":
         p = tmp_path / "z.json5"
         p.write_text("{mode: 'client', connect: {endpoints: [")
@@ -233,3 +243,42 @@ def test_bad_input_exits_2_with_one_line(case: str, tmp_path: Path) -> None:
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1, err
     assert lines[0].startswith("fleet-driver: error: ")
+
+
+def test_all_robots_in_one_process_each_with_its_own_token_record_and_estop(
+    net: tuple[int, zenoh.Session], tmp_path: Path
+) -> None:
+    """--all: one process drives every robot (own pose, token, record); SIGINT zeroes them all."""
+    port, op = net
+    poses = {r: Poses(op, r) for r in ("r1", "r2", "r3", "r4")}
+    rec = tmp_path / "drivers.jsonl"
+    proc = start_driver(
+        "--config", str(SQUARE4), "--all", "--backend", "fake",
+        "--connect", endpoint(port), "--record", str(rec),
+    )  # fmt: skip
+    try:
+        assert wait_until(lambda: all(len(p.msgs) >= 3 for p in poses.values())), proc.stderr
+        alive = {str(r.ok.key_expr) for r in op.liveliness().get(KEYS.alive_wildcard) if r.ok}
+        assert {KEYS.alive(r) for r in poses} <= alive
+        x0 = poses["r3"].msgs[-1].x
+        for i in range(10):
+            op.put(KEYS.cmd("r3"), cmd(0.5, 0.0, seq=i))
+            time.sleep(0.03)
+        assert wait_until(lambda: poses["r3"].msgs[-1].x > x0 + 0.02)
+        assert poses["r1"].msgs[-1].x == pytest.approx(poses["r1"].msgs[0].x)  # only r3 moved
+        op.put(KEYS.estop, b"")
+        assert wait_until(
+            lambda: all(
+                any(ln["event"] == "estop" for ln in records(tmp_path / f"drivers-{r}.jsonl"))
+                for r in poses
+            )
+        )
+        code, err = stop(proc, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert code == 0, err
+    for r in poses:
+        lines = records(tmp_path / f"drivers-{r}.jsonl")
+        assert lines[-1]["event"] == "shutdown" and lines[-1]["sent"] == [0.0, 0.0]
+        assert {ln["robot"] for ln in lines} == {r}

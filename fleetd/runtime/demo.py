@@ -37,6 +37,8 @@ import yaml
 from fleetd.config import load_config, parse_config
 from fleetd.errors import ConfigError, FleetError, MessageError
 
+DRIVER_MODES = ("per-robot", "one-process")
+"""``fleetd demo --drivers``: a process per robot, or every robot's driver in one process."""
 PAPER_GOAL = (12.0, -4.0, 90.0)
 """The paper's experiment goal: centroid (12, -4) [m], heading 90 [deg]."""
 STOP_WAIT_S = 5.0
@@ -63,6 +65,12 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     p.add_argument("--no-plots", action="store_true", help="do not draw plots")
+    p.add_argument(
+        "--drivers",
+        choices=DRIVER_MODES,
+        default="per-robot",
+        help="one fleet-driver process per robot (default), or all robots in one process",
+    )
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -212,6 +220,8 @@ class Demo:
         out: the output folder (None: ``runs/demo-<timestamp>``).
         plots: draw plots with ``fleetd plot`` when it exists.
         stream: where the progress goes.
+        drivers: ``per-robot`` (one ``fleet-driver`` process per robot) or ``one-process``
+            (``fleet-driver --all``: every robot's driver in one process).
 
     """
 
@@ -225,7 +235,11 @@ class Demo:
         out: str | Path | None = None,
         plots: bool = True,
         stream: IO[str] | None = None,
+        drivers: str = "per-robot",
     ) -> None:
+        if drivers not in DRIVER_MODES:
+            raise ConfigError(f"--drivers must be one of {list(DRIVER_MODES)}, got {drivers!r}")
+        self.drivers = drivers
         self.port = port if port is not None else free_port()
         self.data = loopback_config(config_path, self.port)
         self.config = parse_config(self.data, str(config_path))
@@ -335,7 +349,21 @@ class Demo:
             if not wait_port(self.port, 10.0, lambda: router.proc.poll() is None):
                 self._check_children()
                 raise DemoError(f"the router did not listen on {ep} within 10 s")
-            for rid in self.config.robot_ids():
+            if self.drivers == "one-process":  # records: driver-<id>.jsonl, as per robot
+                self._spawn(
+                    "drivers",
+                    python_cmd(
+                        "drivers.cli",
+                        "--config",
+                        cfg,
+                        "--all",
+                        "--backend",
+                        "fake",
+                        "--record",
+                        str(self.out / "driver-{robot}.jsonl"),
+                    ),
+                )
+            for rid in self.config.robot_ids() if self.drivers == "per-robot" else ():
                 self._spawn(
                     f"driver-{rid}",
                     python_cmd(
@@ -496,5 +524,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
         port=args.port,
         out=args.out,
         plots=not args.no_plots,
+        drivers=args.drivers,
     )
     return demo.run()
