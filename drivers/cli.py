@@ -2,11 +2,12 @@
 
 Usage::
 
-    fleet-driver --config C --robot ID [--backend fake|can|serial] [--connect ENDPOINT]
+    fleet-driver --config C --robot ID [--backend fake|can|serial|ros2] [--connect ENDPOINT]
                  [--zenoh-config FILE.json5] [--rate HZ] [--record FILE.jsonl]
                  [--simulate] [--port PORT] [--channel CH] [--interface IF]        (can / serial)
                  [--pose-noise M] [--latency MS] [--loss PCT] [--seed N]
                  [--pose-latency MS]                                               (fake)
+                 [--ros2-connect ENDPOINT]                                         (ros2)
 
 Exit codes: 0 after SIGINT/SIGTERM (wheels zeroed, backend and session closed, within 2 s);
 2 for a bad config, an unknown robot, a bad option or a backend that is not available (one-line
@@ -37,6 +38,7 @@ FAKE_OPTIONS = {
 HARDWARE_OPTIONS = {
     "can": {"channel": "--channel", "interface": "--interface"},
     "serial": {"port": "--port"},
+    "ros2": {},
 }
 
 
@@ -50,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", required=True, help="robot id in the config")
     p.add_argument(
         "--backend",
-        choices=["fake", "can", "serial"],
+        choices=["fake", "can", "serial", "ros2"],
         default=None,
         help="motor backend (default: driver.backend of the config)",
     )
@@ -75,6 +77,14 @@ def build_parser() -> argparse.ArgumentParser:
     fk.add_argument("--loss", type=float, metavar="PCT", help="commands lost at random [%%]")
     fk.add_argument("--seed", type=int, metavar="N", help="random seed of noise and loss")
     fk.add_argument("--pose-latency", type=float, metavar="MS", help="publish poses this late [ms]")
+    r2 = p.add_argument_group("ros2 backend")
+    r2.add_argument(
+        "--ros2-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="the robot's Zenoh router, e.g. tcp/192.168.131.1:7447 (repeatable; overrides "
+        "ros2.connect)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return p
 
@@ -95,7 +105,12 @@ def backend_options(args: argparse.Namespace, backend: str) -> dict[str, Any]:
         raise ConfigError(f"option {', '.join(wrong)} does not apply to the {backend} backend")
     if args.pose_latency is not None and backend != "fake":
         raise ConfigError(f"option --pose-latency does not apply to the {backend} backend")
+    ros2_connect = getattr(args, "ros2_connect", None)
+    if ros2_connect and backend != "ros2":
+        raise ConfigError(f"option --ros2-connect does not apply to the {backend} backend")
     opts: dict[str, Any] = dict(given)
+    if ros2_connect:
+        opts["connect"] = list(ros2_connect)
     if backend != "fake":
         opts["simulate"] = bool(args.simulate)
     return opts

@@ -122,13 +122,30 @@ def add_router(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def cmd_router(args: argparse.Namespace) -> int:
     """Run the router until SIGINT/SIGTERM."""
     from fleetd.config import ZenohConfig, load_config
-    from fleetd.runtime.session import open_session, router_config, with_zenoh_file
+    from fleetd.runtime.session import (
+        endpoint_in_use,
+        open_session,
+        router_config,
+        with_zenoh_file,
+    )
 
     stop = stop_on_signals()
     zc = load_config(args.config).zenoh if args.config else ZenohConfig()
     zc = with_zenoh_file(zc, args.zenoh_config)
     listen = list(args.listen) if args.listen else list(zc.router_listen)
-    session = open_session(router_config(zc, listen=listen))
+    try:
+        session = open_session(router_config(zc, listen=listen))
+    except FleetError:
+        taken = [ep for ep in listen if endpoint_in_use(ep)]
+        if not taken:
+            raise
+        print(
+            f"fleetd router: cannot listen on {taken[0]}: the port is taken (another fleetd "
+            "router, or a ROS 2 rmw_zenohd on its default 7447?); connect the fleet to that "
+            "router or listen elsewhere (--listen, zenoh.router_listen)",
+            file=sys.stderr,
+        )
+        return 1
     try:
         log.info("fleetd router listening on %s", ", ".join(listen))
         print(f"fleetd router: listening on {', '.join(listen)}", file=sys.stderr, flush=True)

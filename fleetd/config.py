@@ -156,6 +156,66 @@ class SerialConfig(_Model):
     """No wheel feedback (0x8200 / 0x8800) for this long -> fault [ms]."""
 
 
+_ROS_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+ROS_NAME_PATTERN = rf"^/?{_ROS_TOKEN}(/{_ROS_TOKEN})*$"
+"""A ROS 2 topic name, relative (``cmd_vel``) or absolute (``/a200_0000/cmd_vel``): tokens of
+letters, digits and ``_`` that do not start with a digit, joined by ``/`` (no ``~``, no ``{}``
+substitutions, no trailing ``/``)."""
+ROS_NAMESPACE_PATTERN = rf"^(/?{_ROS_TOKEN}(/{_ROS_TOKEN})*)?$"
+"""A ROS 2 namespace: like a topic name, or empty (the root namespace)."""
+ROS_NAME = Annotated[str, Field(pattern=ROS_NAME_PATTERN)]
+ROS_NAMESPACE = Annotated[str, Field(pattern=ROS_NAMESPACE_PATTERN)]
+ENDPOINT_PATTERN = r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$"
+"""A Zenoh locator, ``<protocol>/<address>`` (``tcp/192.168.131.1:7447``)."""
+Endpoint = Annotated[str, Field(pattern=ENDPOINT_PATTERN)]
+
+
+class Ros2Config(_Model):
+    """A ROS 2 robot reached over Zenoh (``ros2`` backend, ``docs/ros2.md``).
+
+    Topic names are resolved like ROS 2 does: a relative name is put under ``namespace``, an
+    absolute one (leading ``/``) is used as it is.
+    """
+
+    transport: Literal["rmw_zenoh", "bridge"] = "rmw_zenoh"
+    """``rmw_zenoh``: the robot runs ROS 2 on rmw_zenoh (keys with type and hash, attachments);
+    ``bridge``: the robot runs DDS and a ``zenoh-bridge-ros2dds`` (keys = ROS names)."""
+    domain_id: Annotated[int, Field(ge=0, le=232)] = 0
+    """``ROS_DOMAIN_ID`` of the robot (rmw_zenoh: the first chunk of every key)."""
+    namespace: ROS_NAMESPACE = ""
+    """The robot's ROS namespace (Clearpath: the serial number, ``a200_0000``)."""
+    distro: Literal["jazzy", "humble"] = "jazzy"
+    """ROS 2 distribution of the robot: message definitions and the type hash in the key
+    (``RIHS01_<sha256>`` on Jazzy, ``TypeHashNotSupported`` on Humble)."""
+    cmd_topic: ROS_NAME = "cmd_vel"
+    """Where the robot takes its velocity command."""
+    cmd_type: Literal["TwistStamped", "Twist"] = "TwistStamped"
+    """``geometry_msgs/msg/TwistStamped`` (Clearpath on Jazzy) or ``Twist`` (Humble)."""
+    odom_topic: ROS_NAME = "platform/odom/filtered"
+    """``nav_msgs/msg/Odometry``: the pose is ``start`` composed with it, and the measured wheel
+    speeds come from its twist."""
+    pose_topic: ROS_NAME | None = None
+    """``geometry_msgs/msg/PoseWithCovarianceStamped`` already in the fleet's world frame (a
+    localizer's ``amcl_pose``); when set it is the pose, and odometry gives the wheel speeds."""
+    scan_topic: ROS_NAME | None = None
+    """``sensor_msgs/msg/LaserScan``: its points become the robot's ``obstacles``."""
+    bridge_namespace: ROS_NAMESPACE | None = None
+    """``namespace`` option of the robot's zenoh-bridge-ros2dds (prefix of its keys)."""
+    connect: Annotated[list[Endpoint], Field(min_length=1)] = ["tcp/127.0.0.1:7447"]
+    """Endpoints of the robot's Zenoh router (rmw_zenohd or the bridge), client mode."""
+    odom_timeout_ms: Positive = 5000.0
+    """The driver waits this long at start-up for the first odometry (or pose) [ms]."""
+    odom_stale_ms: Positive = 500.0
+    """Odometry (or pose) older than this is stale: the driver publishes no pose [ms]."""
+    stamp_commands: bool = False
+    """Stamp TwistStamped with this machine's wall clock; off = a zero stamp (the robot's
+    controller then uses its own clock). Only with clocks synchronized (chrony, PTP)."""
+    scan_pose: Pose2D = Pose2D(x=0.0, y=0.0)
+    """Pose of the laser in the robot's base frame (``x, y`` [m], ``theta_deg`` [deg])."""
+    max_scan_points: Annotated[int, Field(ge=1, le=4096)] = 256
+    """At most this many scan points per tick, nearest first."""
+
+
 class LocalizationConfig(_Model):
     """Where a driver gets the pose it publishes."""
 
@@ -199,6 +259,8 @@ class RobotEntry(_Model):
     can: CanConfig | None = None
     serial: SerialConfig | None = None
     localization: LocalizationConfig | None = None
+    ros2: Ros2Config | None = None
+    """This robot's ROS 2 settings; fields given here override the fleet's ``ros2:``."""
 
 
 class FormationConfig(_Model):
@@ -368,7 +430,7 @@ class DriverSettings(_Model):
     """Driver loop rate [Hz]."""
     cmd_timeout_ms: Positive = 300.0
     """Deadman: no valid command for this long -> wheel speeds 0 [ms]."""
-    backend: Literal["fake", "can", "serial"] = "fake"
+    backend: Literal["fake", "can", "serial", "ros2"] = "fake"
     """Default backend (the CLI's ``--backend`` wins)."""
 
 
@@ -452,6 +514,7 @@ class FleetConfig(_Model):
     fake: FakeConfig = FakeConfig()
     can: CanConfig = CanConfig()
     serial: SerialConfig = SerialConfig()
+    ros2: Ros2Config = Ros2Config()
     localization: LocalizationConfig = LocalizationConfig()
     prediction: Literal["none", "step", "latency"] = "latency"
     """``none``: the paper's method; ``step``: predict half a tick ahead; ``latency``: roll

@@ -175,6 +175,7 @@ _KNOWN: dict[str, tuple[str, str]] = {
     "fake": ("drivers.backends.fake", ""),
     "can": ("drivers.backends.cia402", "can"),
     "serial": ("drivers.backends.husky", "serial"),
+    "ros2": ("drivers.backends.ros2", "ros2"),
 }
 
 

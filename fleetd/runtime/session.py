@@ -7,7 +7,9 @@ so the network outlives any one fleet process.
 
 from __future__ import annotations
 
+import errno
 import json
+import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -134,3 +136,23 @@ def open_session(conf: zenoh.Config) -> zenoh.Session:
         return zenoh.open(conf)
     except Exception as exc:
         raise FleetError(f"cannot open zenoh session: {exc}") from None
+
+
+def endpoint_in_use(endpoint: str) -> bool:
+    """Whether the port of a ``tcp/<host>:<port>`` listen endpoint is taken on this host.
+
+    Probes by binding a TCP socket to it (closed at once); other protocols, or an address that
+    cannot be bound for another reason, return False.
+    """
+    proto, _, addr = endpoint.partition("/")
+    host, sep, port = addr.rpartition(":")
+    if proto != "tcp" or not sep or not port.isdigit():
+        return False
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, int(port)))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False

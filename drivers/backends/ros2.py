@@ -1,0 +1,415 @@
+"""A ROS 2 robot over Zenoh (registered as ``ros2``): ``cmd_vel`` out, odometry and scans in.
+
+The robot keeps its own ROS 2 stack (a Clearpath Husky on the stock stack, a TurtleBot 4, any
+robot that takes ``cmd_vel``); this backend talks to it directly over Zenoh, either to its
+``rmw_zenohd`` router (``ros2.transport: rmw_zenoh``) or to a ``zenoh-bridge-ros2dds``
+(``bridge``), in its own client session (``ros2.connect``, multicast scouting off), separate
+from the driver's fleet session. The :class:`~drivers.driver.Driver` keeps the loop, deadman,
+e-stop and clamping; this backend only translates:
+
+- **Commands**: the wheel speeds of each tick [rad/s] become ``(v, omega)``
+  (:func:`fleetd.kinematics.from_wheels` with the robot's ``wheel_radius`` and ``track``),
+  published as ``geometry_msgs/msg/TwistStamped`` (zero stamp unless ``ros2.stamp_commands``)
+  or ``Twist`` on the robot's command topic, every tick: zero under deadman, e-stop, fault and at
+  :meth:`~drivers.backends.base.MotorBackend.close`. With rmw_zenoh each sample carries the
+  attachment a ROS 2 subscriber requires (sequence from 1, source timestamp, a random GID).
+- **Pose**: ``start`` composed with the odometry (``nav_msgs/msg/Odometry`` on ``odom_topic``,
+  which starts at the robot's own origin), or ``pose_topic``
+  (``geometry_msgs/msg/PoseWithCovarianceStamped``, already in the world frame) when set.
+  :meth:`Ros2Backend.open` waits up to ``ros2.odom_timeout_ms`` for the first message, so the
+  driver uses this pose (``localization.source: backend``); :meth:`Ros2Backend.pose` returns
+  None once it is older than ``ros2.odom_stale_ms`` (the driver then publishes no pose and the
+  daemon's watchdog holds the fleet).
+- **Wheel speeds**: from the odometry's twist (:func:`fleetd.kinematics.to_wheels`).
+- **Obstacles**: ``sensor_msgs/msg/LaserScan`` on ``scan_topic``: the nearest
+  ``max_scan_points`` returns within ``safety.sensing_range``, placed in the world with the pose at
+  the scan's stamp (odometry history), the laser at ``scan_pose`` on the robot.
+
+Keys, wire format and the bring-up on a real robot: ``docs/ros2.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from drivers import ros2_wire as wire
+from drivers.backends.base import BackendStatus, MotorBackend, WheelFeedback, register_backend
+from drivers.backends.options import robot_section
+from fleetd.config import FleetConfig, Ros2Config
+from fleetd.errors import ConfigError, DriverError, MessageError
+from fleetd.kinematics import from_wheels, to_wheels, wrap_angle
+
+log = logging.getLogger(__name__)
+
+HISTORY_S = 2.0
+"""Odometry poses kept to place a scan at the pose of its stamp [s]."""
+SCAN_STALE_S = 1.0
+"""A scan older than this is not used [s]."""
+
+Pose = tuple[float, float, float]
+
+
+def compose(a: Pose, b: Pose) -> Pose:
+    """``a (+) b`` in SE(2): pose ``b`` [m, m, rad] given in frame ``a``, expressed in a's frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2])))
+
+
+def inverse(a: Pose) -> Pose:
+    """The SE(2) inverse of ``a`` [m, m, rad]."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2])))
+
+
+def yaw(q: Any) -> float:
+    """Heading [rad] of a ``geometry_msgs/Quaternion`` (rotation about z)."""
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def stamp_s(header: Any) -> float:
+    """A ``std_msgs/Header`` stamp [s]."""
+    return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
+
+
+def ros2_settings(
+    config: FleetConfig, robot_index: int, overrides: dict[str, Any] | None = None
+) -> Ros2Config:
+    """The robot's ``ros2`` section: fleet ``ros2:``, its own ``robots[i].ros2``, CLI overrides."""
+    section: Ros2Config = robot_section(config, robot_index, "ros2", overrides)
+    return section
+
+
+class Ros2Keys:
+    """Every key expression of one robot's ROS 2 topics.
+
+    Args:
+        rc: the robot's merged ``ros2`` section.
+    """
+
+    def __init__(self, rc: Ros2Config) -> None:
+        self.rc = rc
+        self.cmd_type = wire.TWIST_STAMPED if rc.cmd_type == "TwistStamped" else wire.TWIST
+        self.cmd_topic = wire.full_name(rc.namespace, rc.cmd_topic)
+        self.odom_topic = wire.full_name(rc.namespace, rc.odom_topic)
+        self.pose_topic = wire.full_name(rc.namespace, rc.pose_topic) if rc.pose_topic else None
+        self.scan_topic = wire.full_name(rc.namespace, rc.scan_topic) if rc.scan_topic else None
+
+    def key(self, topic: str, msgtype: str) -> str:
+        """The key of fully qualified ``topic`` carrying ``msgtype`` for this transport."""
+        if self.rc.transport == "bridge":
+            return wire.bridge_key(topic, self.rc.bridge_namespace)
+        return wire.rmw_zenoh_key(self.rc.domain_id, topic, msgtype, self.rc.distro)
+
+    @property
+    def cmd(self) -> str:
+        """Key of the velocity command."""
+        return self.key(self.cmd_topic, self.cmd_type)
+
+    @property
+    def odom(self) -> str:
+        """Key of the odometry."""
+        return self.key(self.odom_topic, wire.ODOMETRY)
+
+    @property
+    def pose(self) -> str | None:
+        """Key of the world-frame pose, or None."""
+        return self.key(self.pose_topic, wire.POSE_COV_STAMPED) if self.pose_topic else None
+
+    @property
+    def scan(self) -> str | None:
+        """Key of the laser scan, or None."""
+        return self.key(self.scan_topic, wire.LASER_SCAN) if self.scan_topic else None
+
+
+@register_backend("ros2")
+class Ros2Backend(MotorBackend):
+    """A ROS 2 robot: Twist / TwistStamped out, Odometry (and a pose, a LaserScan) in.
+
+    Args:
+        config: the fleet config; the robot needs a ``start`` pose unless ``ros2.pose_topic``.
+        robot_index: index of the robot in ``config.robots``.
+        **options: ``connect`` (list of endpoints, overrides ``ros2.connect``), ``simulate``
+            (must be false: the stand-in robot lives in ``tests/ros2_robot.py``).
+
+    Raises:
+        ConfigError: no start pose without a pose topic, ``--simulate``, or an invalid merged
+            ``ros2`` section.
+
+    """
+
+    def __init__(self, config: FleetConfig, robot_index: int, **options: Any) -> None:
+        super().__init__(config, robot_index, **options)
+        if options.get("simulate"):
+            raise ConfigError(
+                "the ros2 backend has no simulated device: run a ROS 2 robot (or the stand-in "
+                "tests/ros2_robot.py) and point ros2.connect at its router"
+            )
+        connect = options.get("connect")
+        self.rc = ros2_settings(config, robot_index, {"connect": connect} if connect else None)
+        self.keys = Ros2Keys(self.rc)
+        entry = config.robots[robot_index]
+        if entry.start is None and self.rc.pose_topic is None:
+            raise ConfigError(
+                f"robots.{robot_index}.start: the ros2 backend places the robot's odometry "
+                "frame in the world at its start pose (or set ros2.pose_topic)"
+            )
+        self.start: Pose = entry.start.as_tuple() if entry.start is not None else (0.0, 0.0, 0.0)
+        self._lock = threading.Lock()
+        self._odom: tuple[float, Pose, float, float] | None = None  # (mono, pose, v, omega)
+        self._world: tuple[float, Pose] | None = None  # (mono, pose) from pose_topic
+        self._history: deque[tuple[float, Pose]] = deque()  # (odom stamp [s], odom pose)
+        self._scan: tuple[float, Any] | None = None  # (mono, LaserScan)
+        self._pub_info = wire.Publication(self.rc.distro)
+        self._counters = dict.fromkeys(
+            ("cmd_sent", "odom", "odom_invalid", "pose", "pose_invalid", "scans", "scan_invalid"),
+            0,
+        )
+        self._session: zenoh.Session | None = None
+        self._pub: zenoh.Publisher | None = None
+        self._entities: list[Any] = []
+        self._first = threading.Event()
+        self._types = wire.types(self.rc.distro)
+
+    # --- session ------------------------------------------------------------------------
+    def _zenoh_config(self) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps("client"))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.rc.connect)))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        return conf
+
+    def _open_internal(self) -> None:
+        """Open the robot session, declare the command publisher and subscribers, wait for data.
+
+        Raises:
+            DriverError: the robot's router cannot be reached, or no odometry (pose) arrived
+                within ``ros2.odom_timeout_ms`` (the message names the key listened on).
+        """
+        endpoints = ", ".join(self.rc.connect)
+        try:
+            self._session = zenoh.open(self._zenoh_config())
+        except Exception as exc:
+            raise DriverError(
+                f"robot {self.robot_id}: cannot reach its ROS 2 router at {endpoints}: {exc}"
+            ) from None
+        s = self._session
+        try:
+            self._pub = s.declare_publisher(self.keys.cmd)
+            self._entities.append(s.declare_subscriber(self.keys.odom, self._on_odom))
+            if self.keys.pose is not None:
+                self._entities.append(s.declare_subscriber(self.keys.pose, self._on_pose))
+            if self.keys.scan is not None:
+                self._entities.append(s.declare_subscriber(self.keys.scan, self._on_scan))
+            if self.rc.transport == "rmw_zenoh":
+                for key in wire.liveliness_tokens(
+                    self.rc.domain_id,
+                    str(s.info.zid()),
+                    wire.full_name(self.rc.namespace, ""),
+                    f"fleetd_{self.robot_id}",
+                    self.keys.cmd_topic,
+                    self.keys.cmd_type,
+                    self.rc.distro,
+                ):
+                    self._entities.append(s.liveliness().declare_token(key))
+        except Exception as exc:
+            self._close_internal()
+            raise DriverError(
+                f"robot {self.robot_id}: cannot declare its ROS 2 keys: {exc}"
+            ) from None
+        wait_key = self.keys.pose if self.keys.pose is not None else self.keys.odom
+        if not self._first.wait(self.rc.odom_timeout_ms / 1000.0):
+            self._close_internal()
+            what = "pose" if self.keys.pose is not None else "odometry"
+            raise DriverError(
+                f"robot {self.robot_id}: no {what} within {self.rc.odom_timeout_ms / 1000.0:g} s "
+                f"on {wait_key} (via {endpoints}); check ros2.namespace, ros2.domain_id, "
+                f"ros2.transport and that the robot's ROS 2 stack runs"
+            )
+
+    def _close_internal(self) -> None:
+        for ent in self._entities:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
+        self._entities.clear()
+        pub = self._pub
+        if pub is not None:
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+            self._pub = None
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:
+                pass
+            self._session = None
+
+    # --- callbacks (Zenoh threads) ------------------------------------------------------
+    def _count(self, name: str) -> None:
+        with self._lock:
+            self._counters[name] += 1
+
+    def _on_odom(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.deserialize(sample.payload.to_bytes(), wire.ODOMETRY, self.rc.distro)
+            p = msg.pose.pose
+            pose = (float(p.position.x), float(p.position.y), yaw(p.orientation))
+            v, om = float(msg.twist.twist.linear.x), float(msg.twist.twist.angular.z)
+            if not all(math.isfinite(x) for x in (*pose, v, om)):
+                raise MessageError("non-finite odometry")
+        except (MessageError, AttributeError) as exc:
+            log.debug("dropped odometry: %s", exc)
+            self._count("odom_invalid")
+            return
+        now = time.monotonic()
+        t = stamp_s(msg.header)
+        with self._lock:
+            self._counters["odom"] += 1
+            self._odom = (now, pose, v, om)
+            self._history.append((t, pose))
+            while self._history and self._history[0][0] < t - HISTORY_S:
+                self._history.popleft()
+        if self.keys.pose is None:
+            self._first.set()
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.deserialize(sample.payload.to_bytes(), wire.POSE_COV_STAMPED, self.rc.distro)
+            p = msg.pose.pose
+            pose = (float(p.position.x), float(p.position.y), yaw(p.orientation))
+            if not all(math.isfinite(x) for x in pose):
+                raise MessageError("non-finite pose")
+        except (MessageError, AttributeError) as exc:
+            log.debug("dropped pose: %s", exc)
+            self._count("pose_invalid")
+            return
+        with self._lock:
+            self._counters["pose"] += 1
+            self._world = (time.monotonic(), pose)
+        self._first.set()
+
+    def _on_scan(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.deserialize(sample.payload.to_bytes(), wire.LASER_SCAN, self.rc.distro)
+        except MessageError as exc:
+            log.debug("dropped scan: %s", exc)
+            self._count("scan_invalid")
+            return
+        with self._lock:
+            self._counters["scans"] += 1
+            self._scan = (time.monotonic(), msg)
+
+    # --- hooks --------------------------------------------------------------------------
+    def _set_internal(self, left: float, right: float) -> None:
+        """Publish ``(v, omega)`` of the wheel speeds [rad/s] as the robot's command."""
+        pub = self._pub
+        if pub is None:
+            return
+        u = from_wheels(np.array([[left, right]]), self.params.wheel_radius, self.params.track)
+        payload = self.command_bytes(float(u[0, 0]), float(u[0, 1]))
+        if self.rc.transport == "rmw_zenoh":
+            att = self._pub_info.next(time.time_ns()).encode()
+            pub.put(payload, attachment=att)
+        else:
+            pub.put(payload)
+        self._count("cmd_sent")
+
+    def command_bytes(self, v: float, omega: float, now_ns: int | None = None) -> bytes:
+        """CDR of the command message for ``v`` [m/s] and ``omega`` [rad/s]."""
+        T = self._types
+        vec = T["geometry_msgs/msg/Vector3"]
+        twist = T[wire.TWIST](linear=vec(x=v, y=0.0, z=0.0), angular=vec(x=0.0, y=0.0, z=omega))
+        if self.keys.cmd_type == wire.TWIST:
+            return wire.serialize(twist, wire.TWIST, self.rc.distro)
+        ns = (time.time_ns() if now_ns is None else now_ns) if self.rc.stamp_commands else 0
+        stamp = T["builtin_interfaces/msg/Time"](
+            sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000
+        )
+        header = T["std_msgs/msg/Header"](stamp=stamp, frame_id="base_link")
+        msg = T[wire.TWIST_STAMPED](header=header, twist=twist)
+        return wire.serialize(msg, wire.TWIST_STAMPED, self.rc.distro)
+
+    def _read_internal(self) -> WheelFeedback | None:
+        """Wheel speeds [rad/s] of the latest odometry twist, stamped when it arrived."""
+        with self._lock:
+            odom = self._odom
+        if odom is None:
+            return None
+        t, _, v, om = odom
+        w = to_wheels(np.array([[v, om]]), self.params.wheel_radius, self.params.track)
+        return WheelFeedback(left=float(w[0, 0]), right=float(w[0, 1]), t=t)
+
+    def _fresh(self, mono: float | None) -> bool:
+        return mono is not None and time.monotonic() - mono <= self.rc.odom_stale_ms / 1000.0
+
+    def pose(self) -> tuple[float, float, float] | None:
+        """World pose ``(x [m], y [m], theta [rad])``; None when none arrived or it is stale."""
+        with self._lock:
+            odom, world = self._odom, self._world
+        if self.keys.pose is not None:
+            if world is None or not self._fresh(world[0]):
+                return None
+            return world[1]
+        if odom is None or not self._fresh(odom[0]):
+            return None
+        return compose(self.start, odom[1])
+
+    def _pose_at(self, t: float) -> Pose | None:
+        """World pose at robot stamp ``t`` [s]: now's pose moved back by the odometry since."""
+        now = self.pose()
+        with self._lock:
+            hist = list(self._history)
+        if now is None or not hist:
+            return now
+        odom_now = hist[-1][1]
+        if t <= 0.0:  # unstamped scan: the latest pose
+            return now
+        odom_t = min(hist, key=lambda h: abs(h[0] - t))[1]
+        return compose(now, compose(inverse(odom_now), odom_t))
+
+    def scan(self) -> np.ndarray:
+        """The nearest scan returns, world frame ``(k, 2)`` [m], at most ``max_scan_points``."""
+        with self._lock:
+            scan = self._scan
+        if scan is None or time.monotonic() - scan[0] > SCAN_STALE_S:
+            return np.zeros((0, 2))
+        msg = scan[1]
+        pose = self._pose_at(stamp_s(msg.header))
+        if pose is None:
+            return np.zeros((0, 2))
+        r = np.asarray(msg.ranges, dtype=float)
+        a = float(msg.angle_min) + float(msg.angle_increment) * np.arange(r.size)
+        far = min(float(msg.range_max), self.config.safety.sensing_range)
+        ok = np.isfinite(r) & (r >= float(msg.range_min)) & (r <= far)
+        r, a = r[ok], a[ok]
+        order = np.argsort(r, kind="stable")[: self.rc.max_scan_points]
+        r, a = r[order], a[order]
+        sensor = compose(pose, self.rc.scan_pose.as_tuple())
+        c, s = math.cos(sensor[2]), math.sin(sensor[2])
+        lx, ly = r * np.cos(a), r * np.sin(a)
+        return np.column_stack([sensor[0] + c * lx - s * ly, sensor[1] + s * lx + c * ly])
+
+    def status(self) -> BackendStatus:
+        """Counters; a warning while the odometry (pose) is stale."""
+        with self._lock:
+            counters = dict(self._counters)
+            odom, world = self._odom, self._world
+        counters["cmd_seq"] = self._pub_info.seq
+        warnings: list[str] = []
+        src, what = (world, "pose") if self.keys.pose is not None else (odom, "odometry")
+        if self._open and not self._fresh(src[0] if src is not None else None):
+            key = self.keys.pose if self.keys.pose is not None else self.keys.odom
+            warnings.append(f"ros2 {what} stale on {key}")
+        return BackendStatus(counters=counters, warnings=warnings)
