@@ -1,0 +1,118 @@
+"""A team of stand-in ROS 2 robots driven by ``fleetd run`` and ``fleet-driver --backend ros2``.
+
+The robots' side is an in-process router (their ``rmw_zenohd``, or the bridges' router) with four
+stand-in robots (``tests/ros2_robot.py``), each starting its odometry at its own origin; the
+fleet's side is a ``fleetd router`` process, the daemon and four driver processes, each driver
+a client of both routers. A goal put with the zenoh CLI must bring the team to ARRIVED with the
+robots' true centroid (world = config ``start`` composed with odometry) within 0.1 m.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import signal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from fleetd.config import load_config
+from tests.conftest import Loopback, Procs, config_data, wait_for, zenoh_cli
+from tests.ros2_robot import StandInRobot, parse_attachment, world
+from tests.zenoh_util import client_conf, free_port
+
+IDS = ["r1", "r2", "r3", "r4"]
+GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a quick run
+
+
+def cli_status(port: int) -> dict[str, Any] | None:
+    """``zenoh get`` of the fleet status, parsed (None when nothing answered)."""
+    res = zenoh_cli(port, "get", "-s", "fleet/demo/status", "--decoder", "text")
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("{")]
+    return json.loads(lines[-1]) if lines else None
+
+
+@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
+    transport: str, procs: Procs, loopback: Loopback, tmp_path: Path
+) -> None:
+    """ARRIVED, centroid within 0.1 m; commands on the exact keys; SIGINT -> last command zero."""
+    port = free_port()
+    bridge_ns = "site_a" if transport == "bridge" else None
+    ros2: dict[str, Any] = {"transport": transport, "connect": [loopback.endpoint]}
+    if bridge_ns:
+        ros2["bridge_namespace"] = bridge_ns
+    data = config_data(port, {"ros2": ros2, "driver": {"backend": "ros2"}})
+    for i, r in enumerate(data["robots"]):
+        r["ros2"] = {"namespace": f"a200_000{i}"}  # a Clearpath serial number each
+    cfg = tmp_path / "fleet.yaml"
+    cfg.write_text(yaml.safe_dump(data, sort_keys=False))
+    config = load_config(cfg)
+
+    robots = [
+        StandInRobot(
+            client_conf(loopback.port), f"a200_000{i}", transport=transport, bridge_ns=bridge_ns
+        )
+        for i in range(len(IDS))
+    ]
+    try:
+        procs.router(port)
+        for rid in IDS:
+            procs.driver(cfg, rid, "--backend", "ros2")
+        procs.daemon(cfg)
+        wait_for(
+            lambda: (st := cli_status(port)) and st.get("stage") == "IDLE" and st,
+            60.0,
+            interval=0.5,
+            what="the daemon's status IDLE with every robot fresh",
+        )
+        put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(GOAL))
+        assert put.returncode == 0, put.stderr
+        final = wait_for(
+            lambda: (s := cli_status(port)) and s["stage"] == "ARRIVED" and s,
+            90.0,
+            interval=0.5,
+            what="ARRIVED",
+        )
+        assert final["goal"] == GOAL
+
+        # the team's centroid is the centroid of the controlled (offset) points, eq. 4
+        starts = [r.start.as_tuple() for r in config.robots if r.start is not None]
+        poses = np.array([world(s, rb.true_pose()) for s, rb in zip(starts, robots, strict=True)])
+        off = config.robot.offset
+        pts = poses[:, :2] + off * np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
+        assert np.linalg.norm(pts.mean(axis=0) - [GOAL["x"], GOAL["y"]]) <= 0.1
+        assert final["distance_to_goal"] <= 0.1
+
+        for i, rb in enumerate(robots):
+            cmds = rb.commands()
+            assert len(cmds) > 50 and any(abs(c.v) > 0.05 for c in cmds)
+            ns = f"a200_000{i}"
+            if transport == "rmw_zenoh":
+                assert {c.key for c in cmds} == {
+                    f"0/{ns}/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/"
+                    "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
+                }
+                assert all(c.attachment is not None and len(c.attachment) == 33 for c in cmds)
+                seqs = [c.seq for c in cmds]
+                assert all(b > a for a, b in itertools.pairwise(seqs))
+                gids = {parse_attachment(c.attachment)[2] for c in cmds if c.attachment}
+                assert len(gids) == 1
+            else:
+                assert {c.key for c in cmds} == {f"{bridge_ns}/{ns}/cmd_vel"}
+                assert all(c.attachment is None for c in cmds)
+            assert rb.dropped == 0
+
+        # SIGINT one driver: its robot's last command is zero
+        drv = next(p for p in procs.procs if p.name == "driver-r1")
+        assert drv.stop(signal.SIGINT, timeout=10.0) == 0, drv.output()[-2000:]
+        last = robots[0].commands()[-1]
+        assert (last.v, last.omega) == (0.0, 0.0)
+    finally:
+        procs.stop_all()
+        for rb in robots:
+            rb.close()
