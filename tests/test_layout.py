@@ -9,7 +9,8 @@ import sys
 def test_drivers_do_not_import_the_control_core() -> None:
     """Importing every driver module loads no ``fleetd.control`` module and no proxsuite."""
     code = (
-        "import sys, drivers.cli, drivers.driver, drivers.localization, drivers.backends.fake;"
+        "import sys, drivers.cli, drivers.driver, drivers.localization, drivers.backends.fake,"
+        " drivers.backends.ros2, drivers.ros2_wire;"
         "bad = sorted(m for m in sys.modules if m.startswith('fleetd.control') or "
         "m == 'proxsuite'); print(','.join(bad))"
     )

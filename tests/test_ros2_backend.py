@@ -229,3 +229,18 @@ def test_fleetd_router_names_the_endpoint_when_its_port_is_taken() -> None:
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, res.stderr
     assert ep in lines[0] and "port is taken" in lines[0]
+
+
+def test_stand_in_drops_samples_without_a_valid_attachment(
+    loopback: Loopback, robot: StandInRobot
+) -> None:
+    """The stand-in applies rmw_zenoh's rule: no attachment or a short one -> dropped."""
+    cfg = ros2_config(loopback.port)
+    with Ros2Backend(cfg, 0) as b, zenoh.open(client_conf(loopback.port)) as s:
+        payload = b.command_bytes(0.7, 0.0)
+        s.put(robot.cmd_key, payload)
+        s.put(robot.cmd_key, payload, attachment=b"\x01" * 32)
+        wait_for(lambda: robot.dropped >= 2, 10.0, what="two dropped samples")
+        assert all(c.v != 0.7 for c in robot.commands())
+        s.put(robot.cmd_key, payload, attachment=bytes(16) + b"\x10" + bytes(16))
+        wait_for(lambda: any(c.v == 0.7 for c in robot.commands()), 10.0, what="the valid one")

@@ -219,3 +219,17 @@ def test_scan_points_are_finite_arrays() -> None:
     )
     back = wire.deserialize(wire.serialize(msg, wire.LASER_SCAN, "jazzy"), wire.LASER_SCAN, "jazzy")
     assert np.array_equal(np.isfinite(back.ranges), [True, False, True])
+
+
+def test_husky_ros2_config_loads_with_four_a200_on_jazzy() -> None:
+    """config/husky-ros2.yaml: four robots, each its own namespace and router, TwistStamped."""
+    from drivers.backends.ros2 import Ros2Keys
+    from fleetd.config import load_config
+    from tests.conftest import ROOT
+
+    cfg = load_config(ROOT / "config" / "husky-ros2.yaml")
+    assert cfg.driver.backend == "ros2" and len(cfg.robots) == 4
+    keys = [Ros2Keys(robot_section(cfg, i, "ros2")) for i in range(4)]
+    assert len({k.rc.connect[0] for k in keys}) == 4
+    assert keys[0].cmd == wire.rmw_zenoh_key(0, "/a200_0001/cmd_vel", wire.TWIST_STAMPED, "jazzy")
+    assert all(k.rc.distro == "jazzy" and k.rc.cmd_type == "TwistStamped" for k in keys)
