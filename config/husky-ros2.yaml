@@ -23,6 +23,7 @@ ros2:                       # fleet-wide; each robot overrides namespace and con
   cmd_topic: cmd_vel        # twist_mux "external" input, lowest priority: joystick wins
   cmd_type: TwistStamped
   odom_topic: platform/odom/filtered
+  estop_topic: platform/emergency_stop   # the robot's e-stop: the daemon holds the fleet
   odom_timeout_ms: 10000    # the driver waits this long for the first odometry
   odom_stale_ms: 500
 robots:                     # order = order of formation.shape

@@ -35,6 +35,7 @@ TWIST_STAMPED = "geometry_msgs/msg/TwistStamped"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_COV_STAMPED = "geometry_msgs/msg/PoseWithCovarianceStamped"
 LASER_SCAN = "sensor_msgs/msg/LaserScan"
+BOOL = "std_msgs/msg/Bool"
 
 TYPE_HASH_NOT_SUPPORTED = "TypeHashNotSupported"
 """The type hash chunk of every rmw_zenoh key on Humble (no type hashes before Iron)."""
@@ -45,6 +46,7 @@ RIHS01 = {
     ODOMETRY: "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",
     POSE_COV_STAMPED: "RIHS01_26432f9803e43727d3c8f668d1fdb3c630f548af631e2f4e31382371bfea3b6e",
     LASER_SCAN: "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828",
+    BOOL: "RIHS01_feb91e995ff9ebd09c0cb3d2aed18b11077585839fb5db80193b62d74528f6c9",
 }
 """Pinned RIHS01 type hashes (Jazzy) of the messages the backend uses; ``tests/test_ros2_wire.py``
 checks them against ``rosbags``' ``hash_rihs01``."""

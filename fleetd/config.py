@@ -199,6 +199,10 @@ class Ros2Config(_Model):
     localizer's ``amcl_pose``); when set it is the pose, and odometry gives the wheel speeds."""
     scan_topic: ROS_NAME | None = None
     """``sensor_msgs/msg/LaserScan``: its points become the robot's ``obstacles``."""
+    estop_topic: ROS_NAME | None = None
+    """``std_msgs/msg/Bool``, true while the robot's own e-stop holds it (Clearpath:
+    ``platform/emergency_stop``): reported as the driver's ``hardware_estop`` (the daemon holds
+    the fleet)."""
     bridge_namespace: ROS_NAMESPACE | None = None
     """``namespace`` option of the robot's zenoh-bridge-ros2dds (prefix of its keys)."""
     connect: Annotated[list[Endpoint], Field(min_length=1)] = ["tcp/127.0.0.1:7447"]

@@ -244,3 +244,24 @@ def test_stand_in_drops_samples_without_a_valid_attachment(
         assert all(c.v != 0.7 for c in robot.commands())
         s.put(robot.cmd_key, payload, attachment=bytes(16) + b"\x10" + bytes(16))
         wait_for(lambda: any(c.v == 0.7 for c in robot.commands()), 10.0, what="the valid one")
+
+
+def test_robot_estop_topic_is_reported_as_hardware_estop(
+    loopback: Loopback, robot: StandInRobot
+) -> None:
+    """std_msgs/Bool true on estop_topic -> status().estop names the topic; false clears it."""
+    cfg = ros2_config(loopback.port, estop_topic="platform/emergency_stop")
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    key = f"0/{NS}/platform/emergency_stop/std_msgs::msg::dds_::Bool_/" + ts.hash_rihs01(
+        "std_msgs/msg/Bool"
+    )
+
+    def put(value: bool) -> None:
+        msg = ts.types["std_msgs/msg/Bool"](data=value)
+        s.put(key, bytes(ts.serialize_cdr(msg, "std_msgs/msg/Bool")))
+
+    with Ros2Backend(cfg, 0) as b, zenoh.open(client_conf(loopback.port)) as s:
+        assert b.status().estop is None
+        wait_for(lambda: (put(True), b.status().estop)[1], 10.0, interval=0.05, what="e-stop")
+        assert f"/{NS}/platform/emergency_stop" in (b.status().estop or "")
+        wait_for(lambda: (put(False), b.status().estop is None)[1], 10.0, interval=0.05)

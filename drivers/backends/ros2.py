@@ -21,6 +21,9 @@ e-stop and clamping; this backend only translates:
   None once it is older than ``ros2.odom_stale_ms`` (the driver then publishes no pose and the
   daemon's watchdog holds the fleet).
 - **Wheel speeds**: from the odometry's twist (:func:`fleetd.kinematics.to_wheels`).
+- **The robot's e-stop**: ``std_msgs/msg/Bool`` on ``estop_topic`` when set, true while engaged:
+  :attr:`~drivers.backends.base.BackendStatus.estop` (the driver commands zero and reports
+  ``hardware_estop``; the daemon holds the fleet).
 - **Obstacles**: ``sensor_msgs/msg/LaserScan`` on ``scan_topic``: the nearest
   ``max_scan_points`` returns within ``safety.sensing_range``, placed in the world with the pose at
   the scan's stamp (odometry history), the laser at ``scan_pose`` on the robot.
@@ -102,6 +105,7 @@ class Ros2Keys:
         self.odom_topic = wire.full_name(rc.namespace, rc.odom_topic)
         self.pose_topic = wire.full_name(rc.namespace, rc.pose_topic) if rc.pose_topic else None
         self.scan_topic = wire.full_name(rc.namespace, rc.scan_topic) if rc.scan_topic else None
+        self.estop_topic = wire.full_name(rc.namespace, rc.estop_topic) if rc.estop_topic else None
 
     def key(self, topic: str, msgtype: str) -> str:
         """The key of fully qualified ``topic`` carrying ``msgtype`` for this transport."""
@@ -128,6 +132,11 @@ class Ros2Keys:
     def scan(self) -> str | None:
         """Key of the laser scan, or None."""
         return self.key(self.scan_topic, wire.LASER_SCAN) if self.scan_topic else None
+
+    @property
+    def estop(self) -> str | None:
+        """Key of the robot's e-stop state, or None."""
+        return self.key(self.estop_topic, wire.BOOL) if self.estop_topic else None
 
 
 @register_backend("ros2")
@@ -168,6 +177,7 @@ class Ros2Backend(MotorBackend):
         self._world: tuple[float, Pose] | None = None  # (mono, pose) from pose_topic
         self._history: deque[tuple[float, Pose]] = deque()  # (odom stamp [s], odom pose)
         self._scan: tuple[float, Any] | None = None  # (mono, LaserScan)
+        self._estop = False  # the robot's own e-stop, last reported
         self._pub_info = wire.Publication(self.rc.distro)
         self._counters = dict.fromkeys(
             ("cmd_sent", "odom", "odom_invalid", "pose", "pose_invalid", "scans", "scan_invalid"),
@@ -209,6 +219,8 @@ class Ros2Backend(MotorBackend):
                 self._entities.append(s.declare_subscriber(self.keys.pose, self._on_pose))
             if self.keys.scan is not None:
                 self._entities.append(s.declare_subscriber(self.keys.scan, self._on_scan))
+            if self.keys.estop is not None:
+                self._entities.append(s.declare_subscriber(self.keys.estop, self._on_estop))
             if self.rc.transport == "rmw_zenoh":
                 for key in wire.liveliness_tokens(
                     self.rc.domain_id,
@@ -311,6 +323,15 @@ class Ros2Backend(MotorBackend):
             self._counters["scans"] += 1
             self._scan = (time.monotonic(), msg)
 
+    def _on_estop(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = wire.deserialize(sample.payload.to_bytes(), wire.BOOL, self.rc.distro)
+        except MessageError as exc:
+            log.debug("dropped e-stop state: %s", exc)
+            return
+        with self._lock:
+            self._estop = bool(msg.data)
+
     # --- hooks --------------------------------------------------------------------------
     def _set_internal(self, left: float, right: float) -> None:
         """Publish ``(v, omega)`` of the wheel speeds [rad/s] as the robot's command."""
@@ -402,14 +423,15 @@ class Ros2Backend(MotorBackend):
         return np.column_stack([sensor[0] + c * lx - s * ly, sensor[1] + s * lx + c * ly])
 
     def status(self) -> BackendStatus:
-        """Counters; a warning while the odometry (pose) is stale."""
+        """Counters; a warning while the odometry (pose) is stale; the robot's own e-stop."""
         with self._lock:
             counters = dict(self._counters)
-            odom, world = self._odom, self._world
+            odom, world, estop = self._odom, self._world, self._estop
         counters["cmd_seq"] = self._pub_info.seq
         warnings: list[str] = []
         src, what = (world, "pose") if self.keys.pose is not None else (odom, "odometry")
         if self._open and not self._fresh(src[0] if src is not None else None):
             key = self.keys.pose if self.keys.pose is not None else self.keys.odom
             warnings.append(f"ros2 {what} stale on {key}")
-        return BackendStatus(counters=counters, warnings=warnings)
+        held = f"robot e-stop engaged ({self.keys.estop_topic})" if estop else None
+        return BackendStatus(counters=counters, warnings=warnings, estop=held)
