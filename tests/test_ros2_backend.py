@@ -265,3 +265,38 @@ def test_robot_estop_topic_is_reported_as_hardware_estop(
         wait_for(lambda: (put(True), b.status().estop)[1], 10.0, interval=0.05, what="e-stop")
         assert f"/{NS}/platform/emergency_stop" in (b.status().estop or "")
         wait_for(lambda: (put(False), b.status().estop is None)[1], 10.0, interval=0.05)
+
+
+def _fleet_driver(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [PYTHON, "-m", "drivers.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=child_env(),
+    )
+
+
+def test_fleet_driver_without_odometry_exits_1_naming_the_key(
+    loopback: Loopback, tmp_path: Any
+) -> None:
+    """fleet-driver --backend ros2 with no robot on its router: exit 1, one line, the odom key."""
+    import yaml
+
+    data = config_data(loopback.port, {"ros2": {"odom_timeout_ms": 300.0}})
+    data["robots"][0]["ros2"] = {"namespace": NS}
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    res = _fleet_driver(
+        "--config", str(cfg), "--robot", "r1", "--backend", "ros2",
+        "--ros2-connect", loopback.endpoint,
+    )  # fmt: skip
+    assert res.returncode == 1, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("fleet-driver: error: "), res.stderr
+    assert f"0/{NS}/platform/odom/filtered/nav_msgs::msg::dds_::Odometry_/RIHS01_" in lines[0]
+    wrong = _fleet_driver(
+        "--config", str(cfg), "--robot", "r1", "--backend", "fake",
+        "--ros2-connect", loopback.endpoint,
+    )  # fmt: skip
+    assert wrong.returncode == 2 and "--ros2-connect" in wrong.stderr
