@@ -25,7 +25,7 @@ ros2:                       # fleet-wide; each robot overrides namespace and con
   odom_topic: platform/odom/filtered
   estop_topic: platform/emergency_stop   # the robot's e-stop: the daemon holds the fleet
   odom_timeout_ms: 10000    # the driver waits this long for the first odometry
-  odom_stale_ms: 500
+  odom_stale_ms: 200        # at most watchdog.pose_timeout_ms (200)
 robots:                     # order = order of formation.shape
   - {id: h1, start: {x: 3.35, y: -0.90, theta_deg: 5},
      ros2: {namespace: a200_0001, connect: ["tcp/10.0.0.11:7447"]}}

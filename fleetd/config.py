@@ -209,8 +209,10 @@ class Ros2Config(_Model):
     """Endpoints of the robot's Zenoh router (rmw_zenohd or the bridge), client mode."""
     odom_timeout_ms: Positive = 5000.0
     """The driver waits this long at start-up for the first odometry (or pose) [ms]."""
-    odom_stale_ms: Positive = 500.0
-    """Odometry (or pose) older than this is stale: the driver publishes no pose [ms]."""
+    odom_stale_ms: Positive = 200.0
+    """Odometry (or pose) older than this is stale: the driver publishes no pose [ms] (the
+    default is the daemon's ``watchdog.pose_timeout_ms``: the pose is stamped when the driver
+    reads it, so it must not be older than the watchdog accepts)."""
     stamp_commands: bool = False
     """Stamp TwistStamped with this machine's wall clock; off = a zero stamp (the robot's
     controller then uses its own clock). Only with clocks synchronized (chrony, PTP)."""

@@ -300,3 +300,20 @@ def test_fleet_driver_without_odometry_exits_1_naming_the_key(
         "--ros2-connect", loopback.endpoint,
     )  # fmt: skip
     assert wrong.returncode == 2 and "--ros2-connect" in wrong.stderr
+
+
+def test_liveliness_tokens_announce_the_command_publisher(
+    loopback: Loopback, robot: StandInRobot
+) -> None:
+    """rmw_zenoh transport: a node token and a publisher token under @ros2_lv/<domain>/."""
+    with Ros2Backend(ros2_config(loopback.port), 0), zenoh.open(client_conf(loopback.port)) as s:
+
+        def tokens() -> list[str]:
+            replies = s.liveliness().get("@ros2_lv/0/**", timeout=2.0)
+            return [str(r.ok.key_expr) for r in replies if r.ok is not None]
+
+        keys = wait_for(lambda: len(tokens()) >= 2 and tokens(), 10.0, interval=0.2)
+        node = [k for k in keys if "/NN/" in k]
+        pub = [k for k in keys if "/MP/" in k]
+        assert node and node[0].endswith(f"/NN/%/%{NS}/fleetd_r1")
+        assert pub and f"/%{NS}%cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/RIHS01_" in pub[0]

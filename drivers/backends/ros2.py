@@ -225,7 +225,7 @@ class Ros2Backend(MotorBackend):
                 for key in wire.liveliness_tokens(
                     self.rc.domain_id,
                     str(s.info.zid()),
-                    wire.full_name(self.rc.namespace, ""),
+                    "/" + self.rc.namespace.strip("/"),
                     f"fleetd_{self.robot_id}",
                     self.keys.cmd_topic,
                     self.keys.cmd_type,
