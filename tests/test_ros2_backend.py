@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -317,3 +318,84 @@ def test_liveliness_tokens_announce_the_command_publisher(
         pub = [k for k in keys if "/MP/" in k]
         assert node and node[0].endswith(f"/NN/%/%{NS}/fleetd_r1")
         assert pub and f"/%{NS}%cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/RIHS01_" in pub[0]
+
+
+def test_pose_topic_is_the_world_pose_and_open_waits_for_it(loopback: Loopback) -> None:
+    """pose_topic set: open() waits for a PoseWithCovarianceStamped; pose() is it, as it is."""
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    name = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    key = f"0/{NS}/amcl_pose/geometry_msgs::msg::dds_::PoseWithCovarianceStamped_/" + (
+        ts.hash_rihs01(name)
+    )
+    msg = T[name](
+        header=T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="map"
+        ),
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=7.5, y=-1.25, z=0.0),
+                orientation=T["geometry_msgs/msg/Quaternion"](
+                    x=0.0, y=0.0, z=math.sin(0.3), w=math.cos(0.3)
+                ),
+            ),
+            covariance=np.zeros(36),
+        ),
+    )
+    payload = bytes(ts.serialize_cdr(msg, name))
+    robot = StandInRobot(client_conf(loopback.port), NS)  # odometry for the wheel speeds
+    stop = False
+    try:
+        with zenoh.open(client_conf(loopback.port)) as s:
+
+            def pump() -> None:
+                while not stop:
+                    s.put(key, payload)
+                    time.sleep(0.02)
+
+            th = threading.Thread(target=pump, daemon=True)
+            th.start()
+            cfg = ros2_config(loopback.port, pose_topic="amcl_pose")
+            with Ros2Backend(cfg, 0) as b:
+                p = b.pose()
+                assert p is not None
+                assert np.allclose(p, (7.5, -1.25, 0.6), atol=1e-9)
+            stop = True
+            th.join(2.0)
+    finally:
+        stop = True
+        robot.close()
+
+
+def test_humble_commands_are_twist_with_41_byte_attachments(
+    loopback: Loopback, robot: StandInRobot
+) -> None:
+    """Humble: the key ends TypeHashNotSupported, Twist payload, a 24-byte GID in the attachment."""
+    cfg = ros2_config(loopback.port, distro="humble", cmd_type="Twist")
+    key = f"0/{NS}/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    odom_key = robot.odom_key.rsplit("/", 1)[0] + "/TypeHashNotSupported"
+    got: list[tuple[bytes, bytes]] = []
+    humble = get_typestore(Stores.ROS2_HUMBLE)
+    with zenoh.open(client_conf(loopback.port)) as s:
+        pub = s.declare_publisher(odom_key)
+        # the stand-in's odometry, forwarded onto the Humble key (same message layout)
+        fwd = s.declare_subscriber(robot.odom_key, lambda smp: pub.put(smp.payload.to_bytes()))
+        sub = s.declare_subscriber(
+            key,
+            lambda smp: got.append(
+                (smp.payload.to_bytes(), smp.attachment.to_bytes() if smp.attachment else b"")
+            ),
+        )
+        with Ros2Backend(cfg, 0) as b:
+            wait_for(
+                lambda: (b.set_wheel_speeds(1.0, 1.0), len(got) >= 2)[1],
+                10.0,
+                interval=0.05,
+                what="humble commands",
+            )
+        for ent in (sub, fwd, pub):
+            ent.undeclare()
+    payload, att = got[-2]
+    assert len(att) == 41 and att[16] == 24
+    msg = humble.deserialize_cdr(payload, "geometry_msgs/msg/Twist")
+    assert math.isclose(msg.linear.x, cfg.robot.wheel_radius, rel_tol=1e-12)
