@@ -213,6 +213,9 @@ class Ros2Config(_Model):
     """Odometry (or pose) older than this is stale: the driver publishes no pose [ms] (the
     default is the daemon's ``watchdog.pose_timeout_ms``: the pose is stamped when the driver
     reads it, so it must not be older than the watchdog accepts)."""
+    pose_stale_ms: Positive = 10000.0
+    """A ``pose_topic`` fix older than this makes the pose stale [ms]; between fixes the pose
+    follows the odometry (a localizer publishes only after the robot moved)."""
     stamp_commands: bool = False
     """Stamp TwistStamped with this machine's wall clock; off = a zero stamp (the robot's
     controller then uses its own clock). Only with clocks synchronized (chrony, PTP)."""

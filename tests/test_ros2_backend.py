@@ -321,7 +321,7 @@ def test_liveliness_tokens_announce_the_command_publisher(
 
 
 def test_pose_topic_is_the_world_pose_and_open_waits_for_it(loopback: Loopback) -> None:
-    """pose_topic set: open() waits for a PoseWithCovarianceStamped; pose() is it, as it is."""
+    """pose_topic: open() waits for a fix; pose() is the fix, then follows the odometry from it."""
     ts = get_typestore(Stores.ROS2_JAZZY)
     T = ts.types
     name = "geometry_msgs/msg/PoseWithCovarianceStamped"
@@ -360,8 +360,21 @@ def test_pose_topic_is_the_world_pose_and_open_waits_for_it(loopback: Loopback) 
                 p = b.pose()
                 assert p is not None
                 assert np.allclose(p, (7.5, -1.25, 0.6), atol=1e-9)
-            stop = True
-            th.join(2.0)
+                stop = True  # no more fixes: the pose follows the odometry from the last one
+                th.join(2.0)
+                for _ in range(25):
+                    b.set_wheel_speeds(3.0, 4.0)
+                    time.sleep(0.02)
+                b.set_wheel_speeds(0.0, 0.0)
+                wait_for(lambda: robot.v == 0.0, 10.0, what="the stand-in stopped")
+                time.sleep(0.1)
+                odom = robot.true_pose()
+                assert math.hypot(odom[0], odom[1]) > 0.05  # it moved
+                expect = world((7.5, -1.25, 0.6), odom)
+                got = b.pose()
+                assert got is not None
+                assert np.allclose(got[:2], expect[:2], atol=1e-6)
+                assert abs(math.remainder(got[2] - expect[2], 2 * math.pi)) < 1e-6
     finally:
         stop = True
         robot.close()

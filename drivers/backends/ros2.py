@@ -14,8 +14,9 @@ e-stop and clamping; this backend only translates:
   :meth:`~drivers.backends.base.MotorBackend.close`. With rmw_zenoh each sample carries the
   attachment a ROS 2 subscriber requires (sequence from 1, source timestamp, a random GID).
 - **Pose**: ``start`` composed with the odometry (``nav_msgs/msg/Odometry`` on ``odom_topic``,
-  which starts at the robot's own origin), or ``pose_topic``
-  (``geometry_msgs/msg/PoseWithCovarianceStamped``, already in the world frame) when set.
+  which starts at the robot's own origin), or, when ``pose_topic`` is set, its last fix
+  (``geometry_msgs/msg/PoseWithCovarianceStamped``, already in the world frame) moved on by the
+  odometry since.
   :meth:`Ros2Backend.open` waits up to ``ros2.odom_timeout_ms`` for the first message, so the
   driver uses this pose (``localization.source: backend``); :meth:`Ros2Backend.pose` returns
   None once it is older than ``ros2.odom_stale_ms`` (the driver then publishes no pose and the
@@ -174,7 +175,8 @@ class Ros2Backend(MotorBackend):
         self.start: Pose = entry.start.as_tuple() if entry.start is not None else (0.0, 0.0, 0.0)
         self._lock = threading.Lock()
         self._odom: tuple[float, Pose, float, float] | None = None  # (mono, pose, v, omega)
-        self._world: tuple[float, Pose] | None = None  # (mono, pose) from pose_topic
+        # pose_topic: (mono, world pose, the odometry pose at the fix's stamp or None)
+        self._world: tuple[float, Pose, Pose | None] | None = None
         self._history: deque[tuple[float, Pose]] = deque()  # (odom stamp [s], odom pose)
         self._scan: tuple[float, Any] | None = None  # (mono, LaserScan)
         self._estop = False  # the robot's own e-stop, last reported
@@ -307,9 +309,14 @@ class Ros2Backend(MotorBackend):
             log.debug("dropped pose: %s", exc)
             self._count("pose_invalid")
             return
+        t = stamp_s(msg.header)
         with self._lock:
             self._counters["pose"] += 1
-            self._world = (time.monotonic(), pose)
+            hist = list(self._history)
+            anchor = min(hist, key=lambda h: abs(h[0] - t))[1] if hist and t > 0.0 else None
+            if anchor is None and self._odom is not None:
+                anchor = self._odom[1]  # unstamped fix: the latest odometry
+            self._world = (time.monotonic(), pose, anchor)
         self._first.set()
 
     def _on_scan(self, sample: zenoh.Sample) -> None:
@@ -376,13 +383,24 @@ class Ros2Backend(MotorBackend):
         return mono is not None and time.monotonic() - mono <= self.rc.odom_stale_ms / 1000.0
 
     def pose(self) -> tuple[float, float, float] | None:
-        """World pose ``(x [m], y [m], theta [rad])``; None when none arrived or it is stale."""
+        """World pose ``(x [m], y [m], theta [rad])``; None when none arrived or it is stale.
+
+        Odometry: ``start (+) odom``, stale after ``odom_stale_ms``. Pose topic: the last fix
+        moved on by the odometry since its stamp (a localizer such as AMCL publishes only after
+        the robot moved), stale when the odometry is, or the fix older than ``pose_stale_ms``; a
+        robot without odometry uses the fix alone, stale after ``odom_stale_ms``.
+        """
         with self._lock:
             odom, world = self._odom, self._world
         if self.keys.pose is not None:
-            if world is None or not self._fresh(world[0]):
+            if world is None:
                 return None
-            return world[1]
+            mono, fix, anchor = world
+            if anchor is None or odom is None:
+                return fix if self._fresh(mono) else None
+            if not self._fresh(odom[0]) or time.monotonic() - mono > self.rc.pose_stale_ms / 1e3:
+                return None
+            return compose(fix, compose(inverse(anchor), odom[1]))
         if odom is None or not self._fresh(odom[0]):
             return None
         return compose(self.start, odom[1])
@@ -426,12 +444,11 @@ class Ros2Backend(MotorBackend):
         """Counters; a warning while the odometry (pose) is stale; the robot's own e-stop."""
         with self._lock:
             counters = dict(self._counters)
-            odom, world, estop = self._odom, self._world, self._estop
+            estop = self._estop
         counters["cmd_seq"] = self._pub_info.seq
         warnings: list[str] = []
-        src, what = (world, "pose") if self.keys.pose is not None else (odom, "odometry")
-        if self._open and not self._fresh(src[0] if src is not None else None):
-            key = self.keys.pose if self.keys.pose is not None else self.keys.odom
-            warnings.append(f"ros2 {what} stale on {key}")
+        if self._open and self.pose() is None:
+            keys = [k for k in (self.keys.pose, self.keys.odom) if k is not None]
+            warnings.append(f"ros2 pose stale: no fresh data on {' / '.join(keys)}")
         held = f"robot e-stop engaged ({self.keys.estop_topic})" if estop else None
         return BackendStatus(counters=counters, warnings=warnings, estop=held)
