@@ -208,7 +208,7 @@ class Ros2Config(_Model):
     connect: Annotated[list[Endpoint], Field(min_length=1)] = ["tcp/127.0.0.1:7447"]
     """Endpoints of the robot's Zenoh router (rmw_zenohd or the bridge), client mode."""
     odom_timeout_ms: Positive = 5000.0
-    """The driver waits this long at start-up for the first odometry (or pose) [ms]."""
+    """The driver waits this long at start-up for the first odometry (and pose) [ms]."""
     odom_stale_ms: Positive = 200.0
     """Odometry (or pose) older than this is stale: the driver publishes no pose [ms] (the
     default is the daemon's ``watchdog.pose_timeout_ms``: the pose is stamped when the driver

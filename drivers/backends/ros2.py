@@ -17,10 +17,11 @@ e-stop and clamping; this backend only translates:
   which starts at the robot's own origin), or, when ``pose_topic`` is set, its last fix
   (``geometry_msgs/msg/PoseWithCovarianceStamped``, already in the world frame) moved on by the
   odometry since.
-  :meth:`Ros2Backend.open` waits up to ``ros2.odom_timeout_ms`` for the first message, so the
-  driver uses this pose (``localization.source: backend``); :meth:`Ros2Backend.pose` returns
-  None once it is older than ``ros2.odom_stale_ms`` (the driver then publishes no pose and the
-  daemon's watchdog holds the fleet).
+  :meth:`Ros2Backend.open` waits up to ``ros2.odom_timeout_ms`` for the first odometry (and
+  pose), so the driver uses this pose (``localization.source: backend``);
+  :meth:`Ros2Backend.pose` returns None once it is stale (``ros2.odom_stale_ms``,
+  ``ros2.pose_stale_ms``): the driver then publishes no pose and the daemon's watchdog holds
+  the fleet.
 - **Wheel speeds**: from the odometry's twist (:func:`fleetd.kinematics.to_wheels`).
 - **The robot's e-stop**: ``std_msgs/msg/Bool`` on ``estop_topic`` when set, true while engaged:
   :attr:`~drivers.backends.base.BackendStatus.estop` (the driver commands zero and reports
@@ -188,7 +189,8 @@ class Ros2Backend(MotorBackend):
         self._session: zenoh.Session | None = None
         self._pub: zenoh.Publisher | None = None
         self._entities: list[Any] = []
-        self._first = threading.Event()
+        self._first_odom = threading.Event()
+        self._first_pose = threading.Event()
         self._types = wire.types(self.rc.distro)
 
     # --- session ------------------------------------------------------------------------
@@ -239,10 +241,14 @@ class Ros2Backend(MotorBackend):
             raise DriverError(
                 f"robot {self.robot_id}: cannot declare its ROS 2 keys: {exc}"
             ) from None
-        wait_key = self.keys.pose if self.keys.pose is not None else self.keys.odom
-        if not self._first.wait(self.rc.odom_timeout_ms / 1000.0):
+        deadline = time.monotonic() + self.rc.odom_timeout_ms / 1000.0
+        waits = [(self._first_odom, "odometry", self.keys.odom)]
+        if self.keys.pose is not None:
+            waits.append((self._first_pose, "pose", self.keys.pose))
+        for event, what, wait_key in waits:
+            if event.wait(max(0.0, deadline - time.monotonic())):
+                continue
             self._close_internal()
-            what = "pose" if self.keys.pose is not None else "odometry"
             raise DriverError(
                 f"robot {self.robot_id}: no {what} within {self.rc.odom_timeout_ms / 1000.0:g} s "
                 f"on {wait_key} (via {endpoints}); check ros2.namespace, ros2.domain_id, "
@@ -295,8 +301,9 @@ class Ros2Backend(MotorBackend):
             self._history.append((t, pose))
             while self._history and self._history[0][0] < t - HISTORY_S:
                 self._history.popleft()
-        if self.keys.pose is None:
-            self._first.set()
+            if self._world is not None and self._world[2] is None:
+                self._world = (self._world[0], self._world[1], pose)  # a fix before odometry
+        self._first_odom.set()
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         try:
@@ -317,7 +324,7 @@ class Ros2Backend(MotorBackend):
             if anchor is None and self._odom is not None:
                 anchor = self._odom[1]  # unstamped fix: the latest odometry
             self._world = (time.monotonic(), pose, anchor)
-        self._first.set()
+        self._first_pose.set()
 
     def _on_scan(self, sample: zenoh.Sample) -> None:
         try:
