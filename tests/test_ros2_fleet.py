@@ -26,6 +26,7 @@ from tests.zenoh_util import client_conf, free_port
 
 IDS = ["r1", "r2", "r3", "r4"]
 GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a quick run
+GOAL2 = {"x": 6.0, "y": -2.0, "theta_deg": 0.0}
 
 
 def cli_status(port: int) -> dict[str, Any] | None:
@@ -40,7 +41,7 @@ def cli_status(port: int) -> dict[str, Any] | None:
 def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
     transport: str, procs: Procs, loopback: Loopback, tmp_path: Path
 ) -> None:
-    """ARRIVED, centroid within 0.1 m; commands on the exact keys; SIGINT -> last command zero."""
+    """ARRIVED, centroid within 0.1 m; commands on the exact keys; SIGINT while moving -> zero."""
     port = free_port()
     bridge_ns = "site_a" if transport == "bridge" else None
     ros2: dict[str, Any] = {"transport": transport, "connect": [loopback.endpoint]}
@@ -107,11 +108,24 @@ def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
                 assert all(c.attachment is None for c in cmds)
             assert rb.dropped == 0
 
-        # SIGINT one driver: its robot's last command is zero
+        # SIGINT one driver while the team moves to a second goal: its last command is zero
+        put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(GOAL2))
+        assert put.returncode == 0, put.stderr
+        wait_for(
+            lambda: abs(robots[0].commands()[-1].v) > 0.02,
+            60.0,
+            interval=0.1,
+            what="robot r1 moving to the second goal",
+        )
         drv = next(p for p in procs.procs if p.name == "driver-r1")
         assert drv.stop(signal.SIGINT, timeout=10.0) == 0, drv.output()[-2000:]
-        last = robots[0].commands()[-1]
-        assert (last.v, last.omega) == (0.0, 0.0)
+        # the driver's last put may still be in flight: no command comes after it
+        last = wait_for(
+            lambda: (c := robots[0].commands()[-1]) and (c.v, c.omega) == (0.0, 0.0) and c,
+            10.0,
+            what="a zero last command",
+        )
+        assert robots[0].commands()[-1] is last
     finally:
         procs.stop_all()
         for rb in robots:
