@@ -3,11 +3,12 @@
 Usage::
 
     fleet-driver --config C (--robot ID | --robots ID,ID,... | --all)
-                 [--backend fake|can|serial] [--connect ENDPOINT]
+                 [--backend fake|can|serial|ros2] [--connect ENDPOINT]
                  [--zenoh-config FILE.json5] [--rate HZ] [--record FILE.jsonl]
                  [--simulate] [--port PORT] [--channel CH] [--interface IF]        (can / serial)
                  [--pose-noise M] [--latency MS] [--loss PCT] [--seed N]
                  [--pose-latency MS]                                               (fake)
+                 [--ros2-connect ENDPOINT]                                         (ros2)
 
 With ``--robots`` or ``--all`` one process (one Zenoh session, one loop thread) runs every
 listed robot's driver, each with its own backend, deadman, e-stop, localization, ``state`` and
@@ -45,6 +46,7 @@ FAKE_OPTIONS = {
 HARDWARE_OPTIONS = {
     "can": {"channel": "--channel", "interface": "--interface"},
     "serial": {"port": "--port"},
+    "ros2": {},
 }
 
 
@@ -63,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     who.add_argument("--all", action="store_true", help="every robot of the config, one process")
     p.add_argument(
         "--backend",
-        choices=["fake", "can", "serial"],
+        choices=["fake", "can", "serial", "ros2"],
         default=None,
         help="motor backend (default: driver.backend of the config)",
     )
@@ -88,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
     fk.add_argument("--loss", type=float, metavar="PCT", help="commands lost at random [%%]")
     fk.add_argument("--seed", type=int, metavar="N", help="random seed of noise and loss")
     fk.add_argument("--pose-latency", type=float, metavar="MS", help="publish poses this late [ms]")
+    r2 = p.add_argument_group("ros2 backend")
+    r2.add_argument(
+        "--ros2-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="the robot's Zenoh router, e.g. tcp/192.168.131.1:7447 (repeatable; overrides "
+        "ros2.connect)",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return p
 
@@ -108,7 +118,12 @@ def backend_options(args: argparse.Namespace, backend: str) -> dict[str, Any]:
         raise ConfigError(f"option {', '.join(wrong)} does not apply to the {backend} backend")
     if args.pose_latency is not None and backend != "fake":
         raise ConfigError(f"option --pose-latency does not apply to the {backend} backend")
+    ros2_connect = getattr(args, "ros2_connect", None)
+    if ros2_connect and backend != "ros2":
+        raise ConfigError(f"option --ros2-connect does not apply to the {backend} backend")
     opts: dict[str, Any] = dict(given)
+    if ros2_connect:
+        opts["connect"] = list(ros2_connect)
     if backend != "fake":
         opts["simulate"] = bool(args.simulate)
     return opts
@@ -178,10 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         several = args.robot is None
         backend_name = args.backend or config.driver.backend
         options = backend_options(args, backend_name)
-        if several and any(options.get(k) is not None for k in ("port", "channel", "interface")):
+        device = ("port", "channel", "interface", "connect")
+        if several and any(options.get(k) is not None for k in device):
             raise ConfigError(
-                "--port, --channel and --interface name one device: with --robots / --all put "
-                "them in each robot's config entry (robots[i].can / robots[i].serial)"
+                "--port, --channel, --interface and --ros2-connect name one device: with "
+                "--robots / --all put them in each robot's config entry (robots[i].can, "
+                "robots[i].serial, robots[i].ros2)"
             )
         backend_cls = get_backend(backend_name)
         if args.rate is not None and not (0.0 < args.rate <= 1000.0):
