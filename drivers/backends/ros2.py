@@ -425,8 +425,13 @@ class Ros2Backend(MotorBackend):
         odom_t = min(hist, key=lambda h: abs(h[0] - t))[1]
         return compose(now, compose(inverse(odom_now), odom_t))
 
-    def scan(self) -> np.ndarray:
-        """The nearest scan returns, world frame ``(k, 2)`` [m], at most ``max_scan_points``."""
+    def scan(self) -> np.ndarray | None:
+        """The nearest scan returns, world frame ``(k, 2)`` [m], at most ``max_scan_points``.
+
+        None without a ``scan_topic`` (no sensor: the driver publishes no obstacle points).
+        """
+        if self.keys.scan is None:
+            return None
         with self._lock:
             scan = self._scan
         if scan is None or time.monotonic() - scan[0] > SCAN_STALE_S:
