@@ -98,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- fleetd router
 def add_router(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """``fleetd router [--config C] [--listen EP] [--zenoh-config F]``."""
+    """``fleetd router [--config C] [--listen EP] [--connect EP] [--zenoh-config F]``."""
     p = sub.add_parser(
         "router",
         help="run the fleet's Zenoh router",
@@ -113,6 +113,13 @@ def add_router(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         action="append",
         help="endpoint to listen on (repeatable; overrides zenoh.router_listen)",
+    )
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="another router to connect to, e.g. a robot's (repeatable; overrides "
+        "zenoh.router_connect)",
     )
     add_zenoh_config(p)
     p.set_defaults(func=cmd_router)
@@ -133,8 +140,9 @@ def cmd_router(args: argparse.Namespace) -> int:
     zc = load_config(args.config).zenoh if args.config else ZenohConfig()
     zc = with_zenoh_file(zc, args.zenoh_config)
     listen = list(args.listen) if args.listen else list(zc.router_listen)
+    connect = list(args.connect) if args.connect else list(zc.router_connect)
     try:
-        session = open_session(router_config(zc, listen=listen))
+        session = open_session(router_config(zc, listen=listen, connect=connect))
     except FleetError:
         taken = [ep for ep in listen if endpoint_in_use(ep)]
         if not taken:

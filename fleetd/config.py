@@ -458,6 +458,8 @@ class ZenohConfig(_Model):
     listen: list[str] = []
     router_listen: list[str] = ["tcp/127.0.0.1:7447"]
     """Endpoints ``fleetd router`` listens on."""
+    router_connect: list[str] = []
+    """Other routers ``fleetd router`` connects to (e.g. a router on each robot) [endpoints]."""
     file: str | None = None
     """A zenoh json5 config file; when set, it is loaded first and the fields above are applied
     only where given explicitly in this section."""

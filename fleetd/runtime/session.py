@@ -87,10 +87,17 @@ def with_zenoh_file(zc: ZenohConfig, file: str | None) -> ZenohConfig:
     return zc.model_copy(update={"file": str(path)})
 
 
-def router_config(zc: ZenohConfig, listen: list[str] | None = None) -> zenoh.Config:
-    """Config of ``fleetd router``: ``mode: "router"`` listening on ``zc.router_listen``."""
+def router_config(
+    zc: ZenohConfig, listen: list[str] | None = None, connect: list[str] | None = None
+) -> zenoh.Config:
+    """Config of ``fleetd router``: ``mode: "router"`` listening on ``zc.router_listen``.
+
+    It connects to ``zc.router_connect`` (other routers: the robots' own, another site's), and
+    keeps retrying them while they are down.
+    """
     endpoints = list(listen if listen is not None else zc.router_listen)
-    return zenoh_config(zc, mode="router", connect=[], listen=endpoints)
+    peers = list(connect if connect is not None else zc.router_connect)
+    return zenoh_config(zc, mode="router", connect=peers, listen=endpoints)
 
 
 def open_session_retry(
