@@ -125,13 +125,14 @@ def test_cli_writes_the_report(tmp_path: Path) -> None:
     out = tmp_path / "BENCH.md"
     proc = subprocess.run(
         [PYTHON, "-m", "tools.bench", "--sizes", "3",
-         "--steps", "5", "--no-e2e", "--no-profile", "--out", str(out)],
+         "--steps", "5", "--no-e2e", "--no-site", "--no-profile", "--out", str(out)],
         capture_output=True, text=True, timeout=240, cwd=str(ROOT), env=child_env(),
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "| n=3 all |" in proc.stdout
     text = out.read_text()
-    assert "## Targets (issue 6)" in text
+    assert "## Targets (issues 6 and 15)" in text
+    assert "site CPU, all processes" in text and "not measured (--no-site)" in text
     assert "| n=3 all | 3 |" in text
     assert "threadpool_limits(limits=1)" in text
 
@@ -175,10 +176,29 @@ def test_probe_measures_an_idle_loop_on_the_daemons_timer() -> None:
         cwd=ROOT, capture_output=True, text=True, timeout=60, env=child_env(),
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    jit = json.loads(proc.stdout)["jitter_ms"]
+    out = json.loads(proc.stdout)
+    jit = out["jitter_ms"]
     assert 40 <= len(jit) <= 51 and all(v >= 0.0 for v in jit)
+    assert 0.0 < out["cpu_s"] < 0.5  # it only sleeps
     bad = subprocess.run(
         [PYTHON, "-m", "tools.bench.probe", "--seconds", "0"],
         cwd=ROOT, capture_output=True, text=True, timeout=60, env=child_env(),
     )  # fmt: skip
     assert bad.returncode == 2 and "must be > 0" in bad.stderr
+
+
+def test_site_run_measures_every_team_and_process() -> None:
+    """Two teams on one router, drivers in one process each: per-team latency, every CPU."""
+    from tools.bench.site import run_site, site_table
+
+    r = run_site(teams=2, seconds=2.0, startup_timeout=120.0)
+    assert r.error is None, r.error
+    assert set(r.per_team) == {"team0", "team1"}
+    for team, e in r.per_team.items():
+        assert len(e.latency_ms) > 20, team
+        assert e.stages.get("S1", 0) + e.stages.get("S2", 0) > 0, team
+    assert set(r.cpu_pct) == {"router", "daemon-team0", "drivers-team0", "daemon-team1",
+                              "drivers-team1"}
+    assert all(v > 0.0 for v in r.cpu_pct.values()) and r.total_cpu_pct > r.idle_pct >= 0.0
+    text = site_table(r)
+    assert "| team0 |" in text and "**whole site**" in text

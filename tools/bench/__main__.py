@@ -38,6 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fleet sizes of the end-to-end runs (default 4 20)")
     p.add_argument("--e2e-seconds", type=float, default=10.0, metavar="S",
                    help="measurement window of each end-to-end run [s] (default 10)")
+    p.add_argument("--no-site", action="store_true", help="skip the site run (several teams)")
+    p.add_argument("--site-teams", type=int, default=3, metavar="K",
+                   help="teams of 4 fake robots in the site run (default 3)")
+    p.add_argument("--site-seconds", type=float, default=20.0, metavar="S",
+                   help="measurement window of the site run [s] (default 20)")
     p.add_argument("--no-profile", action="store_true", help="skip the pyinstrument profile")
     p.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"),
                    help="where to write the report (default BENCHMARKS.md); '-' = do not write")
@@ -56,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     from tools.bench.notes import analysis
     from tools.bench.profiling import profile_case, profile_daemon
     from tools.bench.scenario import Case
+    from tools.bench.site import run_site
     from tools.bench.step_bench import METHODS, run_case
 
     t_start = time.monotonic()
@@ -86,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
         for n in args.e2e_sizes:
             say(f"end-to-end, {n} robots")
             e2e.append(run_e2e(n, args.e2e_seconds, progress=say))
+    site = None
+    if not args.no_site:
+        say(f"site run, {args.site_teams} teams of 4 robots")
+        site = run_site(args.site_teams, args.site_seconds, progress=say)
     profiles = []
     if not args.no_profile:
         for case in cases:
@@ -96,17 +106,19 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_profile:
         say("profile of the daemon's tick, 4 robots")
         dprof = profile_daemon(4, ticks=min(args.steps, 300))
-    targets = report.targets(results, e2e)
-    print(report.console(results, e2e, targets))
+    targets = report.targets(results, e2e, site)
+    print(report.console(results, e2e, targets, site))
     mach.load_end = os.getloadavg()
     mach.wall_s = time.monotonic() - t_start
     if args.out != "-":
         notes = analysis(results, e2e, targets, profiles, dprof)
-        text = report.markdown(mach, results, e2e, targets, profiles, notes, args.steps, dprof)
+        text = report.markdown(
+            mach, results, e2e, targets, profiles, notes, args.steps, dprof, site
+        )
         Path(args.out).write_text(text)
         say(f"wrote {args.out}")
     say(f"done in {mach.wall_s:.0f} s")
-    failed = any(e.error for e in e2e)
+    failed = any(e.error for e in e2e) or (site is not None and site.error is not None)
     del results, profiles, dprof
     gc.collect()  # free proxsuite objects held in reference cycles before nanobind's exit check
     return 1 if failed else 0

@@ -35,7 +35,7 @@ def jitter_ms(seconds: float, rate_hz: float) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the probe; print ``{"jitter_ms": [...]}`` on one line."""
+    """Run the probe; print ``{"jitter_ms": [...], "cpu_s": its own CPU time [s]}`` on one line."""
     p = argparse.ArgumentParser(prog="python -m tools.bench.probe", description=__doc__)
     p.add_argument("--seconds", type=float, default=10.0, help="how long [s] (default 10)")
     p.add_argument("--rate", type=float, default=50.0, help="loop rate [Hz] (default 50)")
@@ -43,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.seconds > 0 and args.rate > 0):
         print("python -m tools.bench.probe: --seconds and --rate must be > 0", file=sys.stderr)
         return 2
-    print(json.dumps({"jitter_ms": jitter_ms(args.seconds, args.rate)}), flush=True)
+    jit = jitter_ms(args.seconds, args.rate)
+    print(json.dumps({"jitter_ms": jit, "cpu_s": time.process_time()}), flush=True)
     return 0
 
 

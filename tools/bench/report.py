@@ -16,6 +16,7 @@ from threadpoolctl import threadpool_info, threadpool_limits
 
 from tools.bench.e2e import E2EResult, case_label
 from tools.bench.profiling import DaemonProfile, Profile
+from tools.bench.site import SiteResult, site_table
 from tools.bench.step_bench import LABELS, CaseResult
 
 PACKAGES = ("numpy", "proxsuite", "cvxpy", "clarabel", "eclipse-zenoh", "pyinstrument")
@@ -191,8 +192,28 @@ def _by(value: float, limit: float, unit: str) -> str:
     return f"missed by {value - limit:,.4g} {unit} ({value / limit:.2g}x the target)"
 
 
-def targets(results: Sequence[CaseResult], e2e: Sequence[E2EResult]) -> list[Target]:
-    """Evaluate every target of issue 6 on this run."""
+def site_targets(site: SiteResult | None) -> list[Target]:
+    """The site run's targets (issue 15): under one core in all, late ticks < 0.5 %, no HOLD."""
+    names = ("site CPU, all processes", "site late ticks, every team", "site HOLD ticks")
+    if site is None or site.error:
+        why = "not measured (--no-site)" if site is None else f"failed: {site.error}"
+        return [Target(n, "-", why, None) for n in names]
+    cpu = site.total_cpu_pct
+    late = max(site.late_share(t) for t in site.per_team)
+    hold = sum(e.stages.get("HOLD", 0) for e in site.per_team.values())
+    return [
+        Target(names[0], "< 100% of one core (half this machine)", f"{cpu:.0f}%", cpu < 100.0,
+               "" if cpu < 100.0 else _by(cpu, 100.0, "% of a core")),
+        Target(names[1], "< 0.5% of the ticks", f"worst team {late:.2f}%", late < 0.5,
+               "" if late < 0.5 else _by(late, 0.5, "%")),
+        Target(names[2], "none", f"{hold}", hold == 0, "" if hold == 0 else f"{hold} HOLD ticks"),
+    ]
+
+
+def targets(
+    results: Sequence[CaseResult], e2e: Sequence[E2EResult], site: SiteResult | None = None
+) -> list[Target]:
+    """Evaluate every target of issues 6 and 15 on this run."""
     out: list[Target] = []
     by_name = {r.case.name: r for r in results}
     r4 = by_name.get("n=4 all")
@@ -261,7 +282,7 @@ def targets(results: Sequence[CaseResult], e2e: Sequence[E2EResult]) -> list[Tar
                          ("loop period jitter, 4 robots, 50 Hz", "p99 <= 2 ms"),
                          ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core")):
             out.append(Target(fig, tgt, "not measured (--no-e2e)", None))
-    return out
+    return out + site_targets(site)
 
 
 def targets_table(ts: Sequence[Target]) -> str:
@@ -272,12 +293,19 @@ def targets_table(ts: Sequence[Target]) -> str:
     return _md_table(["figure", "target", "measured (this run)", "verdict"], rows)
 
 
-def console(results: Sequence[CaseResult], e2e: Sequence[E2EResult], ts: Sequence[Target]) -> str:
+def console(
+    results: Sequence[CaseResult],
+    e2e: Sequence[E2EResult],
+    ts: Sequence[Target],
+    site: SiteResult | None = None,
+) -> str:
     """What ``make bench`` prints."""
     parts = ["Controller.step in S2, closed loop (BLAS pinned to 1 thread):", step_tables(results)]
     if e2e:
         parts += ["End-to-end (processes over loopback Zenoh):", e2e_table(e2e)]
-    parts += ["Targets (issue 6):", targets_table(ts)]
+    if site is not None:
+        parts += [f"Site ({site.teams} teams of 4 robots, one router):", site_table(site)]
+    parts += ["Targets (issues 6 and 15):", targets_table(ts)]
     return "\n\n".join(parts)
 
 
@@ -290,6 +318,7 @@ def markdown(
     notes: str,
     steps: int,
     dprof: DaemonProfile | None = None,
+    site: SiteResult | None = None,
 ) -> str:
     """The whole ``BENCHMARKS.md``."""
     v = mach.versions
@@ -371,7 +400,20 @@ def markdown(
         "",
         e2e_table(e2e) if e2e else "Not measured in this run (`--no-e2e`).",
         "",
-        "## Targets (issue 6)",
+        "## Site",
+        "",
+        (
+            f"{site.teams} teams of four fake robots on one `fleetd router`, one `fleetd run` "
+            "per team and one `fleet-driver --all` process per team (every robot of a team in "
+            f"one process), 50 Hz, {site.seconds:g} s window while every team drives to a goal "
+            "9 m ahead (`tools/bench/site.py`). Per team, from outside as above; CPU = "
+            "`utime + stime` of every process over the window, beside an idle process on the "
+            "daemon's 50 Hz timer.\n\n" + site_table(site)
+        )
+        if site is not None
+        else "Not measured in this run (`--no-site`).",
+        "",
+        "## Targets (issues 6 and 15)",
         "",
         targets_table(ts),
         "",
