@@ -201,6 +201,41 @@ class _Observer:
             self.telemetry.append((mono, raw))
 
 
+class Children:
+    """The bench's child processes, each logging to ``<folder>/<name>.log``.
+
+    Args:
+        folder: where the logs go.
+    """
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.env = child_env()
+        self.children: list[Child] = []
+
+    def spawn(self, name: str, cmd: list[str]) -> Child:
+        """Start ``cmd`` (see :func:`fleetd.runtime.demo.python_cmd`) as child ``name``."""
+        path = self.folder / f"{name}.log"
+        log = path.open("wb")
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=self.env, cwd=str(ROOT))
+        c = Child(name=name, proc=proc, log_path=path, log_file=log)
+        self.children.append(c)
+        return c
+
+    def router(self, port: int, timeout: float = 30.0) -> Child:
+        """Start ``fleetd router`` on ``tcp/127.0.0.1:<port>`` and wait until it listens.
+
+        Raises:
+            RuntimeError: it did not listen within ``timeout`` [s].
+        """
+        r = self.spawn("router", python_cmd("fleetd", "router", "--listen",
+                                            f"tcp/127.0.0.1:{port}"))
+        if not wait_port(port, timeout, alive=lambda: r.proc.poll() is None):
+            raise RuntimeError(f"the router did not listen on {port}:\n{r.tail()}")
+        return r
+
+
 def run_e2e(
     n: int = 4,
     seconds: float = 15.0,
@@ -222,25 +257,12 @@ def run_e2e(
     config = parse_config(data)
     keys = K.Keys(config.fleet)
     out = E2EResult(n=n, rate_hz=float(config.rate_hz), seconds=seconds)
-    children: list[Child] = []
-    env = child_env()
-
-    def spawn(name: str, cmd: list[str]) -> Child:
-        path = folder / f"{name}.log"
-        log = path.open("wb")
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT))
-        c = Child(name=name, proc=proc, log_path=path, log_file=log)
-        children.append(c)
-        return c
-
+    group = Children(folder)
+    children, spawn, env = group.children, group.spawn, group.env
     session = None
     obs = _Observer()
     try:
-        router = spawn("router", python_cmd("fleetd", "router", "--listen",
-                                            f"tcp/127.0.0.1:{port}"))
-        if not wait_port(port, 30.0, alive=lambda: router.proc.poll() is None):
-            raise RuntimeError(f"the router did not listen on {port}:\n{router.tail()}")
+        group.router(port)
         daemon = spawn("daemon", python_cmd("fleetd", "run", "--config", str(cfg_path)))
         for rid in config.robot_ids():
             spawn(f"driver-{rid}", python_cmd("drivers.cli", "--config", str(cfg_path),

@@ -32,9 +32,9 @@ import yaml
 
 from fleetd.config import ZenohConfig, parse_config
 from fleetd.runtime import keys as K
-from fleetd.runtime.demo import Child, child_env, free_port, loopback_config, python_cmd, wait_port
+from fleetd.runtime.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime.session import open_session, zenoh_config
-from tools.bench.e2e import SQUARE4, E2EResult, _analyse, _cpu_s, _Observer, _stop
+from tools.bench.e2e import SQUARE4, Children, E2EResult, _analyse, _cpu_s, _Observer, _stop
 
 ROOT = Path(__file__).resolve().parents[2]
 TEAM_SPACING = 25.0
@@ -96,25 +96,12 @@ def run_site(
     port = free_port()
     folder = Path(tempfile.mkdtemp(prefix="fleetd-bench-site-"))
     out = SiteResult(teams=teams, seconds=seconds)
-    children: list[Child] = []
-    env = child_env()
-
-    def spawn(name: str, cmd: list[str]) -> Child:
-        path = folder / f"{name}.log"
-        log = path.open("wb")
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=env, cwd=str(ROOT))
-        c = Child(name=name, proc=proc, log_path=path, log_file=log)
-        children.append(c)
-        return c
-
+    group = Children(folder)
+    children, spawn, env = group.children, group.spawn, group.env
     session = None
     observers: dict[str, tuple[_Observer, K.Keys, dict[str, Any]]] = {}
     try:
-        router = spawn("router", python_cmd("fleetd", "router", "--listen",
-                                            f"tcp/127.0.0.1:{port}"))
-        if not wait_port(port, 30.0, alive=lambda: router.proc.poll() is None):
-            raise RuntimeError(f"the router did not listen on {port}:\n{router.tail()}")
+        group.router(port)
         zc = ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
                          multicast_scouting=False)
         session = open_session(zenoh_config(zc))
