@@ -44,7 +44,7 @@ from numpy.typing import NDArray
 from fleetd import kinematics as kin
 from fleetd.config import FleetConfig
 from fleetd.errors import ControlError
-from fleetd.sim import FleetGeometry
+from fleetd.team import FleetGeometry
 
 Array = NDArray[np.float64]
 Goal = tuple[float, float, float]

@@ -32,6 +32,19 @@ SUBCOMMANDS: list[tuple[str, str]] = [
 log = logging.getLogger("fleetd")
 
 
+def add_foxglove(p: argparse.ArgumentParser) -> None:
+    """Add ``--foxglove [HOST:]PORT`` (the live Foxglove WebSocket server) to a parser.
+
+    Used by ``fleetd run``, ``fleetd sim`` and ``fleetd demo``.
+    """
+    p.add_argument(
+        "--foxglove",
+        metavar="[HOST:]PORT",
+        help="serve the live view to Foxglove / Lichtblick on ws://HOST:PORT (host 127.0.0.1 "
+        "unless given: the protocol has no authentication; docs/view.md)",
+    )
+
+
 def add_zenoh_config(p: argparse.ArgumentParser) -> None:
     """Add ``--zenoh-config FILE.json5`` (overrides ``zenoh.file``) to a parser.
 
@@ -54,7 +67,13 @@ def add_run(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="Run the fleet daemon: the fixed-rate control loop over Zenoh.",
     )
     p.add_argument("--config", "-c", required=True, help="fleet config (YAML)")
-    p.add_argument("--record", metavar="FILE.jsonl", help="write the JSON-lines record here")
+    p.add_argument(
+        "--record",
+        metavar="FILE.jsonl|FILE.mcap",
+        help="write the record here: .jsonl JSON lines (appended to), .mcap MCAP with the live "
+        "view's channels (an existing file is kept: a new name is chosen)",
+    )
+    add_foxglove(p)
     p.add_argument(
         "--connect",
         metavar="ENDPOINT",
@@ -79,6 +98,12 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     stop = stop_on_signals()
     config = load_config(args.config)
+    live = None
+    if args.foxglove:
+        from fleetd.view.foxglove import _foxglove, parse_hostport
+
+        live = parse_hostport(args.foxglove)  # bad input: exit 2 before anything starts
+        _foxglove()  # not installed: a clear error before anything starts
     zc = with_zenoh_file(config.zenoh, args.zenoh_config)
     # the router may be starting at the same time: retry for a few seconds
     session = open_session_retry(
@@ -87,13 +112,44 @@ def cmd_run(args: argparse.Namespace) -> int:
     if session is None:  # SIGINT/SIGTERM while waiting for the router: nothing was sent
         return 0
     try:
-        daemon = Daemon(config, session, record=args.record, state_file=args.state_file)
+        record, sinks = args.record, []
+        if live is not None:
+            record, sinks = None, [_live_sink(config, session, live, args.record)]
+            if args.record and not str(args.record).lower().endswith(".mcap"):
+                record = args.record
+        daemon = Daemon(
+            config, session, record=record, state_file=args.state_file, sinks=sinks
+        )
         daemon.run(stop)
     finally:
         if stop.is_set():
             ignore_signals()
         session.close()
     return 0
+
+
+def _live_sink(config: Any, session: Any, server: tuple[str, int], record: str | None) -> Any:
+    """The Foxglove server of ``fleetd run --foxglove`` (and the MCAP record, if ``.mcap``).
+
+    Its ``estop`` service puts on the fleet's estop key through the daemon's session, exactly
+    like ``zenoh put fleet/<fleet>/estop``.
+    """
+    import time
+
+    from fleetd.runtime import keys as K
+    from fleetd.runtime.record import free_path
+    from fleetd.view.foxglove import FoxgloveSink
+
+    keys = K.Keys(config.fleet)
+
+    def estop() -> str:
+        session.put(keys.estop, K.encode({"t": time.time(), "source": "foxglove"}))
+        return keys.estop
+
+    mcap = None
+    if record and str(record).lower().endswith(".mcap"):
+        mcap = free_path(record)
+    return FoxgloveSink(config, mcap=mcap, server=server, estop=estop, source="daemon")
 
 
 # ---------------------------------------------------------------------------- fleetd router

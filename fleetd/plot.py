@@ -1,6 +1,7 @@
-"""Figures of a run from its JSON-lines record (``fleetd plot RECORD --out DIR``).
+"""Figures of a run from its record (``fleetd plot RECORD --out DIR``).
 
-Reads records of the simulator and of the daemon alike (:mod:`fleetd.runtime.record`) and
+Reads records of the simulator and of the daemon alike, JSON lines or MCAP, through one reader
+(:func:`fleetd.runtime.record.read_record`), and
 writes PNG files with the matplotlib Agg backend (no display needed):
 
 * ``trajectories.png``: the offset point path of every robot, the formation polygon drawn at
@@ -35,7 +36,7 @@ from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import FleetError
 from fleetd.geometry import Circle, Obstacle, closest_many
 from fleetd.runtime.record import Record, read_record
-from fleetd.sim import FleetGeometry
+from fleetd.team import FleetGeometry
 
 if TYPE_CHECKING:
     from matplotlib.artist import Artist
@@ -556,9 +557,11 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "plot",
         help="draw the figures of a record (PNG)",
         description="Draw trajectories, inter-distance errors, heading error and wheel speeds "
-        "of one or more JSON-lines records (fleetd run --record / fleetd sim --record).",
+        "of one or more records, JSON lines or MCAP (fleetd run --record / fleetd sim --record).",
     )
-    p.add_argument("records", nargs="+", metavar="RECORD", help="record file(s) (.jsonl)")
+    p.add_argument(
+        "records", nargs="+", metavar="RECORD", help="record file(s) (.jsonl or .mcap)"
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder of the PNG files")
     p.set_defaults(func=run_cli)
     return p

@@ -72,6 +72,7 @@ from fleetd.config import FleetConfig, load_config, parse_config
 from fleetd.control.filter import PosePipeline
 from fleetd.errors import ConfigError, ControlError, FleetError
 from fleetd.geometry import closest_all, sensed
+from fleetd.team import FleetGeometry  # re-exported: fleetd.sim.FleetGeometry
 
 Array = NDArray[np.float64]
 Goal = tuple[float, float, float]
@@ -93,76 +94,6 @@ EXIT_CODES: dict[str, int] = {
 
 WHEEL_TOLERANCE = 1e-6
 """A wheel speed beyond its limit by more than this share of the limit range is a violation."""
-
-
-# --------------------------------------------------------------------------------------------
-# Fleet geometry: the team quantities the simulator measures on the true poses.
-# --------------------------------------------------------------------------------------------
-
-
-class FleetGeometry:
-    """Shape-derived constants of a fleet and the team quantities measured on offset points.
-
-    The conventions are the controller's: centroid = mean of the offset points (eq. 11); team
-    heading = ``atan2(p_h - p_c)`` (eq. 12-13) minus the same angle on the configured shape, so a
-    heading ``theta`` means "the formation frame's x axis points at ``theta``".
-
-    Args:
-        config: the fleet config.
-
-    """
-
-    def __init__(self, config: FleetConfig) -> None:
-        self.n = len(config.robots)
-        self.shape: Array = np.asarray(config.formation.shape, dtype=float)  # (n, 2) [m]
-        self.edges = config.edges()  # (m, 2)
-        self.d_star: Array = np.linalg.norm(
-            self.shape[self.edges[:, 1]] - self.shape[self.edges[:, 0]], axis=1
-        )  # (m,) [m]
-        self.weights: Array = config.heading_weights()  # (n,)
-        params = [config.robot_params(i) for i in range(self.n)]
-        self.offset: Array = np.array([p.offset for p in params])  # (n,) [m]
-        self.wheel_radius: Array = np.array([p.wheel_radius for p in params])  # (n,) [m]
-        self.track: Array = np.array([p.track for p in params])  # (n,) [m]
-        self.wheel_max: Array = np.array([p.wheel_speed_max for p in params])  # (n,) [rad/s]
-        self.wheel_min: Array = np.array([p.wheel_speed_min for p in params])  # (n,) [rad/s]
-        c = self.shape.mean(axis=0)
-        h = self.weights @ self.shape
-        self.shape_centroid: Array = c  # (2,) [m]
-        self.shape_heading = math.atan2(float(h[1] - c[1]), float(h[0] - c[0]))  # [rad]
-
-    def points(self, poses: Array) -> Array:
-        """Offset points ``(n, 2)`` [m] of poses ``(n, 3)`` (eq. 4)."""
-        return kin.offset_points(poses, self.offset)
-
-    def formation_error(self, points: Array) -> Array:
-        """``d - d*`` per edge ``(m,)`` [m] (eq. 7, 10)."""
-        d = np.linalg.norm(points[self.edges[:, 1]] - points[self.edges[:, 0]], axis=1)
-        return np.asarray(d - self.d_star, dtype=float)
-
-    def centroid(self, points: Array) -> Array:
-        """Return the formation centroid ``(2,)`` [m] (eq. 11)."""
-        return np.asarray(points.mean(axis=0), dtype=float)
-
-    def heading(self, points: Array) -> float:
-        """Team heading [rad], wrapped to ``(-pi, pi]`` (eq. 13 minus the shape's angle)."""
-        d = self.weights @ points - points.mean(axis=0)
-        return float(kin.wrap_angle(math.atan2(float(d[1]), float(d[0])) - self.shape_heading))
-
-    def goal_points(self, goal: Goal) -> Array:
-        """Offset points ``(n, 2)`` [m] of the formation at ``goal`` (x, y [m], theta [rad])."""
-        x, y, th = goal
-        c, s = math.cos(th), math.sin(th)
-        rot = np.array([[c, -s], [s, c]])
-        return np.asarray((self.shape - self.shape_centroid) @ rot.T + np.array([x, y]))
-
-    def formation_radius(self) -> float:
-        """Largest distance of an offset point from the centroid in the shape [m]."""
-        return float(np.linalg.norm(self.shape - self.shape_centroid, axis=1).max())
-
-    def wheels(self, u: Array) -> Array:
-        """Wheel speeds ``(n, 2)`` [rad/s] of commands ``u`` ``(n, 2)`` [m/s, rad/s] (eq. 21)."""
-        return kin.to_wheels(u, self.wheel_radius, self.track)
 
 
 # --------------------------------------------------------------------------------------------
@@ -564,6 +495,8 @@ def simulate(
     start: Array | None = None,
     prediction: PredictionMode | None = None,
     use_filter: bool | None = None,
+    sinks: Sequence[Any] = (),
+    realtime: bool = False,
 ) -> SimResult:
     """Simulate the fleet from its start poses to ``goal``.
 
@@ -580,7 +513,8 @@ def simulate(
         waypoints: intermediate ``(x [m], y [m], theta [rad])`` before ``goal`` (passed within
             ``stages.waypoint_radius``; the controller's waypoint list).
         then: further goals, each sent once the previous one is ARRIVED (e.g. the way back).
-        record: JSON-lines record path (the daemon's format, ``source: sim``), or None.
+        record: record path (the daemon's format, ``source: sim``; ``.jsonl`` JSON lines,
+            ``.mcap`` MCAP; an existing file is replaced), or None.
         controller: ``hqp`` (the paper's controller), ``leader-follower`` (the baseline), or a
             controller object with the same ``step`` (e.g. a wrapper under test).
         start: start poses ``(n, 3)`` [m, m, rad] overriding the config's.
@@ -589,6 +523,9 @@ def simulate(
         use_filter: run the localization filter (:class:`~fleetd.control.filter.PoseFilter`);
             None = ``filter.enabled`` if the config sets it, else on with pose noise unless the
             prediction is ``none`` (see :func:`sim_config`).
+        sinks: more :class:`~fleetd.runtime.record.Sink` s given every tick line (e.g. the
+            Foxglove server of ``--foxglove``); their exceptions are counted, never raised.
+        realtime: pace the ticks to the wall clock (the live view), else as fast as possible.
 
     The predictor expects the command latency ``timing.cmd_latency_ms``, which is
     ``cmd_latency_ms`` unless the config sets it. The received poses are stamped with the time
@@ -648,14 +585,15 @@ def simulate(
     legs: list[tuple[list[Goal], Goal]] = [([*wps, final], final)]
     legs += [([g], g) for g in nexts]
     leg = 0
-    writer = None
-    if record is not None:
-        from fleetd.runtime.record import RecordWriter
+    from fleetd.runtime.record import Sinks, open_record
 
-        writer = RecordWriter(
+    writer = Sinks(list(sinks))
+    if record is not None:
+        writer.sinks.insert(0, open_record(
             record,
             config,
             source="sim",
+            keep=False,
             extra={
                 "sim": {
                     "controller": label,
@@ -673,7 +611,7 @@ def simulate(
                     "cmd_latency_expected_ms": config.timing.cmd_latency_ms,
                 }
             },
-        )
+        ))
 
     ts: list[float] = []
     rec_poses: list[Array] = []
@@ -754,7 +692,7 @@ def simulate(
             rec_h.append(hd)
             rec_he.append(he)
             stages.append(stage)
-            if writer is not None:
+            if writer:
                 line: dict[str, Any] = {
                     "t": t,
                     "tick": k,
@@ -783,7 +721,7 @@ def simulate(
                     line["target_time"] = pred.target_time
                 if filtered is not None:
                     line["filtered"] = filtered
-                writer.write_tick(line)
+                writer.tick(line, None, None, obs)
             finite = bool(np.all(np.isfinite(u)) and np.all(np.isfinite(wheels)))
             if u.shape != (geo.n, 2) or not finite:
                 reason = "controller_fault"
@@ -815,9 +753,10 @@ def simulate(
             plant.command(u)
             channel.sent(t, u)
             plant.advance(dt)
+            if realtime:  # the live view: one tick per period of wall time
+                time.sleep(max(0.0, wall0 + (k + 1) * dt - time.perf_counter()))
     finally:
-        if writer is not None:
-            writer.close()
+        writer.close()
     wall = time.perf_counter() - wall0
     if reason == "timeout" and stalled is not None:
         goal_now = legs[leg][1]
@@ -999,8 +938,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--baseline", action="store_true",
                    help="also run the leader-follower baseline on the same scenario and plot "
                         "both side by side (needs --plots)")
-    p.add_argument("--record", metavar="FILE.jsonl", default=None,
-                   help="write the JSON-lines record (the daemon's format)")
+    p.add_argument("--record", metavar="FILE.jsonl|FILE.mcap", default=None,
+                   help="write the record (the daemon's format): .jsonl JSON lines, .mcap MCAP "
+                        "with the live view's channels")
+    from fleetd.cli import add_foxglove
+
+    add_foxglove(p)
     p.add_argument("--plots", metavar="DIR", default=None,
                    help="write the PNG figures (and record.jsonl unless --record) into DIR")
     p.add_argument(
@@ -1067,7 +1010,18 @@ def run_cli(args: argparse.Namespace) -> int:
         record = args.record
         if record is None and plots is not None:
             record = str(plots / "record.jsonl")
-        results = [simulate(config, goal, record=record, controller=args.controller, **common)]
+        live: list[Any] = []
+        if getattr(args, "foxglove", None):
+            from fleetd.view.foxglove import FoxgloveSink, parse_hostport
+
+            fox = FoxgloveSink(config, server=parse_hostport(args.foxglove), source="sim")
+            live.append(fox)
+            print(f"fleetd sim: Foxglove server on ws://{parse_hostport(args.foxglove)[0]}:"
+                  f"{fox.port}, paced to real time", flush=True)
+        results = [
+            simulate(config, goal, record=record, controller=args.controller, sinks=live,
+                     realtime=bool(live), **common)
+        ]
         records = [record]
         if args.baseline:
             other: ControllerName = (

@@ -14,8 +14,9 @@ import pytest
 from fleetd.config import load_config
 from fleetd.errors import FleetError
 from fleetd.plot import STAGE_COLOURS, _distance_field, _hull_order, load_series, plot_records
-from fleetd.runtime.record import RecordWriter
+from fleetd.runtime.record import RecordWriter, open_record
 from fleetd.sim import FleetGeometry
+from tests.conftest import child_env
 
 ROOT = Path(__file__).resolve().parents[1]
 PENTAGON6 = ROOT / "config" / "pentagon6.yaml"
@@ -23,12 +24,16 @@ FIGURES = ("trajectories.png", "formation_error.png", "heading_error.png", "whee
 
 
 def synthetic_record(path: Path, shift: float = 0.0) -> Path:
-    """A made-up run of pentagon6: S1 (error decays), S2 (the formation slides and turns)."""
+    """A made-up run of pentagon6: S1 (error decays), S2 (the formation slides and turns).
+
+    Written as JSON lines or MCAP, by the extension of ``path``.
+    """
     cfg = load_config(PENTAGON6)
     geo = FleetGeometry(cfg)
     rng = np.random.default_rng(0)
     scatter = rng.normal(0.0, 0.3, size=(geo.n, 2))
-    with RecordWriter(path, cfg, source="test") as w:
+    w = open_record(path, cfg, source="test", keep=False)
+    try:
         for k in range(400):
             t = k * 0.05
             if t < 5.0:
@@ -41,13 +46,15 @@ def synthetic_record(path: Path, shift: float = 0.0) -> Path:
             theta = np.full(geo.n, th)
             centres = pts - geo.offset[:, None] * np.stack([np.cos(theta), np.sin(theta)], 1)
             poses = np.column_stack([centres, theta])
-            w.write_tick({
+            w.tick({
                 "t": t, "stage": stage, "poses": poses, "u": np.zeros((geo.n, 2)),
                 "wheels": np.column_stack([np.full(geo.n, 5 * math.sin(t)),
                                            np.full(geo.n, 5 * math.cos(t))]),
                 "formation_error": geo.formation_error(pts), "centroid": pts.mean(0),
                 "heading": th, "goal": [11.2, shift, -1.12], "step_us": 100.0, "late": False,
             })
+    finally:
+        w.close()
     return path
 
 
@@ -175,3 +182,63 @@ def test_hull_leaves_the_centre_robot_inside():
     shape = np.asarray(load_config(PENTAGON6).formation.shape)
     hull = _hull_order(shape)
     assert sorted(hull) == [0, 1, 2, 3, 4]
+
+
+def test_both_record_formats_give_the_same_series(tmp_path):
+    """One reader for .jsonl and .mcap: the same run gives the same series, so the same figures."""
+    pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
+    a = load_series(synthetic_record(tmp_path / "run.jsonl"), label="x")
+    b = load_series(synthetic_record(tmp_path / "run.mcap"), label="x")
+    assert a.stages == b.stages and a.goals == b.goals and a.config == b.config
+    for name in ("t", "poses", "points", "wheels", "formation_error", "centroid",
+                 "heading_error"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_cli_sim_records_mcap_and_plot_draws_it(tmp_path):
+    """`fleetd sim --record run.mcap`: a /fleet/telemetry message a tick; `fleetd plot` draws it."""
+    pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
+    from mcap.reader import make_reader
+
+    rec = tmp_path / "run.mcap"
+    sim = subprocess.run(
+        [sys.executable, "-m", "fleetd", "sim", str(ROOT / "config" / "square4.yaml"),
+         "--goal", "4", "-2", "0", "--duration", "20", "--record", str(rec), "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120, env=child_env(),
+    )
+    assert sim.returncode == 0, sim.stderr
+    ticks = json.loads(sim.stdout)["ticks"]
+    with rec.open("rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        tel = [c.id for c in summary.channels.values() if c.topic == "/fleet/telemetry"]
+        assert summary.statistics.channel_message_counts[tel[0]] == ticks
+        seq = [json.loads(m.data)["tick"]
+               for _s, _c, m in reader.iter_messages(topics=["/fleet/telemetry"])]
+    assert seq == list(range(ticks))
+    out = tmp_path / "figs"
+    plot = subprocess.run(
+        [sys.executable, "-m", "fleetd", "plot", str(rec), "--out", str(out)],
+        cwd=ROOT, capture_output=True, text=True, timeout=120, env=child_env(),
+    )
+    assert plot.returncode == 0, plot.stderr
+    assert sorted(p.name for p in out.iterdir()) == sorted(FIGURES)
+    for f in FIGURES:
+        _shape, inked, colours, _img = image_stats(out / f)
+        assert inked > 0.01 and colours > 8, f
+
+
+def test_geometry_lives_in_a_leaf_module():
+    """fleetd.team (FleetGeometry) imports none of sim, plot, baseline; sim re-exports it."""
+    code = ("import sys, fleetd.team; "
+            "print(sorted(m for m in ('fleetd.sim', 'fleetd.plot', 'fleetd.baseline') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    import fleetd.sim
+    import fleetd.team
+
+    assert fleetd.sim.FleetGeometry is fleetd.team.FleetGeometry

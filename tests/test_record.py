@@ -10,7 +10,7 @@ import pytest
 
 from fleetd.config import load_config
 from fleetd.errors import FleetError
-from fleetd.runtime.record import RecordWriter, jsonable, read_record
+from fleetd.runtime.record import RecordWriter, jsonable, open_record, read_record
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "config" / "square4.yaml")
@@ -122,3 +122,35 @@ def test_unwritable_path_is_a_fleet_error(tmp_path: Path) -> None:
     blocker.write_text("x")
     with pytest.raises(FleetError, match="cannot write record"):
         RecordWriter(blocker / "rec.jsonl", CONFIG)
+
+
+def test_append_keeps_the_last_run_and_reads_the_new_one(tmp_path: Path) -> None:
+    """A restarted daemon appends (never truncates); read_record gives the last run."""
+    path = tmp_path / "rec.jsonl"
+    with RecordWriter(path, CONFIG, append=True) as rec:
+        for k in range(3):
+            rec.write_tick(_tick(k))
+    with path.open("a") as f:
+        f.write('{"t": 0.06, "stage": "S')  # the first daemon was killed mid-line
+    with RecordWriter(path, CONFIG, append=True) as rec:
+        rec.write_tick(_tick(7))
+    lines = path.read_text().splitlines()
+    assert len(lines) == 7  # header, 3 ticks, the torn line, header, 1 tick
+    back = read_record(path)
+    assert back.runs == 2 and not back.torn
+    assert [t["t"] for t in back.ticks] == [pytest.approx(0.14)]
+
+
+def test_open_record_chooses_the_format_by_the_extension(tmp_path: Path) -> None:
+    """.jsonl (and anything but .mcap) is the JSON-lines writer, appended to with keep."""
+    sink = open_record(tmp_path / "a.jsonl", CONFIG, source="daemon")
+    assert isinstance(sink, RecordWriter)
+    sink.tick(_tick(0))
+    sink.close()
+    again = open_record(tmp_path / "a.jsonl", CONFIG, source="daemon")
+    again.tick(_tick(1))
+    again.close()
+    assert read_record(tmp_path / "a.jsonl").runs == 2
+    fresh = open_record(tmp_path / "a.jsonl", CONFIG, source="sim", keep=False)
+    fresh.close()
+    assert read_record(tmp_path / "a.jsonl").runs == 1

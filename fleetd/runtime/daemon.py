@@ -36,7 +36,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -53,7 +53,7 @@ from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.rate import RateTimer, percentile
-from fleetd.runtime.record import RecordWriter, encode_line, jsonable
+from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
 from fleetd.runtime.state import Pose, SavedState, StateFile
 
 log = logging.getLogger("fleetd.daemon")
@@ -179,7 +179,10 @@ class Daemon:
         session: an open Zenoh session (the daemon declares and undeclares its own entities; the
             caller closes the session).
         controller: the controller (default ``fleetd.control.Controller(config)``).
-        record: a record path, or None.
+        record: a record path, or None (``.jsonl``: appended to; ``.mcap``: a new file,
+            :func:`~fleetd.runtime.record.open_record`).
+        sinks: more :class:`~fleetd.runtime.record.Sink` s given every tick (e.g. the Foxglove
+            server); their exceptions are counted in ``sinks.errors``, never raised.
         state_file: the state file path (default ``config.state_file``; None = no state file).
         notifier: the systemd notifier (default from ``$NOTIFY_SOCKET``).
         clock: monotonic clock [s].
@@ -201,6 +204,7 @@ class Daemon:
         notifier: Notifier | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        sinks: Sequence[Sink] | None = None,
     ) -> None:
         self.config = config
         self.session = session
@@ -222,7 +226,8 @@ class Daemon:
         self._fused: list[tuple[int, float] | None] = [None] * self.n  # (seq, t) fused last
         self._prediction_view: dict[str, Any] = {}
         self.notifier = notifier if notifier is not None else Notifier()
-        self.recorder = RecordWriter(record, config, source="daemon") if record else None
+        self.recorder = open_record(record, config, source="daemon") if record else None
+        self.sinks = Sinks([*([self.recorder] if self.recorder else []), *(sinks or [])])
         sf = state_file if state_file is not None else config.state_file
         self.state_file = StateFile(sf) if sf else None
 
@@ -548,7 +553,7 @@ class Daemon:
         self.stage, self.reason = stage, reason
         line = self._line(snap, res, stage, reason, u, wheels)
         line.update(self._prediction_fields(pred if res is not None else None, filtered))
-        self._emit(line)
+        self._emit(line, snap.obstacles)
         self.tick_count += 1
         return line
 
@@ -692,15 +697,16 @@ class Daemon:
             "stalled_s": None if res is None else res.stalled_s,
         }
 
-    def _emit(self, line: dict[str, Any]) -> None:
+    def _emit(self, line: dict[str, Any], sensed: Any = None) -> None:
         self._view = line
         text = encode_line(line)
-        if self.recorder is not None:
-            self.recorder.write_encoded(text)
         self._telemetry_pub.put(text.encode())
+        status = None
         if self.tick_count % self._status_every == 0:
-            self._status_bytes = K.encode(self.build_status())
+            status = self.build_status()
+            self._status_bytes = K.encode(status)
             self._status_pub.put(self._status_bytes)
+        self.sinks.tick(line, status, text, sensed)  # record, live view: never raises
         self._save_state()
 
     # ------------------------------------------------------------------ status
@@ -840,7 +846,6 @@ class Daemon:
                 pub.undeclare()
             except Exception:
                 pass
-        if self.recorder is not None:
-            self.recorder.close()
+        self.sinks.close()
         self.notifier.close()
         log.info("fleetd stopped")

@@ -63,6 +63,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--port", type=int, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--out", help="output folder (default runs/demo-<timestamp>)")
     p.add_argument("--no-plots", action="store_true", help="do not draw plots")
+    p.add_argument(
+        "--record",
+        metavar="FILE.jsonl|FILE.mcap",
+        help="the daemon's record (default <out>/record.jsonl; .mcap: MCAP with the live view's "
+        "channels)",
+    )
+    from fleetd.cli import add_foxglove
+
+    add_foxglove(p)
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -212,6 +221,9 @@ class Demo:
         out: the output folder (None: ``runs/demo-<timestamp>``).
         plots: draw plots with ``fleetd plot`` when it exists.
         stream: where the progress goes.
+        record: the daemon's record (None: ``<out>/record.jsonl``; ``.mcap``: MCAP, a free name).
+        foxglove: ``[HOST:]PORT`` of the daemon's live Foxglove server (``fleetd run
+            --foxglove``), or None.
 
     """
 
@@ -225,6 +237,8 @@ class Demo:
         out: str | Path | None = None,
         plots: bool = True,
         stream: IO[str] | None = None,
+        record: str | Path | None = None,
+        foxglove: str | None = None,
     ) -> None:
         self.port = port if port is not None else free_port()
         self.data = loopback_config(config_path, self.port)
@@ -250,6 +264,17 @@ class Demo:
         self.stream = stream if stream is not None else sys.stdout
         self.children: list[Child] = []
         self.record_path = self.out / "record.jsonl"
+        if record is not None:
+            from fleetd.runtime.record import free_path
+
+            mcap = str(record).lower().endswith(".mcap")
+            self.record_path = free_path(record) if mcap else Path(record)
+        self.foxglove = foxglove
+        if foxglove is not None:
+            from fleetd.view.foxglove import _foxglove, parse_hostport
+
+            parse_hostport(foxglove)  # bad input: exit 2 before anything starts
+            _foxglove()
         self._status: dict[str, Any] | None = None
         self._status_lock = threading.Lock()
         self._interrupted = threading.Event()
@@ -350,9 +375,12 @@ class Demo:
                         str(self.out / f"driver-{rid}.jsonl"),
                     ),
                 )
+            live = ["--foxglove", self.foxglove] if self.foxglove else []
             self._spawn(
                 "daemon",
-                python_cmd("fleetd", "run", "--config", cfg, "--record", str(self.record_path)),
+                python_cmd(
+                    "fleetd", "run", "--config", cfg, "--record", str(self.record_path), *live
+                ),
             )
             session = self._open_session()
             code = self._drive(session)
@@ -496,5 +524,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         port=args.port,
         out=args.out,
         plots=not args.no_plots,
+        record=args.record,
+        foxglove=args.foxglove,
     )
     return demo.run()

@@ -1,0 +1,158 @@
+"""The live view's and the MCAP record's channels: topics, schemas and frame ids, in one place.
+
+The Zenoh keys are in :mod:`fleetd.runtime.keys`; these are the channels the daemon, the simulator
+and the demo write for Foxglove / Lichtblick (live over the Foxglove WebSocket protocol with
+``--foxglove``, recorded with ``--record FILE.mcap``). Both carry the same channels:
+
+========================  =========================  ============================================
+topic                     schema (encoding)          what
+========================  =========================  ============================================
+``/fleet/scene``          ``foxglove.SceneUpdate``   every tick: each robot as a box with its
+                          (protobuf)                 heading, the offset points, the formation
+                                                     edges coloured by their error, the
+                                                     configured obstacles with their safety
+                                                     circles, the sensed points, the goal and
+                                                     waypoints, the centroid's trail; frame
+                                                     ``map``
+``/tf``                   ``foxglove.FrameTransforms``  every tick: ``map`` -> ``<robot id>``
+                          (protobuf)
+``/fleet/telemetry``      ``fleetd.Telemetry``       every tick: the telemetry line (the record
+                          (json, JSON Schema)        line, ``docs/runtime.md``)
+``/fleet/status``         ``fleetd.Status``          5 Hz: the status (``docs/runtime.md``)
+                          (json, JSON Schema)
+``/fleet/log``            ``foxglove.Log``           stage changes, goal rejections, robot
+                          (protobuf)                 faults and e-stops, as they happen
+========================  =========================  ============================================
+
+This module only names things (no foxglove import): :mod:`fleetd.view.foxglove` builds and
+writes the messages.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+SCENE = "/fleet/scene"
+"""``foxglove.SceneUpdate``: the top-down scene, every tick."""
+TF = "/tf"
+"""``foxglove.FrameTransforms``: ``map`` -> each robot, every tick."""
+TELEMETRY = "/fleet/telemetry"
+"""``fleetd.Telemetry`` (JSON): the telemetry line, every tick."""
+STATUS = "/fleet/status"
+"""``fleetd.Status`` (JSON): the status, 5 Hz (the daemon only)."""
+LOG = "/fleet/log"
+"""``foxglove.Log``: stage changes, rejections, faults, e-stops."""
+TOPICS = (SCENE, TF, TELEMETRY, STATUS, LOG)
+"""Every topic, in the order above."""
+
+MAP_FRAME = "map"
+"""The world frame of the fleet config (x, y [m]; z up)."""
+HEADER_METADATA = "fleetd.header"
+"""Name of the MCAP metadata record holding the record header (key ``json``)."""
+ESTOP_SERVICE = "estop"
+"""Foxglove service: a call puts on the fleet's ``estop`` key (any request payload)."""
+TELEMETRY_TITLE = "fleetd.Telemetry"
+"""Title (and schema name) of the telemetry channel's JSON Schema."""
+STATUS_TITLE = "fleetd.Status"
+"""Title (and schema name) of the status channel's JSON Schema."""
+
+
+def robot_frame(robot_id: str) -> str:
+    """The frame id of a robot (its centre, x forward, z up): the robot id itself."""
+    return robot_id
+
+
+def entity_id(kind: str, name: str | int = "") -> str:
+    """Scene entity id ``<kind>/<name>`` (``robot/r1``, ``obstacle/0``, ``goal``, ...)."""
+    return f"{kind}/{name}" if name != "" else kind
+
+
+def _num(desc: str) -> dict[str, Any]:
+    return {"type": ["number", "null"], "description": desc}
+
+
+def _arr(desc: str) -> dict[str, Any]:
+    return {"type": ["array", "null"], "description": desc}
+
+
+TELEMETRY_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": TELEMETRY_TITLE,
+    "description": "One control tick of fleetd (the record line; writers may add fields).",
+    "type": "object",
+    "additionalProperties": True,
+    "properties": {
+        "t": _num("time since the start of the run [s]"),
+        "wall": _num("wall clock time.time() [s] (the daemon)"),
+        "tick": {"type": "integer", "description": "tick number from 0"},
+        "seq": {"type": "integer", "description": "tick number from 0"},
+        "stage": {"type": "string", "description": "IDLE, S1, S2, WAIT_CONFIRM, ARRIVED, "
+                  "HOLD or STOPPED"},
+        "reason": {"type": ["string", "null"], "description": "why the fleet is (not) moving"},
+        "poses": _arr("[[x [m], y [m], theta [rad]], ...] per robot, formation order"),
+        "u": _arr("[[v [m/s], omega [rad/s]], ...] the commands sent"),
+        "wheels": _arr("[[left, right], ...] the commanded wheel speeds [rad/s]"),
+        "wheels_measured": _arr("[[left, right], ...] the measured wheel speeds [rad/s]"),
+        "formation_error": _arr("d - d* per edge [m]"),
+        "formation_error_max": _num("max |d - d*| over the edges [m]"),
+        "centroid": _arr("[x, y] of the offset points [m]"),
+        "heading": _num("team heading [rad]"),
+        "heading_error": _num("team heading error to the target [rad]"),
+        "goal": _arr("the current target [x [m], y [m], theta [rad]]"),
+        "final_goal": _arr("the last waypoint [x [m], y [m], theta [rad]]"),
+        "waypoint_index": {"type": ["integer", "null"], "description": "waypoint tracked"},
+        "distance_to_goal": _num("centroid to the final goal [m]"),
+        "obstacles": {"type": ["integer", "null"], "description": "obstacle points given to "
+                      "the controller"},
+        "pose_age_ms": _arr("age of each robot's pose [ms]"),
+        "step_us": _num("Controller.step time [us]"),
+        "tick_us": _num("the tick's work up to the commands sent [us]"),
+        "period_ms": _num("time since the previous tick start [ms]"),
+        "late": {"type": ["boolean", "null"], "description": "commands sent after the next "
+                 "deadline"},
+        "solved": {"type": ["boolean", "null"], "description": "every QP solved"},
+        "status": {"type": ["string", "null"], "description": "the controller's status"},
+        "stalled_s": _num("time in S2 without progress [s]"),
+    },
+    "required": ["t", "stage"],
+}
+"""JSON Schema of ``/fleet/telemetry`` (units in the descriptions)."""
+
+STATUS_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": STATUS_TITLE,
+    "description": "The fleet status (fleetd's status key, docs/runtime.md).",
+    "type": "object",
+    "additionalProperties": True,
+    "properties": {
+        "t": _num("daemon wall clock [s]"),
+        "fleet": {"type": "string", "description": "the fleet name"},
+        "stage": {"type": "string", "description": "the stage"},
+        "reason": {"type": "string", "description": "why the fleet is (not) moving"},
+        "goal": {"type": ["object", "null"], "description": "{x [m], y [m], theta_deg [deg]}"},
+        "distance_to_goal": _num("centroid to the final goal [m]"),
+        "formation_error_max": _num("max |d - d*| [m]"),
+        "estop": {"type": "boolean", "description": "e-stop latched"},
+        "robots": {"type": "object", "description": "per id: alive, pose_age_ms [ms], "
+                   "healthy, problem, pose [x [m], y [m], theta_deg [deg]]"},
+        "last_rejected": {"type": ["object", "null"], "description": "{t [s], reason}"},
+        "counters": {"type": "object", "description": "event counters"},
+        "loop": {"type": "object", "description": "loop timing figures"},
+    },
+    "required": ["stage"],
+}
+"""JSON Schema of ``/fleet/status``."""
+
+SERVICE_REQUEST_SCHEMA: dict[str, Any] = {
+    "title": "fleetd.EstopRequest",
+    "type": "object",
+    "description": "Any JSON object (or an empty payload): the call stops the fleet.",
+}
+SERVICE_RESPONSE_SCHEMA: dict[str, Any] = {
+    "title": "fleetd.EstopResponse",
+    "type": "object",
+    "properties": {
+        "ok": {"type": "boolean"},
+        "key": {"type": "string", "description": "the Zenoh key put on"},
+    },
+}

@@ -1,0 +1,334 @@
+"""The Foxglove sink: the fleet's channels live over WebSocket and/or recorded as MCAP.
+
+:class:`FoxgloveSink` is a :class:`~fleetd.runtime.record.Sink`: the daemon, the simulator and the
+demo hand it every tick. It writes the channels of :mod:`fleetd.runtime.channels` into one
+foxglove-sdk context, to which an MCAP writer (``--record FILE.mcap``) and a WebSocket server
+(``--foxglove [HOST:]PORT``) are attached; messages are built once per tick for both.
+
+* ``/fleet/telemetry`` every tick, ``/tf`` every tick, ``/fleet/scene`` at :data:`SCENE_HZ`,
+  ``/fleet/status`` whenever the host built one (the daemon: 5 Hz), ``/fleet/log`` on events.
+* MCAP: zstd chunks, compressed in the calling thread, flushed every :data:`FLUSH_S` so a killed
+  process loses at most that; the record header is the metadata record ``fleetd.header``.
+* The server (Foxglove WebSocket protocol, subprotocols ``foxglove.sdk.v1`` and
+  ``foxglove.websocket.v1``) offers the ``estop`` service when the host gives an e-stop
+  function: a call does exactly what a put on the fleet's ``estop`` key does. The protocol has no
+  authentication: the server binds 127.0.0.1 unless a host is given.
+
+Needs ``foxglove-sdk`` (the ``view`` extra); without it :class:`FoxgloveSink` raises a
+:class:`~fleetd.errors.FleetError` that says how to install it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from fleetd.config import FleetConfig
+from fleetd.errors import ConfigError, FleetError
+from fleetd.runtime import channels as C
+from fleetd.runtime.record import encode_line, fleetd_version, jsonable
+
+log = logging.getLogger("fleetd.view")
+
+FLUSH_S = 1.0
+"""The MCAP file is flushed (its chunk finished) at least this often [s] (the contract: 2 s)."""
+SCENE_HZ = 10.0
+"""Rate of ``/fleet/scene`` [Hz] (a scene holds every entity; the rest is sent every tick)."""
+INSTALL_HINT = "pip install 'fleetd[view]'"
+
+
+def _foxglove() -> Any:
+    try:
+        import foxglove
+    except ImportError:
+        raise FleetError(
+            f"the live view and .mcap records need foxglove-sdk: {INSTALL_HINT}"
+        ) from None
+    return foxglove
+
+
+def parse_hostport(text: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
+    """``"PORT"`` or ``"HOST:PORT"`` -> ``(host, port)``; port 0 means a free one.
+
+    Raises:
+        ConfigError: not a port number in 0..65535.
+
+    """
+    host, sep, port = str(text).rpartition(":")
+    if not sep:
+        host = default_host
+    host = host.strip("[]") or default_host
+    try:
+        num = int(port)
+    except ValueError:
+        raise ConfigError(f"expected [HOST:]PORT, got {text!r}") from None
+    if not 0 <= num <= 65535:
+        raise ConfigError(f"port must be in 0..65535, got {num}")
+    return host, num
+
+
+class FoxgloveSink:
+    """Writes the fleet's channels to an MCAP file and/or a live Foxglove WebSocket server.
+
+    Args:
+        config: the fleet config (the scene's robots, shape and obstacles; the header).
+        mcap: the MCAP file to write (it must not exist unless ``overwrite``), or None.
+        server: ``(host, port)`` of the WebSocket server (port 0: a free one), or None.
+        estop: called by the ``estop`` service; returns the key it put on (None: no service).
+        source: who writes (``daemon``, ``sim``, ...), kept in the header.
+        extra: more header fields.
+        flush_s: MCAP flush period [s].
+        scene_hz: ``/fleet/scene`` rate [Hz].
+        clock: monotonic clock [s] (flush and scene timing).
+        overwrite: replace an existing MCAP file (the simulator) instead of failing.
+
+    Attributes:
+        port: the server's port (None without a server).
+        path: the MCAP file (None without one).
+        ticks: ticks taken.
+        flushed: ticks in the MCAP file as of its last flush (what a killed process leaves).
+        calls: ``estop`` service calls answered.
+
+    Raises:
+        FleetError: foxglove-sdk missing, the MCAP file cannot be created, the port is taken.
+
+    """
+
+    def __init__(
+        self,
+        config: FleetConfig,
+        *,
+        mcap: str | Path | None = None,
+        server: tuple[str, int] | None = None,
+        estop: Callable[[], str] | None = None,
+        source: str = "daemon",
+        extra: dict[str, Any] | None = None,
+        flush_s: float = FLUSH_S,
+        scene_hz: float = SCENE_HZ,
+        clock: Callable[[], float] = time.monotonic,
+        overwrite: bool = False,
+    ) -> None:
+        fg = _foxglove()
+        from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateChannel
+
+        from fleetd.view.scene import SceneBuilder
+
+        self.config = config
+        self.clock = clock
+        self.flush_s = float(flush_s)
+        self.overwrite = overwrite
+        self.scene_every = 1.0 / float(scene_hz)
+        self.estop = estop
+        self.ticks = 0
+        self.flushed = 0
+        self.calls = 0
+        self.ctx = fg.Context()
+        self.scene_ch = SceneUpdateChannel(C.SCENE, context=self.ctx)
+        self.tf_ch = FrameTransformsChannel(C.TF, context=self.ctx)
+        self.telemetry_ch = fg.Channel(C.TELEMETRY, schema=C.TELEMETRY_SCHEMA, context=self.ctx)
+        self.status_ch = fg.Channel(C.STATUS, schema=C.STATUS_SCHEMA, context=self.ctx)
+        self.log_ch = LogChannel(C.LOG, context=self.ctx)
+        self.builder = SceneBuilder(config)
+        self._base = time.time()  # wall time of t = 0 for lines without "wall"
+        self._last_flush = clock()
+        self._last_scene = -math.inf
+        self._prev: dict[str, Any] = {}
+        self.path: Path | None = None
+        self.writer: Any = None
+        self.server: Any = None
+        self.port: int | None = None
+        header: dict[str, Any] = dict(config.model_dump(mode="json"))
+        header.update(extra or {})
+        header["version"] = fleetd_version()
+        header["started"] = datetime.now(UTC).isoformat()
+        header["source"] = source
+        self.header = header
+        try:
+            if mcap is not None:
+                self._open_mcap(fg, Path(mcap))
+            if server is not None:
+                self._start_server(fg, server, source)
+        except Exception:
+            self.close()
+            raise
+
+    def _open_mcap(self, fg: Any, path: Path) -> None:
+        from foxglove.mcap import MCAPWriteOptions
+
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = fg.open_mcap(
+                str(path),
+                allow_overwrite=self.overwrite,
+                context=self.ctx,
+                writer_options=MCAPWriteOptions(compression_threads=0, profile="fleetd"),
+            )
+        except Exception as exc:
+            raise FleetError(f"cannot write record {path}: {exc}") from None
+        self.path = path
+        self.writer.write_metadata(C.HEADER_METADATA, {"json": encode_line(self.header)})
+        self.writer.flush()
+
+    def _start_server(self, fg: Any, server: tuple[str, int], source: str) -> None:
+        from foxglove import MessageSchema, Schema
+        from foxglove.websocket import Capability, Service, ServiceSchema
+
+        host, port = server
+        services = []
+        caps = []
+        if self.estop is not None:
+            caps.append(Capability.Services)
+            services.append(
+                Service(
+                    C.ESTOP_SERVICE,
+                    schema=ServiceSchema(
+                        "fleetd.Estop",
+                        request=MessageSchema(
+                            encoding="json",
+                            schema=Schema(name="fleetd.EstopRequest", encoding="jsonschema",
+                                          data=json.dumps(C.SERVICE_REQUEST_SCHEMA).encode()),
+                        ),
+                        response=MessageSchema(
+                            encoding="json",
+                            schema=Schema(name="fleetd.EstopResponse", encoding="jsonschema",
+                                          data=json.dumps(C.SERVICE_RESPONSE_SCHEMA).encode()),
+                        ),
+                    ),
+                    handler=self._on_estop,
+                )
+            )
+        try:
+            self.server = fg.start_server(
+                name=f"fleetd {self.config.fleet} ({source})",
+                host=host,
+                port=port,
+                capabilities=caps,
+                supported_encodings=["json"],
+                services=services,
+                context=self.ctx,
+            )
+        except Exception as exc:
+            raise FleetError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
+        self.port = int(self.server.port)
+        log.info(
+            "Foxglove server on ws://%s:%d (open it in Foxglove or Lichtblick; layout "
+            "config/foxglove/fleetd-layout.json)",
+            host,
+            self.port,
+        )
+
+    def _on_estop(self, request: Any) -> bytes:
+        """The ``estop`` service: any request payload puts on the fleet's estop key."""
+        assert self.estop is not None
+        key = self.estop()
+        self.calls += 1
+        log.warning("E-STOP requested from the Foxglove server (client %s)",
+                    getattr(request, "client_id", "?"))
+        return json.dumps({"ok": True, "key": key}).encode()
+
+    # ------------------------------------------------------------------ the sink
+    def tick(
+        self,
+        line: dict[str, Any],
+        status: dict[str, Any] | None = None,
+        encoded: str | None = None,
+        sensed: Any = None,
+    ) -> None:
+        """Write one tick: telemetry and transforms, the scene at its rate, the status, events."""
+        text = encoded if encoded is not None else encode_line(line)
+        data = json.loads(text)
+        wall = data.get("wall")
+        t = float(wall) if isinstance(wall, int | float) else self._base + float(data.get("t", 0))
+        ns = int(t * 1e9)
+        self.telemetry_ch.log(text.encode(), log_time=ns)
+        tfs = self.builder.transforms(data, t)
+        if tfs is not None:
+            self.tf_ch.log(tfs, log_time=ns)
+        if t - self._last_scene >= self.scene_every - 1e-6:  # in the record's time
+            self._last_scene = t
+            self.scene_ch.log(self.builder.scene(data, t, sensed), log_time=ns)
+        if status is not None:
+            st = jsonable(status)
+            self.status_ch.log(json.dumps(st, separators=(",", ":")).encode(), log_time=ns)
+            goal = st.get("goal")
+            if isinstance(goal, dict):
+                wps = goal.get("waypoints") or [goal]
+                self.builder.waypoints = [
+                    (float(w["x"]), float(w["y"]), math.radians(float(w.get("theta_deg", 0))))
+                    for w in wps
+                ]
+            else:
+                self.builder.waypoints = []
+        self._events(data, status, t, ns)
+        self.ticks += 1
+        now = self.clock()
+        if self.writer is not None and now - self._last_flush >= self.flush_s:
+            self.flush()
+
+    def _log(self, level: Any, text: str, t: float, ns: int) -> None:
+        from foxglove.messages import Log
+
+        from fleetd.view.scene import timestamp
+
+        self.log_ch.log(
+            Log(timestamp=timestamp(t), level=level, message=text, name="fleetd"), log_time=ns
+        )
+
+    def _events(
+        self, data: dict[str, Any], status: dict[str, Any] | None, t: float, ns: int
+    ) -> None:
+        """Stage changes, rejected goals, robot problems and e-stops as ``/fleet/log`` messages."""
+        from foxglove.messages import LogLevel
+
+        prev = self._prev
+        stage = data.get("stage")
+        if stage != prev.get("stage"):
+            level = LogLevel.Warning if stage in ("HOLD", "STOPPED") else LogLevel.Info
+            self._log(level, f"stage {prev.get('stage')} -> {stage}: {data.get('reason')}", t, ns)
+            prev["stage"] = stage
+        if status is None:
+            return
+        rej = status.get("last_rejected")
+        if isinstance(rej, dict) and rej.get("t") != prev.get("rejected"):
+            prev["rejected"] = rej.get("t")
+            self._log(LogLevel.Warning, f"goal rejected: {rej.get('reason')}", t, ns)
+        if bool(status.get("estop")) and not prev.get("estop"):
+            self._log(LogLevel.Error, "E-STOP latched", t, ns)
+        prev["estop"] = bool(status.get("estop"))
+        robots = status.get("robots")
+        if isinstance(robots, dict):
+            problems = prev.setdefault("problems", {})
+            for rid, r in robots.items():
+                problem = r.get("problem") if isinstance(r, dict) else None
+                if problem != problems.get(rid):
+                    if problem:
+                        self._log(LogLevel.Error, f"robot {rid}: {problem}", t, ns)
+                    elif problems.get(rid):
+                        self._log(LogLevel.Info, f"robot {rid}: healthy again", t, ns)
+                    problems[rid] = problem
+
+    def flush(self) -> None:
+        """Finish the MCAP chunk and flush the file now."""
+        if self.writer is not None:
+            self.writer.flush()
+            self._last_flush = self.clock()
+            self.flushed = self.ticks
+
+    def close(self) -> None:
+        """Stop the server and finish the MCAP file (safe to call twice)."""
+        if self.server is not None:
+            try:
+                self.server.stop()
+            finally:
+                self.server = None
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            finally:
+                self.writer = None
