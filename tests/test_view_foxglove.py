@@ -1,0 +1,152 @@
+"""`fleetd run --foxglove`: a plain WebSocket client (the Foxglove protocol, written from its spec).
+
+A real router, four fake drivers and the daemon as processes over loopback Zenoh; the client is
+``websockets`` on the subprotocol ``foxglove.sdk.v1``: it reads the advertisements, subscribes,
+decodes the binary Message Data frames, and calls the ``estop`` service with a binary Service
+Call Request (opcode 0x02: service id, call id, encoding length, encoding, payload; all
+little-endian).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from tests.conftest import Procs, wait_for
+from tests.zenoh_util import client_conf, free_port
+
+pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
+websockets = pytest.importorskip("websockets", reason="websockets (dev extra) is not installed")
+
+IDS = ["r1", "r2", "r3", "r4"]
+SUBPROTOCOL = "foxglove.sdk.v1"
+WINDOW_S = 4.0  # how long the client counts ticks [s]
+
+
+async def _session(ws_port: int) -> dict[str, Any]:
+    """Subscribe to telemetry, status and scene for WINDOW_S, then call the estop service."""
+    out: dict[str, Any] = {"telemetry": [], "status": [], "scene": 0, "adv": {}}
+    async with websockets.connect(
+        f"ws://127.0.0.1:{ws_port}", subprotocols=[SUBPROTOCOL], max_size=None
+    ) as ws:
+        out["subprotocol"] = ws.subprotocol
+        channels: dict[str, dict[str, Any]] = {}
+        services: dict[str, dict[str, Any]] = {}
+        info: dict[str, Any] = {}
+        deadline = time.monotonic() + 20.0
+        want = {"/fleet/scene", "/fleet/telemetry", "/fleet/status", "/tf", "/fleet/log"}
+        while not (want <= set(channels) and "estop" in services and info):
+            assert time.monotonic() < deadline, f"advertised: {sorted(channels)}, {services}"
+            msg = await asyncio.wait_for(ws.recv(), 20.0)
+            if isinstance(msg, bytes):
+                continue
+            data = json.loads(msg)
+            if data["op"] == "serverInfo":
+                info = data
+            elif data["op"] == "advertise":
+                channels.update({c["topic"]: c for c in data["channels"]})
+            elif data["op"] == "advertiseServices":
+                services.update({s["name"]: s for s in data["services"]})
+        out["info"], out["adv"], out["services"] = info, channels, services
+        subs = {1: "/fleet/telemetry", 2: "/fleet/status", 3: "/fleet/scene"}
+        await ws.send(json.dumps({
+            "op": "subscribe",
+            "subscriptions": [{"id": k, "channelId": channels[t]["id"]} for k, t in subs.items()],
+        }))
+        end = time.monotonic() + WINDOW_S
+        while time.monotonic() < end:
+            msg = await asyncio.wait_for(ws.recv(), 10.0)
+            if not isinstance(msg, bytes) or msg[0] != 0x01:
+                continue
+            sub_id, log_time = struct.unpack_from("<IQ", msg, 1)
+            payload = msg[13:]
+            if subs[sub_id] == "/fleet/telemetry":
+                out["telemetry"].append((log_time, json.loads(payload)))
+            elif subs[sub_id] == "/fleet/status":
+                out["status"].append((log_time, json.loads(payload)))
+            else:
+                out["scene"] += 1
+        # the e-stop service: binary Service Call Request
+        sid, call_id, enc, req = services["estop"]["id"], 42, b"json", b"{}"
+        await ws.send(struct.pack("<BIII", 0x02, sid, call_id, len(enc)) + enc + req)
+        deadline = time.monotonic() + 20.0
+        while "response" not in out:
+            assert time.monotonic() < deadline, "no service call response"
+            msg = await asyncio.wait_for(ws.recv(), 20.0)
+            if isinstance(msg, bytes) and msg[0] == 0x03:
+                r_sid, r_call, r_len = struct.unpack_from("<III", msg, 1)
+                encoding = msg[13 : 13 + r_len].decode()
+                out["response"] = (r_sid, r_call, encoding, json.loads(msg[13 + r_len :]))
+            elif isinstance(msg, str) and json.loads(msg)["op"] == "serviceCallFailure":
+                pytest.fail(f"service call failed: {msg}")
+    return out
+
+
+def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
+    procs: Procs, write_config: Any, tmp_path: Path
+) -> None:
+    """Channels advertised, >= 80% of the ticks received, poses as in the status, e-stop works."""
+    port, ws_port = free_port(), free_port()
+    cfg = write_config(port)
+    procs.router(port)
+    for rid in IDS:
+        procs.driver(cfg, rid)
+    daemon = procs.daemon(cfg, "--foxglove", f"127.0.0.1:{ws_port}")
+    session = zenoh.open(client_conf(port))
+    estops: list[bytes] = []
+    status: dict[str, Any] = {}
+    try:
+        session.declare_subscriber("fleet/demo/estop", lambda s: estops.append(
+            s.payload.to_bytes()))
+        session.declare_subscriber("fleet/demo/status", lambda s: status.update(
+            json.loads(s.payload.to_bytes())))
+        wait_for(lambda: status.get("stage") == "IDLE" or not daemon.alive(), 40.0,
+                 interval=0.2, what="the fleet IDLE with every robot fresh")
+        assert daemon.alive(), daemon.output()[-2000:]
+        out = asyncio.run(_session(ws_port))
+
+        assert out["subprotocol"] == SUBPROTOCOL
+        assert "services" in out["info"]["capabilities"]
+        tel = out["adv"]["/fleet/telemetry"]
+        assert tel["encoding"] == "json" and tel["schemaName"] == "fleetd.Telemetry"
+        assert json.loads(tel["schema"])["title"] == "fleetd.Telemetry"
+        assert out["adv"]["/fleet/scene"]["schemaName"] == "foxglove.SceneUpdate"
+        # at least 80% of the ticks of the window, in order
+        ticks = [line["tick"] for _t, line in out["telemetry"]]
+        assert ticks == sorted(ticks)
+        span = ticks[-1] - ticks[0] + 1
+        assert span >= 0.5 * WINDOW_S * 50, span
+        assert len(set(ticks)) >= 0.8 * span, (len(set(ticks)), span)
+        assert out["scene"] >= 0.5 * WINDOW_S * 10
+        # poses: the status built at a tick shows the poses of that tick's telemetry line
+        lines = dict(out["telemetry"])
+        matched = 0
+        for t, st in out["status"]:
+            if t not in lines:
+                continue
+            poses = lines[t]["poses"]
+            for i, rid in enumerate(IDS):
+                x, y, th_deg = st["robots"][rid]["pose"]
+                assert (x, y) == pytest.approx(poses[i][:2], abs=1e-9)
+                assert math.radians(th_deg) == pytest.approx(poses[i][2], abs=1e-9)
+            matched += 1
+        assert matched >= 0.5 * WINDOW_S * 5, matched
+        # the estop service: a put on the fleet's estop key, then STOPPED
+        r_sid, r_call, encoding, body = out["response"]
+        assert (r_sid, r_call, encoding) == (out["services"]["estop"]["id"], 42, "json")
+        assert body == {"ok": True, "key": "fleet/demo/estop"}
+        wait_for(lambda: estops, 10.0, what="the put on fleet/demo/estop")
+        wait_for(lambda: status.get("stage") == "STOPPED" and status.get("estop"), 10.0,
+                 what="the fleet STOPPED")
+        assert status["counters"]["estops"] >= 1
+    finally:
+        session.close()
+    assert daemon.stop() == 0, daemon.output()[-2000:]
