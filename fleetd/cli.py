@@ -26,6 +26,7 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("demo", "fleetd.runtime.demo:add_parser"),
     ("sim", "fleetd.sim:add_parser"),
     ("plot", "fleetd.plot:add_parser"),
+    ("view", "fleetd.view.page:add_parser"),
 ]
 """``(name, "module:add_parser")`` of every subcommand, in ``--help`` order."""
 
