@@ -41,6 +41,10 @@ FLUSH_S = 1.0
 SCENE_HZ = 10.0
 """Rate of ``/fleet/scene`` [Hz] (a scene holds every entity; the rest is sent every tick)."""
 INSTALL_HINT = "pip install 'fleetd[view]'"
+SCENE_FIELDS = (
+    "t", "wall", "stage", "reason", "poses", "formation_error", "centroid", "goal", "final_goal",
+)
+"""The telemetry fields the scene, the transforms and the log read."""
 
 
 def _foxglove() -> Any:
@@ -242,17 +246,20 @@ class FoxgloveSink:
     ) -> None:
         """Write one tick: telemetry and transforms, the scene at its rate, the status, events."""
         text = encoded if encoded is not None else encode_line(line)
-        data = json.loads(text)
+        data = {k: jsonable(line.get(k)) for k in SCENE_FIELDS}  # plain lists, NaN -> None
         wall = data.get("wall")
         t = float(wall) if isinstance(wall, int | float) else self._base + float(data.get("t", 0))
         ns = int(t * 1e9)
         self.telemetry_ch.log(text.encode(), log_time=ns)
-        tfs = self.builder.transforms(data, t)
-        if tfs is not None:
-            self.tf_ch.log(tfs, log_time=ns)
+        self.builder.follow(data, t)  # the trail, also while nobody watches
+        if self.tf_ch.has_sinks():
+            tfs = self.builder.transforms(data, t)
+            if tfs is not None:
+                self.tf_ch.log(tfs, log_time=ns)
         if t - self._last_scene >= self.scene_every - 1e-6:  # in the record's time
             self._last_scene = t
-            self.scene_ch.log(self.builder.scene(data, t, sensed), log_time=ns)
+            if self.scene_ch.has_sinks():
+                self.scene_ch.log(self.builder.scene(data, t, sensed), log_time=ns)
         if status is not None:
             st = jsonable(status)
             self.status_ch.log(json.dumps(st, separators=(",", ":")).encode(), log_time=ns)

@@ -152,6 +152,7 @@ class SceneBuilder:
         self.ids = config.robot_ids()
         self.geo = FleetGeometry(config)
         self.trail: deque[tuple[float, float]] = deque(maxlen=TRAIL_POINTS)
+        self._trail_pts: deque[Point3] = deque(maxlen=TRAIL_POINTS)  # the same, built once
         self._trail_t = -math.inf
         self.waypoints: list[tuple[float, float, float]] = []
         self._static = self._obstacles()
@@ -266,6 +267,15 @@ class SceneBuilder:
         return SceneEntity(timestamp=ts, frame_id=MAP_FRAME, id=entity_id("goal"), lines=lines,
                            arrows=arrows, spheres=spheres)
 
+    def follow(self, line: dict[str, Any], t: float) -> None:
+        """Add the line's centroid to the trail (one sample every :data:`TRAIL_EVERY_S`)."""
+        cen = line.get("centroid")
+        if isinstance(cen, list) and len(cen) == 2 and all(_finite(v) for v in cen):
+            if t - self._trail_t >= TRAIL_EVERY_S:
+                self.trail.append((float(cen[0]), float(cen[1])))
+                self._trail_pts.append(_p3(float(cen[0]), float(cen[1]), 0.01))
+                self._trail_t = t
+
     def scene(
         self, line: dict[str, Any], t: float, sensed: Any = None
     ) -> SceneUpdate:
@@ -316,11 +326,7 @@ class SceneBuilder:
                                          colors=cols)],
                 )
             )
-        cen = line.get("centroid")
-        if isinstance(cen, list) and len(cen) == 2 and all(_finite(v) for v in cen):
-            if t - self._trail_t >= TRAIL_EVERY_S:
-                self.trail.append((float(cen[0]), float(cen[1])))
-                self._trail_t = t
+        self.follow(line, t)
         if len(self.trail) >= 2:
             entities.append(
                 SceneEntity(
@@ -329,7 +335,7 @@ class SceneBuilder:
                     id=entity_id("trail"),
                     lines=[LinePrimitive(type=LinePrimitiveLineType.LineStrip,
                                          pose=_pose(0.0, 0.0), thickness=0.03,
-                                         points=[_p3(x, y, 0.01) for x, y in self.trail],
+                                         points=list(self._trail_pts),
                                          color=Color(r=0.1, g=0.1, b=0.1, a=0.7))],
                 )
             )
