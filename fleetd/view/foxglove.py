@@ -9,8 +9,8 @@ foxglove-sdk context, to which an MCAP writer (``--record FILE.mcap``) and a Web
   ``/fleet/status`` whenever the host built one (the daemon: 5 Hz), ``/fleet/log`` on events.
 * MCAP: zstd chunks, compressed in the calling thread, flushed every :data:`FLUSH_S` so a killed
   process loses at most that; the record header is the metadata record ``fleetd.header``.
-* The server (Foxglove WebSocket protocol, subprotocols ``foxglove.sdk.v1`` and
-  ``foxglove.websocket.v1``) offers the ``estop`` service when the host gives an e-stop
+* The server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``; the SDK refuses the
+  older name ``foxglove.websocket.v1``) offers the ``estop`` service when the host gives an e-stop
   function: a call does exactly what a put on the fleet's ``estop`` key does. The protocol has no
   authentication: the server binds 127.0.0.1 unless a host is given.
 
