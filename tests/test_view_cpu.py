@@ -31,7 +31,7 @@ LIVE_BUDGET = 0.10
 
 
 def cpu_s(pid: int) -> float:
-    """utime + stime of a process [s]."""
+    """CPU time (user + system) of a process [s]."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -127,7 +127,7 @@ def test_cpu_budget_of_the_record_and_the_live_view(
         "mcap": measure(procs, cfg, port, ["--record", str(tmp_path / "r.mcap")], None),
         "live": measure(procs, cfg, port, ["--foxglove", f"127.0.0.1:{ws_port}"], ws_port),
     }
-    print(json.dumps(runs, indent=1))  # noqa: T201 - the figures for docs/view.md
+    print(json.dumps(runs, indent=1))  # the figures for docs/view.md
     base = runs["plain"]["cpu_at_50hz"]
     assert runs["mcap"]["cpu_at_50hz"] - base <= MCAP_BUDGET, runs
     assert runs["live"]["cpu_at_50hz"] - base <= LIVE_BUDGET, runs

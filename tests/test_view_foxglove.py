@@ -13,6 +13,8 @@ import asyncio
 import json
 import math
 import struct
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -20,7 +22,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from tests.conftest import Procs, wait_for
+from fleetd.runtime.record import read_record
+from tests.conftest import ROOT, Procs, child_env, wait_for
 from tests.zenoh_util import client_conf, free_port
 
 pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
@@ -150,3 +153,24 @@ def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
     finally:
         session.close()
     assert daemon.stop() == 0, daemon.output()[-2000:]
+
+
+def test_demo_records_mcap_and_serves_foxglove(tmp_path: Path) -> None:
+    """`fleetd demo --record run.mcap --foxglove`: the daemon serves and records MCAP to ARRIVED."""
+    ws_port, out = free_port(), tmp_path / "demo"
+    rec = tmp_path / "run.mcap"
+    rec.write_bytes(b"an earlier run")  # kept: the demo records to run-1.mcap
+    res = subprocess.run(
+        [sys.executable, "-m", "fleetd", "demo", "--goal", "4", "-2", "0", "--timeout", "90",
+         "--out", str(out), "--no-plots", "--record", str(rec), "--foxglove",
+         f"127.0.0.1:{ws_port}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=180, env=child_env(),
+    )
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    assert rec.read_bytes() == b"an earlier run"
+    back = read_record(tmp_path / "run-1.mcap")
+    assert not back.torn and back.header["source"] == "daemon"
+    assert back.ticks[-1]["stage"] in ("ARRIVED", "STOPPED")
+    assert any(t["stage"] == "ARRIVED" for t in back.ticks)
+    assert f"Foxglove server on ws://127.0.0.1:{ws_port}" in (out / "daemon.log").read_text()
+    assert "run-1.mcap" in res.stdout
