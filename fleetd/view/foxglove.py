@@ -141,7 +141,7 @@ class FoxgloveSink:
         self.builder = SceneBuilder(config)
         self._base = time.time()  # wall time of t = 0 for lines without "wall"
         self._last_flush = clock()
-        self._last_scene = -math.inf
+        self._scene_slot: int | None = None
         self._prev: dict[str, Any] = {}
         self.path: Path | None = None
         self.writer: Any = None
@@ -256,8 +256,9 @@ class FoxgloveSink:
             tfs = self.builder.transforms(data, t)
             if tfs is not None:
                 self.tf_ch.log(tfs, log_time=ns)
-        if t - self._last_scene >= self.scene_every - 1e-6:  # in the record's time
-            self._last_scene = t
+        slot = math.floor(t / self.scene_every)  # SCENE_HZ slots of the record's time
+        if slot != self._scene_slot:
+            self._scene_slot = slot
             if self.scene_ch.has_sinks():
                 self.scene_ch.log(self.builder.scene(data, t, sensed), log_time=ns)
         if status is not None:
