@@ -154,3 +154,33 @@ def test_open_record_chooses_the_format_by_the_extension(tmp_path: Path) -> None
     fresh = open_record(tmp_path / "a.jsonl", CONFIG, source="sim", keep=False)
     fresh.close()
     assert read_record(tmp_path / "a.jsonl").runs == 1
+
+
+def test_a_failing_sink_never_stops_the_daemon(loopback, tmp_path: Path) -> None:
+    """Daemon(sinks=[...]): a sink that raises is counted (sinks.errors), the ticks go on."""
+    from fleetd.runtime.daemon import Daemon
+
+    calls: list[tuple[int, bool]] = []
+
+    class Broken:
+        def tick(self, line, status=None, encoded=None, sensed=None):
+            calls.append((line["tick"], status is not None))
+            raise OSError("no space left on device")
+
+        def close(self):
+            pass
+
+    s = loopback.client()
+    d = Daemon(CONFIG, s, record=tmp_path / "rec.jsonl", sinks=[Broken()])
+    try:
+        lines = [d.tick() for _ in range(12)]
+    finally:
+        d.close()
+        s.close()
+    assert [ln["tick"] for ln in lines] == list(range(12))
+    assert d.counters["tick_errors"] == 0
+    assert d.sinks.errors == 12 and not d.sinks.healthy
+    assert "no space left" in (d.sinks.last_error or "")
+    assert [k for k, _ in calls] == list(range(12))
+    assert [k for k, has_status in calls if has_status] == [0, 10]  # the status at 5 Hz
+    assert len(read_record(tmp_path / "rec.jsonl").ticks) == 12  # the record sink still writes
