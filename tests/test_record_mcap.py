@@ -221,3 +221,39 @@ def test_not_a_record_is_a_clean_error(tmp_path: Path) -> None:
     junk.write_bytes(b"not an mcap file at all")
     with pytest.raises(FleetError, match=r"junk\.mcap"):
         read_record(junk)
+
+
+def _logs(path: Path) -> list[tuple[int, str]]:
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(d.level, d.message) for _s, _c, _m, d in
+                reader.iter_decoded_messages(topics=[C.LOG])]
+
+
+def test_the_log_has_stage_changes_rejections_faults_and_estops(sim_records, tmp_path) -> None:
+    """/fleet/log: every stage change of the run, and the events a status reports."""
+    _jsonl, mcap, _ticks = sim_records
+    stages = [m for _lv, m in _logs(mcap) if m.startswith("stage")]
+    assert [s.split(":")[0] for s in stages] == [
+        "stage S1", "stage S1 -> S2", "stage S2 -> ARRIVED"]
+    path = tmp_path / "events.mcap"
+    sink = FoxgloveSink(CONFIG, mcap=path, source="test")
+    robots = {r: {"problem": None} for r in CONFIG.robot_ids()}
+    base = {"stage": "IDLE", "estop": False, "last_rejected": None, "robots": robots}
+    bad = {**robots, "r2": {"problem": "robot r2: drive fault: overcurrent"}}
+    statuses = [
+        base,
+        {**base, "last_rejected": {"t": 5.0, "reason": "goal (99, 0) is outside the workspace"}},
+        {**base, "robots": bad, "stage": "HOLD"},
+        {**base, "stage": "STOPPED", "estop": True},
+    ]
+    for k, st in enumerate(statuses):
+        sink.tick({"t": float(k), "stage": st["stage"], "reason": "why", "poses": None}, st)
+    sink.close()
+    msgs = [m for _lv, m in _logs(path)]
+    assert "goal rejected: goal (99, 0) is outside the workspace" in msgs
+    assert "robot r2: drive fault: overcurrent" in msgs  # the robot named once
+    assert "robot r2: healthy again" in msgs
+    assert "E-STOP latched" in msgs
+    levels = dict((m, lv) for lv, m in _logs(path))
+    assert levels["E-STOP latched"] == 4  # foxglove.Log ERROR

@@ -298,7 +298,8 @@ class FoxgloveSink:
         stage = data.get("stage")
         if stage != prev.get("stage"):
             level = LogLevel.Warning if stage in ("HOLD", "STOPPED") else LogLevel.Info
-            self._log(level, f"stage {prev.get('stage')} -> {stage}: {data.get('reason')}", t, ns)
+            change = stage if "stage" not in prev else f"{prev['stage']} -> {stage}"
+            self._log(level, f"stage {change}: {data.get('reason')}", t, ns)
             prev["stage"] = stage
         if status is None:
             return
@@ -316,7 +317,10 @@ class FoxgloveSink:
                 problem = r.get("problem") if isinstance(r, dict) else None
                 if problem != problems.get(rid):
                     if problem:
-                        self._log(LogLevel.Error, f"robot {rid}: {problem}", t, ns)
+                        text = str(problem)
+                        if not text.startswith(f"robot {rid}"):
+                            text = f"robot {rid}: {text}"
+                        self._log(LogLevel.Error, text, t, ns)
                     elif problems.get(rid):
                         self._log(LogLevel.Info, f"robot {rid}: healthy again", t, ns)
                     problems[rid] = problem
