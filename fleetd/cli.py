@@ -101,10 +101,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     live = None
     if args.foxglove:
-        from fleetd.view.foxglove import _foxglove, parse_hostport
+        from fleetd.view.foxglove import parse_hostport, require_foxglove
 
         live = parse_hostport(args.foxglove)  # bad input: exit 2 before anything starts
-        _foxglove()  # not installed: a clear error before anything starts
+        require_foxglove()  # not installed: a clear error before anything starts
     zc = with_zenoh_file(config.zenoh, args.zenoh_config)
     # the router may be starting at the same time: retry for a few seconds
     session = open_session_retry(

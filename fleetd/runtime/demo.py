@@ -271,10 +271,10 @@ class Demo:
             self.record_path = free_path(record) if mcap else Path(record)
         self.foxglove = foxglove
         if foxglove is not None:
-            from fleetd.view.foxglove import _foxglove, parse_hostport
+            from fleetd.view.foxglove import parse_hostport, require_foxglove
 
             parse_hostport(foxglove)  # bad input: exit 2 before anything starts
-            _foxglove()
+            require_foxglove()
         self._status: dict[str, Any] | None = None
         self._status_lock = threading.Lock()
         self._interrupted = threading.Event()

@@ -47,7 +47,8 @@ SCENE_FIELDS = (
 """The telemetry fields the scene, the transforms and the log read."""
 
 
-def _foxglove() -> Any:
+def require_foxglove() -> Any:
+    """Import foxglove-sdk, or raise a FleetError that says how to install it."""
     try:
         import foxglove
     except ImportError:
@@ -118,7 +119,7 @@ class FoxgloveSink:
         clock: Callable[[], float] = time.monotonic,
         overwrite: bool = False,
     ) -> None:
-        fg = _foxglove()
+        fg = require_foxglove()
         from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateChannel
 
         from fleetd.view.scene import SceneBuilder
