@@ -10,7 +10,7 @@ import pytest
 
 from fleetd.config import load_config
 from fleetd.errors import FleetError
-from fleetd.runtime.record import RecordWriter, jsonable, read_record
+from fleetd.runtime.record import RecordWriter, jsonable, open_record, read_record
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = load_config(ROOT / "config" / "square4.yaml")
@@ -124,19 +124,63 @@ def test_unwritable_path_is_a_fleet_error(tmp_path: Path) -> None:
         RecordWriter(blocker / "rec.jsonl", CONFIG)
 
 
-def test_a_second_writer_on_the_same_path_keeps_the_first_record(tmp_path: Path) -> None:
-    """A restarted daemon never truncates the last run's record: it is renamed aside, intact."""
-    path = tmp_path / "run.jsonl"
-    with RecordWriter(path, CONFIG, source="first") as rec:
-        rec.write_tick({"t": 0.0, "stage": "IDLE"})
-    assert rec.kept is None
-    with RecordWriter(path, CONFIG, source="second") as rec2:
-        rec2.write_tick({"t": 0.0, "stage": "S1"})
-    assert rec2.kept is not None and rec2.kept.parent == tmp_path
-    assert rec2.kept.name.startswith("run.") and rec2.kept.suffix == ".jsonl"
-    old, new = read_record(rec2.kept), read_record(path)
-    assert old.header["source"] == "first" and old.ticks[0]["stage"] == "IDLE"
-    assert new.header["source"] == "second" and new.ticks[0]["stage"] == "S1"
-    with RecordWriter(path, CONFIG, source="third"):
-        pass
-    assert len(list(tmp_path.glob("run.*.jsonl"))) == 2  # every earlier run kept
+def test_append_keeps_the_last_run_and_reads_the_new_one(tmp_path: Path) -> None:
+    """A restarted daemon appends (never truncates); read_record gives the last run."""
+    path = tmp_path / "rec.jsonl"
+    with RecordWriter(path, CONFIG, append=True) as rec:
+        for k in range(3):
+            rec.write_tick(_tick(k))
+    with path.open("a") as f:
+        f.write('{"t": 0.06, "stage": "S')  # the first daemon was killed mid-line
+    with RecordWriter(path, CONFIG, append=True) as rec:
+        rec.write_tick(_tick(7))
+    lines = path.read_text().splitlines()
+    assert len(lines) == 7  # header, 3 ticks, the torn line, header, 1 tick
+    back = read_record(path)
+    assert back.runs == 2 and not back.torn
+    assert [t["t"] for t in back.ticks] == [pytest.approx(0.14)]
+
+
+def test_open_record_chooses_the_format_by_the_extension(tmp_path: Path) -> None:
+    """.jsonl (and anything but .mcap) is the JSON-lines writer, appended to with keep."""
+    sink = open_record(tmp_path / "a.jsonl", CONFIG, source="daemon")
+    assert isinstance(sink, RecordWriter)
+    sink.tick(_tick(0))
+    sink.close()
+    again = open_record(tmp_path / "a.jsonl", CONFIG, source="daemon")
+    again.tick(_tick(1))
+    again.close()
+    assert read_record(tmp_path / "a.jsonl").runs == 2
+    fresh = open_record(tmp_path / "a.jsonl", CONFIG, source="sim", keep=False)
+    fresh.close()
+    assert read_record(tmp_path / "a.jsonl").runs == 1
+
+
+def test_a_failing_sink_never_stops_the_daemon(loopback, tmp_path: Path) -> None:
+    """Daemon(sinks=[...]): a sink that raises is counted (sinks.errors), the ticks go on."""
+    from fleetd.runtime.daemon import Daemon
+
+    calls: list[tuple[int, bool]] = []
+
+    class Broken:
+        def tick(self, line, status=None, encoded=None, sensed=None):
+            calls.append((line["tick"], status is not None))
+            raise OSError("no space left on device")
+
+        def close(self):
+            pass
+
+    s = loopback.client()
+    d = Daemon(CONFIG, s, record=tmp_path / "rec.jsonl", sinks=[Broken()])
+    try:
+        lines = [d.tick() for _ in range(12)]
+    finally:
+        d.close()
+        s.close()
+    assert [ln["tick"] for ln in lines] == list(range(12))
+    assert d.counters["tick_errors"] == 0
+    assert d.sinks.errors == 12 and not d.sinks.healthy
+    assert "no space left" in (d.sinks.last_error or "")
+    assert [k for k, _ in calls] == list(range(12))
+    assert [k for k, has_status in calls if has_status] == [0, 10]  # the status at 5 Hz
+    assert len(read_record(tmp_path / "rec.jsonl").ticks) == 12  # the record sink still writes

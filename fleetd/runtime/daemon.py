@@ -36,7 +36,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -53,7 +53,7 @@ from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.rate import RateTimer, percentile
-from fleetd.runtime.record import RecordWriter, encode_line, jsonable
+from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
 from fleetd.runtime.site import POSE_WILDCARD, OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
 from fleetd.safety import (
@@ -189,7 +189,10 @@ class Daemon:
         session: an open Zenoh session (the daemon declares and undeclares its own entities; the
             caller closes the session).
         controller: the controller (default ``fleetd.control.Controller(config)``).
-        record: a record path, or None.
+        record: a record path, or None (``.jsonl``: appended to; ``.mcap``: a new file,
+            :func:`~fleetd.runtime.record.open_record`).
+        sinks: more :class:`~fleetd.runtime.record.Sink` s given every tick (e.g. the Foxglove
+            server); their exceptions are counted in ``sinks.errors``, never raised.
         state_file: the state file path (default ``config.state_file``; None = no state file).
         notifier: the systemd notifier (default from ``$NOTIFY_SOCKET``).
         clock: monotonic clock [s].
@@ -211,6 +214,7 @@ class Daemon:
         notifier: Notifier | None = None,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
+        sinks: Sequence[Sink] | None = None,
     ) -> None:
         self.config = config
         self.session = session
@@ -232,9 +236,8 @@ class Daemon:
         self._fused: list[tuple[int, float] | None] = [None] * self.n  # (seq, t) fused last
         self._prediction_view: dict[str, Any] = {}
         self.notifier = notifier if notifier is not None else Notifier()
-        self.recorder = RecordWriter(record, config, source="daemon") if record else None
-        if self.recorder is not None and self.recorder.kept is not None:
-            log.warning("the previous record at %s was kept as %s", record, self.recorder.kept)
+        self.recorder = open_record(record, config, source="daemon") if record else None
+        self.sinks = Sinks([*([self.recorder] if self.recorder else []), *(sinks or [])])
         sf = state_file if state_file is not None else config.state_file
         self.state_file = StateFile(sf) if sf else None
 
@@ -256,7 +259,6 @@ class Daemon:
         self._obstacle_stats: dict[str, int] | None = None
         self.others = OtherTeams(config, clock)  # site.avoid_teams: the other teams' robots
         self._restart_note = ""
-        self._record_errors = 0
         self._pending_goal: tuple[bool, list[Pose] | None] | None = None
         self._confirms = 0
         self._last_rejected: dict[str, Any] | None = None
@@ -528,6 +530,7 @@ class Daemon:
             restart_note=self._restart_note,
         )
         self._obstacle_stats = None
+        tick_points: np.ndarray | None = None  # what the controller was given (the live view)
         if hold is not None:
             stage, reason = hold.stage, hold.reason
         else:
@@ -544,6 +547,7 @@ class Daemon:
                 if len(others):  # the other teams' robots, with their footprint
                     sensed = np.vstack([sensed, others])
                 points, ostats = self.obstacle_map.points(pred.poses, sensed)
+                tick_points = points
                 self._obstacle_stats = ostats.as_dict()
                 self.counters["obstacle_points_reduced"] += ostats.reduced
                 res = self.ctrl.step(pred.poses, goal=self._controller_goal(), obstacles=points)
@@ -575,7 +579,7 @@ class Daemon:
         self.stage, self.reason = stage, reason
         line = self._line(snap, res, stage, reason, u, wheels)
         line.update(self._prediction_fields(pred if res is not None else None, filtered))
-        self._emit(line)
+        self._emit(line, snap.obstacles if tick_points is None else tick_points)
         self.tick_count += 1
         return line
 
@@ -722,34 +726,28 @@ class Daemon:
             "stalled_s": None if res is None else res.stalled_s,
         }
 
-    def _emit(self, line: dict[str, Any]) -> None:
+    def _emit(self, line: dict[str, Any], sensed: Any = None) -> None:
         self._view = line
         text = encode_line(line)
-        self._write_record(text)
         self._telemetry_pub.put(text.encode())
+        status = None
         if self.tick_count % self._status_every == 0:
-            self._status_bytes = K.encode(self.build_status())
+            status = self.build_status()
+            self._status_bytes = K.encode(status)
             self._status_pub.put(self._status_bytes)
+        self.sinks.tick(line, status, text, sensed)  # record, live view: never raises
         self._save_state()
-
-    def _write_record(self, text: str) -> None:
-        """Write one record line; a record that cannot be written never stops the loop."""
-        if self.recorder is None:
-            return
-        try:
-            self.recorder.write_encoded(text)
-        except (OSError, FleetError) as exc:
-            self._record_errors += 1
-            self.counters["record_errors"] = self._record_errors
-            if self._record_errors == 1 or self._record_errors % 500 == 0:
-                log.error("record %s not written (%s): the loop goes on", self.recorder.path, exc)
 
     @property
     def record_state(self) -> str | None:
-        """None without a record, ``"ok"``, or ``"degraded"`` once a line was not written."""
-        if self.recorder is None:
+        """None without a record or live view, ``"ok"``, or ``"degraded"`` once a sink failed.
+
+        A record that cannot be written (disk full) or a broken viewer never stops the loop
+        (:class:`~fleetd.runtime.record.Sinks` catches and counts it); the status says so.
+        """
+        if not self.sinks:
             return None
-        return "degraded" if self._record_errors else "ok"
+        return "ok" if self.sinks.healthy else "degraded"
 
     # ------------------------------------------------------------------ status
     def build_status(self) -> dict[str, Any]:
@@ -764,6 +762,7 @@ class Daemon:
         herr = v.get("heading_error")
         with self._lock:
             last_rejected = None if self._last_rejected is None else dict(self._last_rejected)
+        self.counters["record_errors"] = self.sinks.errors
         loop = self.timer.stats()
         loop["step_us_p50"] = percentile(self._step_us, 50)
         loop["step_us_p99"] = percentile(self._step_us, 99)
@@ -787,6 +786,7 @@ class Daemon:
                 "estop": self.latch.estopped,
                 "restart_hold": self.latch.restart_hold,
                 "record": self.record_state,
+                "record_error": self.sinks.last_error,
                 "obstacle_points": self._obstacle_stats,
                 "site": {"teams": self.others.seen(), "dropped": self.others.dropped},
                 "robots": self.inputs.robots_status(),
@@ -904,7 +904,6 @@ class Daemon:
                 pub.undeclare()
             except Exception:
                 pass
-        if self.recorder is not None:
-            self.recorder.close()
+        self.sinks.close()
         self.notifier.close()
         log.info("fleetd stopped")

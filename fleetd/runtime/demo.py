@@ -71,6 +71,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default="per-robot",
         help="one fleet-driver process per robot (default), or all robots in one process",
     )
+    p.add_argument(
+        "--record",
+        metavar="FILE.jsonl|FILE.mcap",
+        help="the daemon's record (default <out>/record.jsonl; .mcap: MCAP with the live view's "
+        "channels)",
+    )
+    from fleetd.cli import add_foxglove
+
+    add_foxglove(p)
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -222,6 +231,9 @@ class Demo:
         stream: where the progress goes.
         drivers: ``per-robot`` (one ``fleet-driver`` process per robot) or ``one-process``
             (``fleet-driver --all``: every robot's driver in one process).
+        record: the daemon's record (None: ``<out>/record.jsonl``; ``.mcap``: MCAP, a free name).
+        foxglove: ``[HOST:]PORT`` of the daemon's live Foxglove server (``fleetd run
+            --foxglove``), or None.
 
     """
 
@@ -236,6 +248,8 @@ class Demo:
         plots: bool = True,
         stream: IO[str] | None = None,
         drivers: str = "per-robot",
+        record: str | Path | None = None,
+        foxglove: str | None = None,
     ) -> None:
         if drivers not in DRIVER_MODES:
             raise ConfigError(f"--drivers must be one of {list(DRIVER_MODES)}, got {drivers!r}")
@@ -264,6 +278,17 @@ class Demo:
         self.stream = stream if stream is not None else sys.stdout
         self.children: list[Child] = []
         self.record_path = self.out / "record.jsonl"
+        if record is not None:
+            from fleetd.runtime.record import free_path
+
+            mcap = str(record).lower().endswith(".mcap")
+            self.record_path = free_path(record) if mcap else Path(record)
+        self.foxglove = foxglove
+        if foxglove is not None:
+            from fleetd.view.foxglove import parse_hostport, require_foxglove
+
+            parse_hostport(foxglove)  # bad input: exit 2 before anything starts
+            require_foxglove()
         self._status: dict[str, Any] | None = None
         self._status_lock = threading.Lock()
         self._interrupted = threading.Event()
@@ -378,9 +403,12 @@ class Demo:
                         str(self.out / f"driver-{rid}.jsonl"),
                     ),
                 )
+            live = ["--foxglove", self.foxglove] if self.foxglove else []
             self._spawn(
                 "daemon",
-                python_cmd("fleetd", "run", "--config", cfg, "--record", str(self.record_path)),
+                python_cmd(
+                    "fleetd", "run", "--config", cfg, "--record", str(self.record_path), *live
+                ),
             )
             session = self._open_session()
             code = self._drive(session)
@@ -525,5 +553,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         out=args.out,
         plots=not args.no_plots,
         drivers=args.drivers,
+        record=args.record,
+        foxglove=args.foxglove,
     )
     return demo.run()
