@@ -87,7 +87,7 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
         "tick": {"type": "integer", "description": "tick number from 0"},
         "seq": {"type": "integer", "description": "tick number from 0"},
         "stage": {"type": "string", "description": "IDLE, S1, S2, WAIT_CONFIRM, ARRIVED, "
-                  "HOLD or STOPPED"},
+                  "HOLD, STOPPED or FAULT"},
         "reason": {"type": ["string", "null"], "description": "why the fleet is (not) moving"},
         "poses": _arr("[[x [m], y [m], theta [rad]], ...] per robot, formation order"),
         "u": _arr("[[v [m/s], omega [rad/s]], ...] the commands sent"),
@@ -104,6 +104,9 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
         "distance_to_goal": _num("centroid to the final goal [m]"),
         "obstacles": {"type": ["integer", "null"], "description": "obstacle points given to "
                       "the controller"},
+        "obstacle_points": {"type": ["object", "null"], "description": "{sensed, known, kept, "
+                            "reduced}: the drivers' points, the configured obstacles' points, "
+                            "those given to the controller, those dropped by the reduction"},
         "pose_age_ms": _arr("age of each robot's pose [ms]"),
         "step_us": _num("Controller.step time [us]"),
         "tick_us": _num("the tick's work up to the commands sent [us]"),
