@@ -134,6 +134,18 @@ class CanConfig(_Model):
     eds: str | None = None
     """EDS/DCF file of the drives; None = the built-in CiA 402 dictionary
     (``drivers/devices/cia402_od.py``)."""
+    host_node_id: Annotated[int, Field(ge=1, le=127)] = 127
+    """CANopen node id of this host: its heartbeat goes out on COB-ID ``0x700 + host_node_id``
+    and each drive's consumer heartbeat 0x1016 watches it [-]."""
+    host_heartbeat_ms: Annotated[int, Field(gt=0, le=65535)] = 100
+    """Period of the host's heartbeat (NMT state OPERATIONAL) [ms]; at most half of
+    ``host_timeout_ms``, so that one lost frame does not stop the drives."""
+    host_timeout_ms: Annotated[int, Field(gt=0, le=65535)] = 300
+    """Consumer heartbeat time written to each drive's 0x1016:01: a drive that hears no host
+    heartbeat for this long quick-stops by itself (0x6007 = 3) [ms]."""
+    require_drive_watchdog: bool = True
+    """A drive that refuses 0x1016 / 0x6007 (or reads back another value) fails the start-up;
+    false = start anyway with a loud warning and a standing ``state.warnings`` entry."""
 
 
 class SerialConfig(_Model):

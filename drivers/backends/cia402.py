@@ -6,17 +6,27 @@ PCAN_USBBUS1``), node ids ``can.node_left`` / ``can.node_right``. ``--simulate``
 simulated drives (:mod:`drivers.devices.cia402_sim`) in the driver process on a private
 ``virtual`` channel.
 
-Start-up (:meth:`Cia402Backend.open`, for each drive):
+Start-up (:meth:`Cia402Backend.open`): the host's own heartbeat starts (COB-ID ``0x700 +
+can.host_node_id``, one byte 0x05 = OPERATIONAL, every ``can.host_heartbeat_ms``), then for
+each drive:
 
 1. NMT PRE-OPERATIONAL; heartbeat producer 0x1017 = ``can.heartbeat_period_ms`` by SDO (a node
    that does not answer is a :class:`~fleetd.errors.DriverError` naming it);
-2. PDOs by SDO: RPDO1 (``0x200 + id``) = target velocity 0x60FF; TPDO1 (``0x180 + id``) =
+2. the drive's watchdog of the host: consumer heartbeat time 0x1016:01 = ``(host_node_id << 16)
+   | host_timeout_ms`` (CiA 301), abort connection option code 0x6007 = 3 (quick stop), both
+   read back (and 0x1016:00 must be >= 1). Refused or read back different: a DriverError naming
+   the object and what came back, or with ``can.require_drive_watchdog: false`` a logged
+   warning and a standing entry of ``status().warnings``;
+3. PDOs by SDO: RPDO1 (``0x200 + id``) = target velocity 0x60FF; TPDO1 (``0x180 + id``) =
    statusword 0x6041 + velocity actual 0x606C; TPDO2 (``0x280 + id``) = position actual 0x6064;
    synchronous (type 1) when ``can.sync_period_ms`` > 0, else asynchronous (type 255) with an
    event timer of ``can.pdo_period_ms``;
-3. modes of operation 0x6060 = 3 (profile velocity), target velocity 0;
-4. NMT OPERATIONAL, confirmed by the drive's heartbeat;
-5. the 402 state machine: fault reset (0x80) if in FAULT, then 0x06 -> READY TO SWITCH ON,
+4. max profile velocity 0x607F = the robot's largest wheel speed ``max(|wheel_speed_max|,
+   |wheel_speed_min|)`` in drive units (rounded up), read back; modes of operation 0x6060 = 3
+   (profile velocity), confirmed by 0x6061 (modes of operation display) within
+   ``can.state_timeout_ms``; target velocity 0;
+5. NMT OPERATIONAL, confirmed by the drive's heartbeat;
+6. the 402 state machine: fault reset (0x80) if in FAULT, then 0x06 -> READY TO SWITCH ON,
    0x07 -> SWITCHED ON, 0x0F -> OPERATION ENABLED, each within ``can.state_timeout_ms``.
 
 Then SYNC is produced every ``can.sync_period_ms`` if configured. Each
@@ -28,11 +38,20 @@ Units: wheel ``omega`` [rad/s] <-> drive velocity [drive units]:
 position actual [counts] -> wheel angle ``sign * counts / (counts_per_rev * gear_ratio) * 2 pi``
 [rad], unwrapped across int32 roll-over and counted from 0 at the first sample.
 
-Faults (latched): a statusword with the fault bit, an EMCY (other than "error reset"), a
+Faults (latched): a statusword with the fault bit or in any 402 state other than OPERATION
+ENABLED (QUICK STOP ACTIVE after the drive's own watchdog fired, SWITCH ON DISABLED, NOT READY
+TO SWITCH ON, ...; the reason names the state), an EMCY (other than "error reset"), a
 heartbeat older than ``can.heartbeat_timeout_ms``, a drive leaving NMT OPERATIONAL, a failed
 CAN send. On the fault both drives get target velocity 0 at once (from the receiving thread),
 every later command is sent as 0, and :meth:`Cia402Backend.clear_fault` must succeed (fault
-reset, start-up again, both drives OPERATION ENABLED) before the robot moves again.
+reset, start-up again, both drives OPERATION ENABLED) before the robot moves again. The check
+of the latch and the send of a command are one step under the backend's lock, so the zero of
+a fault latched by the receiving thread is always the last target on the bus.
+
+After the process is gone: :meth:`Cia402Backend.zero` (``fleet-driver --zero``) opens the bus
+without the start-up and sends each drive target 0, quick stop, disable voltage. While nothing
+runs at all (host power loss, a hung process), the drives' own watchdog (0x1016 / 0x6007)
+quick-stops them ``can.host_timeout_ms`` after the last host heartbeat.
 """
 
 from __future__ import annotations
@@ -64,7 +83,8 @@ NMT_OPERATIONAL = 5
 _NMT_NAMES = {0: "BOOT-UP", 4: "STOPPED", 5: "OPERATIONAL", 127: "PRE-OPERATIONAL"}
 _I32 = (-(1 << 31), (1 << 31) - 1)
 SIMULATED_HEARTBEAT_TIMEOUT_S = 2.0
-"""With ``simulate``, the heartbeat timeout is at least this long [s]."""
+"""With ``simulate``, the heartbeat timeout and the drives' host timeout are at least this
+long [s]."""
 NOTIFIER_CYCLE_S = 0.05
 """Wake-up period of canopen's receive thread, which bounds how long ``close()`` takes [s]."""
 POLL_S = 0.003
@@ -133,12 +153,22 @@ def check_can_settings(settings: CanConfig, where: str) -> None:
     """Cross-field checks of a merged ``can`` section.
 
     Raises:
-        ConfigError: equal node ids, or a heartbeat period not shorter than its timeout.
+        ConfigError: equal node ids (drives or host), a heartbeat period not shorter than its
+            timeout, or a host heartbeat period more than half of ``host_timeout_ms``.
 
     """
     if settings.node_left == settings.node_right:
         raise ConfigError(
             f"{where}: can.node_left and can.node_right are both {settings.node_left}"
+        )
+    if settings.host_node_id in (settings.node_left, settings.node_right):
+        raise ConfigError(
+            f"{where}: can.host_node_id ({settings.host_node_id}) is also a drive's node id"
+        )
+    if 2 * settings.host_heartbeat_ms > settings.host_timeout_ms:
+        raise ConfigError(
+            f"{where}: can.host_heartbeat_ms ({settings.host_heartbeat_ms}) must be at most "
+            f"half of can.host_timeout_ms ({settings.host_timeout_ms})"
         )
     if settings.heartbeat_period_ms >= settings.heartbeat_timeout_ms:
         raise ConfigError(
@@ -181,8 +211,15 @@ class Cia402Backend(MotorBackend):
         self._fault: str | None = None
         self._armed = False
         self._hb_timeout = s.heartbeat_timeout_ms / 1000.0
+        self.host_timeout_ms = s.host_timeout_ms
+        """Consumer heartbeat time written to the drives' 0x1016:01 [ms]."""
         if self.simulate:  # the drives share this process: ride out scheduling stalls
             self._hb_timeout = max(self._hb_timeout, SIMULATED_HEARTBEAT_TIMEOUT_S)
+            self.host_timeout_ms = max(
+                self.host_timeout_ms, round(1000 * SIMULATED_HEARTBEAT_TIMEOUT_S)
+            )
+        self._host_heartbeat: Any = None  # canopen PeriodicMessageTask
+        self._warnings: list[str] = []
         self._state_timeout = s.state_timeout_ms / 1000.0
         self._counters: dict[str, int] = {
             "rpdo_tx": 0,
@@ -215,21 +252,16 @@ class Cia402Backend(MotorBackend):
             ) from None
         self.network = net
         try:
-            for side, node_id, sign in (
-                ("left", s.node_left, s.sign_left),
-                ("right", s.node_right, s.sign_right),
-            ):
-                obj = s.eds if s.eds else od402.make_od(node_id)
-                node = canopen.RemoteNode(node_id, obj)
-                net.add_node(node)
-                wheel = _Wheel(side, node_id, sign, node)
-                self._wheels.append(wheel)
+            self._add_wheels(net)
+            for wheel in self._wheels:
                 self._subscribe(wheel)
+            self._start_host_heartbeat()
             for wheel in self._wheels:
                 self._bring_up(wheel)
             if s.sync_period_ms > 0:
                 net.sync.start(s.sync_period_ms / 1000.0)
         except Exception:
+            self._stop_host_heartbeat()
             self._shutdown_network()
             self._stop_sims()
             self._wheels.clear()
@@ -238,12 +270,15 @@ class Cia402Backend(MotorBackend):
             self._armed = True
 
     def _set_internal(self, left: float, right: float) -> None:
-        self._check(time.monotonic())
+        # One step under the lock: a fault latched by the notifier thread (which takes the
+        # lock to latch and to send its zeros) lands either before the check (then these
+        # targets are zeros) or after the sends (then its zeros follow them on the bus).
         with self._lock:
+            self._check(time.monotonic())
             if self._fault is not None:
                 left, right = 0.0, 0.0
-        for wheel, omega in zip(self._wheels, (left, right), strict=True):
-            self._send_target(wheel, self.units.to_drive_velocity(omega, wheel.sign))
+            for wheel, omega in zip(self._wheels, (left, right), strict=True):
+                self._send_target(wheel, self.units.to_drive_velocity(omega, wheel.sign))
 
     def _read_internal(self) -> WheelFeedback | None:
         self._check(time.monotonic())
@@ -280,6 +315,7 @@ class Cia402Backend(MotorBackend):
                         wheel.node.sdo[od402.CONTROLWORD].raw = od402.CW_SHUTDOWN
                     except Exception as exc:
                         log.debug("%s: shutdown controlword failed: %s", wheel.name, exc)
+        self._stop_host_heartbeat()
         self._shutdown_network()
         self._stop_sims()
 
@@ -289,10 +325,16 @@ class Cia402Backend(MotorBackend):
         self._check(time.monotonic())
 
     def status(self) -> BackendStatus:
-        """Latched fault (None when healthy) and counters."""
+        """Latched fault (None when healthy), counters and standing warnings.
+
+        A warning stands while a drive runs without its host watchdog (with
+        ``can.require_drive_watchdog: false``).
+        """
         self._check(time.monotonic())
         with self._lock:
-            return BackendStatus(fault=self._fault, counters=dict(self._counters))
+            return BackendStatus(
+                fault=self._fault, counters=dict(self._counters), warnings=list(self._warnings)
+            )
 
     def clear_fault(self) -> bool:
         """Fault-reset and start both drives again; True when both are OPERATION ENABLED."""
@@ -325,6 +367,72 @@ class Cia402Backend(MotorBackend):
         with self._lock:
             return self._fault is None
 
+    def zero(self) -> str:
+        """Stop the drives without the start-up (``fleet-driver --zero``, after the driver died).
+
+        Opens the bus, and for each drive: RPDO1 target 0, then by SDO target velocity 0x60FF =
+        0, controlword quick stop (0x02), a wait of up to ``can.state_timeout_ms`` for the
+        velocity actual 0x606C to reach 0, controlword disable voltage (0x00). Nothing is
+        enabled, no heartbeat is produced. Returns one summary line.
+
+        Raises:
+            DriverError: the bus cannot be opened or a drive does not answer (naming it; the
+                other drive was still stopped).
+
+        """
+        s = self.settings
+        if self.simulate:
+            self.sim_drives = [
+                Cia402Drive(
+                    s.channel, node_id, velocity_units_per_count=s.velocity_units_per_count
+                ).start()
+                for node_id in (s.node_left, s.node_right)
+            ]
+        net = canopen.Network()
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        try:
+            net.connect(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
+        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            self._stop_sims()
+            raise DriverError(
+                f"cannot open CAN bus {s.interface}:{s.channel} at {s.bitrate} bit/s: {exc}"
+            ) from None
+        self.network = net
+        done: list[str] = []
+        failed: list[str] = []
+        try:
+            self._add_wheels(net)
+            for wheel in self._wheels:  # the fast path first: both targets 0 by RPDO
+                self._send_target(wheel, 0)
+            for wheel in self._wheels:
+                try:
+                    done.append(self._zero_drive(wheel))
+                except DriverError as exc:
+                    failed.append(str(exc))
+        finally:
+            self._shutdown_network()
+            self._stop_sims()
+            self._wheels.clear()
+        if failed:
+            raise DriverError("; ".join(failed + done))
+        return "; ".join(done)
+
+    def _zero_drive(self, wheel: _Wheel) -> str:
+        first = self._read_state(wheel)
+        self._sdo_raw_write(wheel, od402.TARGET_VELOCITY, 0, "<i", 0)
+        self._sdo_raw_write(wheel, od402.CONTROLWORD, 0, "<H", od402.CW_QUICK_STOP)
+        deadline = time.monotonic() + self._state_timeout
+        velocity = self._sdo_raw_read(wheel, od402.VELOCITY_ACTUAL, 0, "<i")
+        while velocity != 0 and time.monotonic() < deadline:
+            time.sleep(POLL_S)
+            velocity = self._sdo_raw_read(wheel, od402.VELOCITY_ACTUAL, 0, "<i")
+        stopping = self._read_state(wheel)
+        self._sdo_raw_write(wheel, od402.CONTROLWORD, 0, "<H", od402.CW_DISABLE_VOLTAGE)
+        last = self._read_state(wheel)
+        names = [st.name if st is not None else "unknown" for st in (first, stopping, last)]
+        moving = "" if velocity == 0 else f", still moving ({velocity} drive units)"
+        return f"{wheel.name}: {' -> '.join(names)}{moving}"
+
     # --- bring-up (driver thread, never from a bus callback) ----------------------------------
     def _sdo_write(self, wheel: _Wheel, index: int, value: int, subindex: int = 0) -> None:
         try:
@@ -336,6 +444,86 @@ class Cia402Backend(MotorBackend):
             raise DriverError(
                 f"{wheel.name}: SDO write 0x{index:04X}:{subindex:02X} = {value} failed: {exc}"
             ) from None
+
+    def _sdo_raw_write(self, wheel: _Wheel, index: int, sub: int, fmt: str, value: int) -> None:
+        try:
+            wheel.node.sdo.download(index, sub, struct.pack(fmt, value))
+        except Exception as exc:  # SdoAbortedError, SdoCommunicationError, CanError
+            raise DriverError(
+                f"{wheel.name}: SDO write 0x{index:04X}:{sub:02X} = {value} refused: {exc}"
+            ) from None
+
+    def _sdo_raw_read(self, wheel: _Wheel, index: int, sub: int, fmt: str) -> int:
+        try:
+            data = bytes(wheel.node.sdo.upload(index, sub))
+        except Exception as exc:
+            raise DriverError(
+                f"{wheel.name}: SDO read of 0x{index:04X}:{sub:02X} failed: {exc}"
+            ) from None
+        size = struct.calcsize(fmt)
+        if len(data) < size:  # a shorter answer of an unsigned value: zero-extend
+            data = data + bytes(size - len(data))
+        return int(struct.unpack_from(fmt, data)[0])
+
+    def _write_checked(self, wheel: _Wheel, index: int, sub: int, fmt: str, value: int) -> None:
+        """Write an object by SDO and read it back; DriverError naming it on a difference."""
+        self._sdo_raw_write(wheel, index, sub, fmt, value)
+        back = self._sdo_raw_read(wheel, index, sub, fmt)
+        if back != value:
+            raise DriverError(
+                f"{wheel.name}: 0x{index:04X}:{sub:02X} reads back {back} (0x{back:X}) after "
+                f"writing {value} (0x{value:X})"
+            )
+
+    def _configure_watchdog(self, wheel: _Wheel) -> None:
+        """0x1016:01 (consumer heartbeat of the host) and 0x6007 = quick stop, read back."""
+        s = self.settings
+        entry = (s.host_node_id << 16) | self.host_timeout_ms
+        try:
+            count = self._sdo_raw_read(wheel, od402.CONSUMER_HEARTBEAT, 0, "<B")
+            if count < 1:
+                raise DriverError(
+                    f"{wheel.name}: 0x1016:00 (consumer heartbeat entries) reads back {count}"
+                )
+            self._write_checked(wheel, od402.CONSUMER_HEARTBEAT, 1, "<I", entry)
+            self._write_checked(wheel, od402.ABORT_CONNECTION, 0, "<h", od402.ABORT_QUICK_STOP)
+        except DriverError as exc:
+            what = (
+                f"{exc} (the drive's watchdog of host node {s.host_node_id}: 0x1016:01 = "
+                f"0x{entry:08X}, 0x6007 = 3)"
+            )
+            if s.require_drive_watchdog:
+                raise DriverError(
+                    f"{what}; the drive would keep its last speed if this host went silent "
+                    "(can.require_drive_watchdog: false to run without it)"
+                ) from None
+            warning = f"{wheel.name}: no drive watchdog: {exc}"
+            log.warning(
+                "can backend %s: %s. THE DRIVE KEEPS ITS LAST SPEED IF THIS HOST GOES SILENT "
+                "(can.require_drive_watchdog is false)",
+                self.robot_id,
+                what,
+            )
+            with self._lock:
+                self._warnings = [w for w in self._warnings if not w.startswith(wheel.name + ":")]
+                self._warnings.append(warning)
+            return
+        with self._lock:
+            self._warnings = [w for w in self._warnings if not w.startswith(wheel.name + ":")]
+
+    def _wait_mode(self, wheel: _Wheel, mode: int) -> None:
+        """Wait for 0x6061 (modes of operation display) to show ``mode``."""
+        deadline = time.monotonic() + self._state_timeout
+        shown = self._sdo_raw_read(wheel, od402.MODES_DISPLAY, 0, "<b")
+        while shown != mode and time.monotonic() < deadline:
+            time.sleep(POLL_S)
+            shown = self._sdo_raw_read(wheel, od402.MODES_DISPLAY, 0, "<b")
+        if shown != mode:
+            raise DriverError(
+                f"{wheel.name}: 0x6061 (modes of operation display) is {shown} after writing "
+                f"0x6060 = {mode} (profile velocity), waited "
+                f"{self.settings.state_timeout_ms:.0f} ms"
+            )
 
     def _read_state(self, wheel: _Wheel) -> State | None:
         try:
@@ -442,8 +630,14 @@ class Cia402Backend(MotorBackend):
         except Exception as exc:
             raise DriverError(f"{wheel.name}: NMT command failed: {exc}") from None
         self._sdo_write(wheel, od402.HEARTBEAT_TIME, s.heartbeat_period_ms)
+        self._configure_watchdog(wheel)
         self._configure_pdos(wheel)
+        vmax = max(abs(self.params.wheel_speed_max), abs(self.params.wheel_speed_min))
+        limit = math.ceil(vmax * self.units.counts_per_rad * self.units.velocity_units_per_count)
+        limit = max(0, min(0xFFFFFFFF, limit))
+        self._write_checked(wheel, od402.MAX_PROFILE_VELOCITY, 0, "<I", limit)
         self._sdo_write(wheel, od402.MODES_OF_OPERATION, od402.PROFILE_VELOCITY_MODE)
+        self._wait_mode(wheel, od402.PROFILE_VELOCITY_MODE)
         self._sdo_write(wheel, od402.TARGET_VELOCITY, 0)
         since = time.monotonic()
         try:
@@ -469,6 +663,13 @@ class Cia402Backend(MotorBackend):
                 self._counters["tpdo_rx"] += 1
             if sw & od402.SW_FAULT:
                 self._latch(f"{wheel.name}: drive fault (statusword 0x{sw:04X})")
+                return
+            state = decode_state(sw)
+            if state != State.OPERATION_ENABLED:
+                name = state.name.replace("_", " ") if state is not None else "unknown state"
+                self._latch(
+                    f"{wheel.name}: {name} (statusword 0x{sw:04X}), not OPERATION ENABLED"
+                )
 
         def on_tpdo2(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) < 4:
@@ -504,15 +705,15 @@ class Cia402Backend(MotorBackend):
         wheel.node.emcy.add_callback(on_emcy)
 
     def _latch(self, reason: str) -> None:
-        """Latch a fault (if armed) and stop both wheels at once."""
+        """Latch a fault (if armed) and stop both wheels at once (under the lock).
+
+        See :meth:`_set_internal` for why the zeros are sent under the lock.
+        """
         with self._lock:
-            if not self._armed:
+            if not self._armed or self._fault is not None:
                 return
-            first = self._fault is None
-            if first:
-                self._fault = reason
-                self._counters["faults"] += 1
-        if first:
+            self._fault = reason
+            self._counters["faults"] += 1
             log.error("can backend %s: %s", self.robot_id, reason)
             for wheel in self._wheels:
                 self._send_target(wheel, 0)
@@ -547,6 +748,33 @@ class Cia402Backend(MotorBackend):
                     break
         if stale is not None:
             self._latch(stale)
+
+    # --- host heartbeat ------------------------------------------------------------------------
+    def _start_host_heartbeat(self) -> None:
+        assert self.network is not None
+        s = self.settings
+        self._host_heartbeat = self.network.send_periodic(
+            0x700 + s.host_node_id, bytes([NMT_OPERATIONAL]), s.host_heartbeat_ms / 1000.0
+        )
+
+    def _stop_host_heartbeat(self) -> None:
+        task, self._host_heartbeat = self._host_heartbeat, None
+        if task is not None:
+            try:
+                task.stop()
+            except Exception as exc:
+                log.debug("can backend: host heartbeat stop: %s", exc)
+
+    def _add_wheels(self, net: canopen.Network) -> None:
+        s = self.settings
+        for side, node_id, sign in (
+            ("left", s.node_left, s.sign_left),
+            ("right", s.node_right, s.sign_right),
+        ):
+            obj = s.eds if s.eds else od402.make_od(node_id)
+            node = canopen.RemoteNode(node_id, obj)
+            net.add_node(node)
+            self._wheels.append(_Wheel(side, node_id, sign, node))
 
     # --- teardown -----------------------------------------------------------------------------
     def _shutdown_network(self) -> None:

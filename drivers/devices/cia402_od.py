@@ -8,6 +8,8 @@ index  sub  name                           type  notes
 ====== ==== ============================== ===== ==================================
 0x1000 0    Device type                    u32   0x00020192 (CiA 402, servo drive)
 0x1001 0    Error register                 u8
+0x1016 0    Consumer heartbeat time: count u8    1
+0x1016 1    Consumer heartbeat time 1      u32   (node id << 16) | time [ms]; 0 = off
 0x1017 0    Producer heartbeat time        u16   [ms]
 0x1400+ 1-5 RPDO1-4 communication          rec   COB-ID, transmission type, ...
 0x1600+ 0-8 RPDO1-4 mapping                rec
@@ -16,10 +18,14 @@ index  sub  name                           type  notes
 0x603F 0    Error code                     u16
 0x6040 0    Controlword                    u16
 0x6041 0    Statusword                     u16
+0x6007 0    Abort connection option code   i16   reaction to a host heartbeat loss:
+                                                 0 none, 1 fault, 2 disable voltage,
+                                                 3 quick stop
 0x6060 0    Modes of operation             i8    3 = profile velocity
 0x6061 0    Modes of operation display     i8
 0x6064 0    Position actual value          i32   [counts]
 0x606C 0    Velocity actual value          i32   [drive velocity units]
+0x607F 0    Max profile velocity           u32   [drive velocity units]; bounds 0x60FF
 0x60FF 0    Target velocity                i32   [drive velocity units]
 0x6502 0    Supported drive modes          u32
 ====== ==== ============================== ===== ==================================
@@ -46,6 +52,13 @@ TARGET_VELOCITY = 0x60FF
 ERROR_CODE = 0x603F
 ERROR_REGISTER = 0x1001
 HEARTBEAT_TIME = 0x1017
+CONSUMER_HEARTBEAT = 0x1016
+ABORT_CONNECTION = 0x6007
+MAX_PROFILE_VELOCITY = 0x607F
+ABORT_QUICK_STOP = 3
+"""0x6007 value: quick stop on a connection (heartbeat) loss."""
+EMCY_HEARTBEAT = 0x8130
+"""EMCY code of a life guard / heartbeat consumer timeout (CiA 301)."""
 PROFILE_VELOCITY_MODE = 3
 
 CW_SHUTDOWN = 0x06
@@ -176,6 +189,14 @@ def make_od(node_id: int) -> od.ObjectDictionary:
     obj.add_object(_var("Device type", 0x1000, 0, od.UNSIGNED32, "ro", DEVICE_TYPE_402))
     obj.add_object(_var("Error register", ERROR_REGISTER, 0, od.UNSIGNED8, "ro", 0, True))
     obj.add_object(_var("Producer heartbeat time", HEARTBEAT_TIME, 0, od.UNSIGNED16, "rw", 100))
+    consumer = ODRecord("Consumer heartbeat time", CONSUMER_HEARTBEAT)
+    consumer.add_member(
+        _var("Highest sub-index supported", CONSUMER_HEARTBEAT, 0, od.UNSIGNED8, "const", 1)
+    )
+    consumer.add_member(
+        _var("Consumer heartbeat time 1", CONSUMER_HEARTBEAT, 1, od.UNSIGNED32, "rw", 0)
+    )
+    obj.add_object(consumer)
     _pdo_records(obj, 0x1400, 0x1600, "R", {0: (0x200 + node_id, [(TARGET_VELOCITY, 0, 32)])})
     _pdo_records(
         obj,
@@ -200,10 +221,16 @@ def make_od(node_id: int) -> od.ObjectDictionary:
             True,
         )
     )
+    obj.add_object(
+        _var("Abort connection option code", ABORT_CONNECTION, 0, od.INTEGER16, "rw", 1)
+    )
     obj.add_object(_var("Modes of operation", MODES_OF_OPERATION, 0, od.INTEGER8, "rw", 0, True))
     obj.add_object(_var("Modes of operation display", MODES_DISPLAY, 0, od.INTEGER8, "ro", 0, True))
     obj.add_object(_var("Position actual value", POSITION_ACTUAL, 0, od.INTEGER32, "ro", 0, True))
     obj.add_object(_var("Velocity actual value", VELOCITY_ACTUAL, 0, od.INTEGER32, "ro", 0, True))
+    obj.add_object(
+        _var("Max profile velocity", MAX_PROFILE_VELOCITY, 0, od.UNSIGNED32, "rw", 0x7FFFFFFF)
+    )
     obj.add_object(_var("Target velocity", TARGET_VELOCITY, 0, od.INTEGER32, "rw", 0, True))
     obj.add_object(
         _var(

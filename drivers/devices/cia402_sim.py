@@ -15,9 +15,13 @@ buses of one process by channel name), on its own :class:`canopen.Network`, and 
 - **The 402 state machine** on controlword writes (SDO or RPDO): SWITCH ON DISABLED -> 0x06 ->
   READY TO SWITCH ON -> 0x07 -> SWITCHED ON -> 0x0F -> OPERATION ENABLED, 0x02 quick stop, 0x00
   disable voltage, a rising edge of bit 7 resets a fault.
+- **Host watchdog** (CiA 301 consumer heartbeat): once 0x1016:01 = ``(node << 16) | ms`` is
+  set and a first heartbeat of that node has arrived, a gap longer than ``ms`` sends EMCY
+  0x8130 and applies 0x6007 (0 none, 1 FAULT, 2 disable voltage, 3 quick stop, the default of
+  the backend); monitoring starts again with the next heartbeat. ``watchdog_trips`` counts.
 - **Motion**: only in OPERATION ENABLED with 0x6060 = 3 (profile velocity) does the velocity
-  actual (0x606C) follow the target velocity (0x60FF), with first-order dynamics (``tau`` [s]);
-  otherwise it decays to 0. Position actual (0x6064) [counts] integrates
+  actual (0x606C) follow the target velocity (0x60FF, bounded by 0x607F), with first-order
+  dynamics (``tau`` [s]); otherwise it decays to 0. Position actual (0x6064) [counts] integrates
   ``velocity / velocity_units_per_count``.
 
 Faults to inject: :meth:`Cia402Drive.inject_fault` (statusword fault bit, EMCY, error code; a
@@ -114,7 +118,14 @@ class Cia402Drive:
         self._state_changed = False
         self.received_targets: deque[int] = deque(maxlen=10000)
         """Target velocities received by RPDO, in drive units, newest last."""
-        self.counters: dict[str, int] = {"rpdo": 0, "tpdo": 0, "sync": 0, "emcy": 0}
+        self.counters: dict[str, int] = {
+            "rpdo": 0,
+            "tpdo": 0,
+            "sync": 0,
+            "emcy": 0,
+            "watchdog_trips": 0,
+        }
+        self._host_hb_t: float | None = None  # last heartbeat of the watched node [s]
         self.network: canopen.Network | None = None
         self.node: canopen.LocalNode | None = None
         self._thread: threading.Thread | None = None
@@ -138,6 +149,9 @@ class Cia402Drive:
         net.subscribe(0x80, self._on_sync)
         for n in range(4):
             net.subscribe(0x200 + 0x100 * n + self.node_id, self._on_rpdo)
+        for other in range(1, 128):
+            if other != self.node_id:
+                net.subscribe(0x700 + other, self._on_heartbeat)
         node.add_write_callback(self._on_write)
         self.network, self.node = net, node
         self._boot()
@@ -243,6 +257,7 @@ class Cia402Drive:
         assert self.node is not None and self.network is not None
         with self._lock:
             self._set_state(State.SWITCH_ON_DISABLED)
+            self._host_hb_t = None
             self._store(od402.POSITION_ACTUAL, _wrap32(self._position))
             self.node.nmt.stop_heartbeat()
             self.node.nmt.state = "RESET"  # INITIALISING: sends the boot-up message
@@ -279,6 +294,45 @@ class Cia402Drive:
         if self._silent or self.node is None:
             return
         self.node.sdo.on_request(can_id, data, timestamp)
+
+    def _consumer(self) -> tuple[int, float]:
+        """The watched node id and its heartbeat timeout [s] (0, 0 when off)."""
+        entry = self.value(od402.CONSUMER_HEARTBEAT, 1)
+        node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+        return (node, ms / 1000.0) if node and ms else (0, 0.0)
+
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        with self._lock:
+            if self.node is None:
+                return
+            node, _ = self._consumer()
+            if node and can_id == 0x700 + node:
+                self._host_hb_t = time.monotonic()
+
+    def _watch_host(self, now: float) -> None:
+        """Apply 0x6007 when the watched heartbeat is overdue (lock held)."""
+        node, timeout = self._consumer()
+        if not node or self._host_hb_t is None or now - self._host_hb_t <= timeout:
+            return
+        self._host_hb_t = None  # monitoring restarts with the next heartbeat
+        self.counters["watchdog_trips"] += 1
+        action = self.value(od402.ABORT_CONNECTION)
+        s = self._state
+        if action == 1:
+            self._fault_code = od402.EMCY_HEARTBEAT
+            self._enter_fault()
+            return
+        self._emcy(od402.EMCY_HEARTBEAT, 0x10)  # communication error
+        if action == 2 or (action == 3 and s != State.OPERATION_ENABLED):
+            if s in (
+                State.READY_TO_SWITCH_ON,
+                State.SWITCHED_ON,
+                State.OPERATION_ENABLED,
+                State.QUICK_STOP_ACTIVE,
+            ):
+                self._set_state(State.SWITCH_ON_DISABLED)
+        elif action == 3:
+            self._set_state(State.QUICK_STOP_ACTIVE)
 
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self._silent or self.node is None or len(data) < 2:
@@ -453,11 +507,14 @@ class Cia402Drive:
 
     def _step(self, dt: float, now: float) -> None:
         """Advance the motor by ``dt`` [s] and send due TPDOs (lock held)."""
+        self._watch_host(now)
         moving = (
             self._state == State.OPERATION_ENABLED
             and self.value(od402.MODES_OF_OPERATION) == od402.PROFILE_VELOCITY_MODE
         )
+        vmax = float(self.value(od402.MAX_PROFILE_VELOCITY))
         target = float(self.value(od402.TARGET_VELOCITY)) if moving else 0.0
+        target = max(-vmax, min(vmax, target))
         v0 = self._velocity
         self._velocity = target + (v0 - target) * math.exp(-dt / self.tau)
         self._position += 0.5 * (v0 + self._velocity) / self.vupc * dt
