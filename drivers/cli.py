@@ -7,10 +7,17 @@ Usage::
                  [--simulate] [--port PORT] [--channel CH] [--interface IF]        (can / serial)
                  [--pose-noise M] [--latency MS] [--loss PCT] [--seed N]
                  [--pose-latency MS]                                               (fake)
+    fleet-driver --config C --robot ID [--backend can|serial] [--simulate] ... --zero
 
 Exit codes: 0 after SIGINT/SIGTERM (wheels zeroed, backend and session closed, within 2 s);
 2 for a bad config, an unknown robot, a bad option or a backend that is not available (one-line
 error on stderr, nothing moved); 1 when the Zenoh session or the backend cannot be opened.
+
+``--zero`` (the systemd unit's ``ExecStopPost=``, after the driver process is gone): open the
+port / bus, command zero (CAN: each drive target 0, quick stop, disable voltage; serial: zero
+speed, acknowledged by the MCU) and exit 0 with one summary line on stdout, 1 when the device
+cannot be reached; no Zenoh session is opened. With the fake backend there is nothing to stop:
+exit 0 with a note.
 """
 
 from __future__ import annotations
@@ -75,6 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     fk.add_argument("--loss", type=float, metavar="PCT", help="commands lost at random [%%]")
     fk.add_argument("--seed", type=int, metavar="N", help="random seed of noise and loss")
     fk.add_argument("--pose-latency", type=float, metavar="MS", help="publish poses this late [ms]")
+    p.add_argument(
+        "--zero",
+        action="store_true",
+        help="stop the wheels and exit, without Zenoh (after the driver died: systemd "
+        "ExecStopPost=); CAN: target 0, quick stop, disable voltage",
+    )
     p.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     return p
 
@@ -109,6 +122,21 @@ def _one_line(exc: BaseException) -> str:
     return "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
 
 
+def run_zero(backend: Any, name: str) -> int:
+    """``--zero``: stop the device of ``backend`` once; return the exit code."""
+    zero = getattr(backend, "zero", None)
+    if zero is None:
+        print(f"fleet-driver: --zero: the {name} backend drives no hardware, nothing to stop")
+        return 0
+    try:
+        summary = zero()
+    except (FleetError, OSError) as exc:
+        print(f"fleet-driver: error: --zero: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    print(f"fleet-driver: --zero: {summary}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``fleet-driver``; return the process exit code."""
     args = build_parser().parse_args(argv)
@@ -137,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     except FleetError as exc:  # ConfigError, BackendUnavailable
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    if args.zero:  # a SIGTERM meanwhile only sets `stop`: the zeroing runs to its end
+        return run_zero(backend, backend_name)
 
     try:
         session = open_session_retry(

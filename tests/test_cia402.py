@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,6 +24,7 @@ import zenoh
 
 from drivers.backends.base import get_backend
 from drivers.backends.cia402 import Cia402Backend, DriveUnits
+from drivers.cli import main as driver_main
 from drivers.devices import cia402_od as od402
 from drivers.devices.cia402_od import State
 from drivers.devices.cia402_sim import Cia402Drive
@@ -30,6 +32,7 @@ from drivers.driver import Driver
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import ConfigError, DriverError
 from fleetd.runtime.keys import DriverStateMsg, Keys, PoseMsg, WheelsMsg, parse
+from tests.independent_drive import IndependentDrive
 from tests.zenoh_util import client_conf, free_port, router
 
 SQUARE4 = Path(__file__).resolve().parents[1] / "config" / "square4.yaml"
@@ -39,9 +42,14 @@ KEYS = Keys("demo")
 UNITS = {"counts_per_rev": 1000, "gear_ratio": 10, "velocity_units_per_count": 0.5}
 
 
+# The drives of these tests share the process with the backend: a generous host timeout rides
+# out scheduling stalls; the watchdog tests set the default (300 ms) explicitly.
+RELAXED = {"host_timeout_ms": 3000}
+
+
 def make_config(channel: str, **can_fields: Any) -> FleetConfig:
     data = yaml.safe_load(SQUARE4.read_text())
-    data["can"] = {"interface": "virtual", "channel": channel, **UNITS, **can_fields}
+    data["can"] = {"interface": "virtual", "channel": channel, **UNITS, **RELAXED, **can_fields}
     return parse_config(data)
 
 
@@ -352,6 +360,22 @@ def test_settings_merge_and_checks() -> None:
     data["robots"][2]["can"] = {"heartbeat_period_ms": 600}
     with pytest.raises(ConfigError, match="heartbeat_period_ms"):
         Cia402Backend(parse_config(data), 2)
+    data["robots"][2]["can"] = {"host_node_id": 6, "node_left": 5, "node_right": 6}
+    with pytest.raises(ConfigError, match=r"host_node_id \(6\) is also a drive"):
+        Cia402Backend(parse_config(data), 2)
+    data["robots"][2]["can"] = {"host_heartbeat_ms": 200, "host_timeout_ms": 300}
+    with pytest.raises(ConfigError, match=r"host_heartbeat_ms \(200\) must be at most half"):
+        Cia402Backend(parse_config(data), 2)
+    data["robots"][2]["can"] = {"host_node_id": 128}
+    with pytest.raises(ConfigError, match="host_node_id"):
+        parse_config(data)
+    defaults = Cia402Backend(parse_config(yaml.safe_load(SQUARE4.read_text())), 0).settings
+    assert (defaults.host_node_id, defaults.host_heartbeat_ms, defaults.host_timeout_ms) == (
+        127,
+        100,
+        300,
+    )
+    assert defaults.require_drive_watchdog is True
 
 
 def test_drive_units() -> None:
@@ -432,3 +456,269 @@ def test_zenoh_cmd_reaches_the_drives_and_a_fault_stops_the_robot() -> None:
             backend.close()
             op.close()
             s.close()
+
+
+# --- the drives' watchdog of the host (issue 11, point 3) -------------------------------------
+MAX_DRIVE_UNITS = math.ceil(6.0 * 795.7747)  # wheel_speed_max 6 rad/s of square4, UNITS
+
+
+@pytest.fixture
+def independent(channel: str) -> Iterator[list[IndependentDrive]]:
+    """Two drives written from CiA 301 / 402 (tests/independent_drive.py), nodes 1 and 2."""
+    ds = [IndependentDrive(channel, n).start() for n in (1, 2)]
+    try:
+        yield ds
+    finally:
+        for d in ds:
+            d.stop()
+
+
+def kill(backend: Cia402Backend) -> None:
+    """What kill -9 leaves on the bus: the host's frames (heartbeat included) just stop.
+
+    No zero, no controlword, no NMT: the bus goes away under the backend, and the backend
+    sends nothing afterwards (its later ``close()`` only releases threads).
+    """
+    net = backend.network
+    assert net is not None
+    backend.network = None
+    net.disconnect()  # stops the periodic host heartbeat with the bus
+
+
+def test_backend_configures_the_watchdog_0x607f_and_the_host_heartbeat(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """0x1016:01 = (127 << 16) | 300, 0x6007 = 3, 0x607F from wheel_speed_max; 0x77F = [05]."""
+    listener = can.Bus(interface="virtual", channel=channel)
+    b = Cia402Backend(make_config(channel, host_timeout_ms=300), 0)
+    try:
+        b.open()
+        for d in drives:
+            assert d.value(od402.CONSUMER_HEARTBEAT, 1) == (127 << 16) | 300
+            assert d.value(od402.ABORT_CONNECTION) == 3
+            assert d.value(od402.MAX_PROFILE_VELOCITY) == MAX_DRIVE_UNITS
+        beats: list[can.Message] = []
+        deadline = time.monotonic() + 5.0
+        while len(beats) < 3 and time.monotonic() < deadline:
+            msg = listener.recv(timeout=0.5)
+            if msg is not None and msg.arbitration_id == 0x77F:
+                beats.append(msg)
+        assert len(beats) == 3 and all(bytes(m.data) == b"\x05" for m in beats)
+        assert b.status().warnings == []
+    finally:
+        b.close()
+        listener.shutdown()
+
+
+def test_simulated_drive_quick_stops_when_the_host_goes_silent(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """The project's simulated drive implements 0x1016 / 0x6007: silence -> QUICK STOP."""
+    b = Cia402Backend(make_config(channel, host_timeout_ms=300), 0)
+    b.open()
+    try:
+        b.set_wheel_speeds(2.0, 2.0)
+        assert wait_until(lambda: abs(drives[0].velocity_actual) > 1000)
+        kill(b)
+        assert wait_until(lambda: all(d.state == State.QUICK_STOP_ACTIVE for d in drives))
+        assert wait_until(lambda: all(d.velocity_actual == 0 for d in drives))
+        assert all(d.counters["watchdog_trips"] == 1 for d in drives)
+        assert drives[0].target_velocity == 1592  # it stopped by itself, not by a zero
+    finally:
+        b.close()
+
+
+def test_independent_drive_stops_within_host_timeout_when_the_backend_goes_silent(
+    channel: str, independent: list[IndependentDrive]
+) -> None:
+    """Killed mid-motion: quick stop within host_timeout_ms + 100 ms of the last heartbeat.
+
+    Measured on the drive's own clock (last host heartbeat received -> velocity 0), with its
+    last target still non-zero (nobody sent a zero).
+    """
+    for d in independent:
+        d.od[(0x6085, 0)].value = 60_000  # quick stop deceleration: 1592 units in ~27 ms
+    b = Cia402Backend(make_config(channel, host_timeout_ms=300), 0)
+    b.open()
+    try:
+        assert [d.get(0x1016, 1) for d in independent] == [(127 << 16) | 300] * 2
+        assert [d.get(0x6007) for d in independent] == [3, 3]
+        assert [d.get(0x607F) for d in independent] == [MAX_DRIVE_UNITS] * 2
+        drive_for(b, 0.3, (2.0, 2.0))
+        assert wait_until(lambda: all(abs(d.velocity) == 1592 for d in independent))
+        kill(b)
+        assert wait_until(lambda: all(d.stopped_t is not None for d in independent), 5.0)
+        for d in independent:
+            assert d.trips and d.last_host_heartbeat_t is not None and d.stopped_t is not None
+            assert "QUICK_STOP_ACTIVE" in d.states()
+            assert d.velocity == 0.0 and d.targets[-1][1] != 0
+            reaction = d.stopped_t - d.last_host_heartbeat_t
+            assert 0.3 <= reaction <= 0.3 + 0.1, f"node {d.node_id}: stopped after {reaction}"
+    finally:
+        b.close()
+
+
+def test_a_drive_refusing_0x1016_fails_the_start_up(channel: str) -> None:
+    """A drive without 0x1016: start-up DriverError naming 0x1016 and the abort code."""
+    with IndependentDrive(channel, 1), IndependentDrive(channel, 2, refuse={0x1016}):
+        b = Cia402Backend(make_config(channel), 0)
+        with pytest.raises(DriverError, match=r"CAN node 2 \(right\).*0x1016:0.*refused|0x1016"):
+            b.open()
+        b.close()
+
+
+def test_a_drive_reading_back_another_0x6007_fails_the_start_up(channel: str) -> None:
+    """0x6007 acknowledged but not stored: DriverError naming 0x6007:00 and the value read."""
+    with IndependentDrive(channel, 1, ignore_writes={(0x6007, 0)}), IndependentDrive(channel, 2):
+        b = Cia402Backend(make_config(channel), 0)
+        with pytest.raises(DriverError, match=r"CAN node 1 \(left\): 0x6007:00 reads back 1 "):
+            b.open()
+        b.close()
+
+
+def test_without_required_watchdog_the_robot_starts_with_a_standing_warning(
+    channel: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """can.require_drive_watchdog: false -> starts, loud warning, status().warnings names it."""
+    with IndependentDrive(channel, 1), IndependentDrive(channel, 2, refuse={0x1016}) as right:
+        b = Cia402Backend(make_config(channel, require_drive_watchdog=False), 0)
+        try:
+            with caplog.at_level("WARNING"):
+                b.open()
+            st = b.status()
+            assert st.fault is None
+            assert len(st.warnings) == 1 and "CAN node 2 (right)" in st.warnings[0]
+            assert "0x1016" in st.warnings[0]
+            assert "KEEPS ITS LAST SPEED" in caplog.text
+            b.set_wheel_speeds(1.0, 1.0)
+            assert wait_until(lambda: right.get(0x60FF) == -796)
+        finally:
+            b.close()
+
+
+def test_mode_display_must_confirm_profile_velocity(channel: str) -> None:
+    """0x6061 stays 0 after 0x6060 = 3: DriverError naming 0x6061."""
+    with IndependentDrive(channel, 1, ignore_writes={(0x6060, 0)}), IndependentDrive(channel, 2):
+        b = Cia402Backend(make_config(channel, state_timeout_ms=100), 0)
+        with pytest.raises(DriverError, match=r"CAN node 1 \(left\): 0x6061 .* is 0"):
+            b.open()
+        b.close()
+
+
+@pytest.mark.parametrize(
+    ("controlword", "name"),
+    [(od402.CW_QUICK_STOP, "QUICK STOP ACTIVE"), (od402.CW_DISABLE_VOLTAGE, "SWITCH ON DISABLED")],
+)
+def test_a_drive_leaving_operation_enabled_is_a_latched_fault(
+    channel: str, independent: list[IndependentDrive], controlword: int, name: str
+) -> None:
+    """A drive that quick-stops or disables by itself while commanded: fault with the state."""
+    independent[0].od[(0x605A, 0)].value = 6  # quick stop option: stay in QUICK STOP ACTIVE
+    b = Cia402Backend(make_config(channel), 0)
+    b.open()
+    try:
+        b.set_wheel_speeds(1.0, 1.0)
+        independent[0].command(controlword)
+        assert wait_until(lambda: b.status().fault is not None)
+        fault = b.status().fault
+        assert fault is not None and f"CAN node 1 (left): {name}" in fault
+        b.set_wheel_speeds(1.0, 1.0)
+        assert wait_until(lambda: independent[1].get(0x60FF) == 0)
+        assert b.clear_fault()
+        b.set_wheel_speeds(1.0, 1.0)
+        assert wait_until(lambda: independent[0].get(0x60FF) == 796)
+    finally:
+        b.close()
+
+
+def test_a_fault_latched_between_check_and_send_leaves_zero_last_on_the_bus(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """A fault latched between a command's fault check and its send: 0 is last on the bus.
+
+    The notifier's latch is started while the command is past its check; the last target of
+    each drive on the bus must be its zero, never the stale command.
+    """
+    listener = can.Bus(interface="virtual", channel=channel)
+    b = Cia402Backend(make_config(channel), 0)
+    b.open()
+    original = b._send_target
+    injected: list[threading.Thread] = []
+
+    def send_target(wheel: Any, value: int) -> None:
+        if value != 0 and not injected and threading.current_thread() is threading.main_thread():
+            t = threading.Thread(target=b._latch, args=("injected fault",))
+            injected.append(t)
+            t.start()
+            t.join(timeout=0.3)  # the old code let the latch (and its zeros) finish here
+        original(wheel, value)
+
+    b._send_target = send_target  # type: ignore[method-assign]
+    try:
+        while listener.recv(timeout=0) is not None:
+            pass
+        b.set_wheel_speeds(2.0, 2.0)
+        injected[0].join(timeout=5.0)
+        assert b.status().fault == "injected fault"
+        time.sleep(0.1)
+        last: dict[int, int] = {}
+        while (msg := listener.recv(timeout=0)) is not None:
+            if msg.arbitration_id in (0x201, 0x202):
+                last[msg.arbitration_id] = struct.unpack("<i", bytes(msg.data))[0]
+        assert last == {0x201: 0, 0x202: 0}
+        assert drives[0].target_velocity == 0 and drives[1].target_velocity == 0
+    finally:
+        b.close()
+        listener.shutdown()
+
+
+# --- --zero after the process is gone (issue 11, point 5) -------------------------------------
+def write_config(tmp_path: Path, channel: str, **can_fields: Any) -> Path:
+    data = yaml.safe_load(SQUARE4.read_text())
+    data["can"] = {"interface": "virtual", "channel": channel, **UNITS, **can_fields}
+    path = tmp_path / "fleet.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_zero_quick_stops_and_disables_a_drive_left_running(
+    channel: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Drives without a watchdog keep their speed after a kill; --zero stops them.
+
+    fleet-driver --zero: quick stop reached, then SWITCH ON DISABLED, velocity 0, exit 0.
+    """
+    config = write_config(tmp_path, channel, require_drive_watchdog=False)
+    with (
+        IndependentDrive(channel, 1, refuse={0x1016}) as left,
+        IndependentDrive(channel, 2, refuse={0x1016}) as right,
+    ):
+        for d in (left, right):
+            d.od[(0x6085, 0)].value = 20_000  # ~80 ms ramp: --zero waits for the stop
+            d.od[(0x605A, 0)].value = 6  # stay in QUICK STOP ACTIVE: --zero disables
+        b = Cia402Backend(parse_config(yaml.safe_load(config.read_text())), 0)
+        b.open()
+        drive_for(b, 0.3, (2.0, 2.0))
+        kill(b)
+        b.close()
+        time.sleep(0.5)
+        assert left.state == "OPERATION_ENABLED" and abs(left.velocity) == 1592  # the hazard
+        argv = ["--config", str(config), "--robot", "r1", "--backend", "can", "--zero"]
+        assert driver_main(argv) == 0
+        out = capsys.readouterr().out
+        want = "OPERATION_ENABLED -> QUICK_STOP_ACTIVE -> SWITCH_ON_DISABLED"
+        assert f"CAN node 1 (left): {want}" in out and f"CAN node 2 (right): {want}" in out
+        for d in (left, right):
+            assert d.states()[-2:] == ["QUICK_STOP_ACTIVE", "SWITCH_ON_DISABLED"]
+            assert d.velocity == 0.0 and d.get(0x60FF) == 0
+
+
+def test_zero_without_drives_exits_1_naming_them(
+    channel: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--zero with nobody on the bus: exit 1, both nodes named on stderr."""
+    config = write_config(tmp_path, channel)
+    argv = ["--config", str(config), "--robot", "r1", "--backend", "can", "--zero"]
+    assert driver_main(argv) == 1
+    err = capsys.readouterr().err
+    assert "--zero" in err and "CAN node 1 (left)" in err and "CAN node 2 (right)" in err

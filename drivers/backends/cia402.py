@@ -667,9 +667,7 @@ class Cia402Backend(MotorBackend):
             state = decode_state(sw)
             if state != State.OPERATION_ENABLED:
                 name = state.name.replace("_", " ") if state is not None else "unknown state"
-                self._latch(
-                    f"{wheel.name}: {name} (statusword 0x{sw:04X}), not OPERATION ENABLED"
-                )
+                self._latch(f"{wheel.name}: {name} (statusword 0x{sw:04X}), not OPERATION ENABLED")
 
         def on_tpdo2(can_id: int, data: bytearray, timestamp: float) -> None:
             if len(data) < 4:

@@ -221,9 +221,7 @@ def make_od(node_id: int) -> od.ObjectDictionary:
             True,
         )
     )
-    obj.add_object(
-        _var("Abort connection option code", ABORT_CONNECTION, 0, od.INTEGER16, "rw", 1)
-    )
+    obj.add_object(_var("Abort connection option code", ABORT_CONNECTION, 0, od.INTEGER16, "rw", 1))
     obj.add_object(_var("Modes of operation", MODES_OF_OPERATION, 0, od.INTEGER8, "rw", 0, True))
     obj.add_object(_var("Modes of operation display", MODES_DISPLAY, 0, od.INTEGER8, "ro", 0, True))
     obj.add_object(_var("Position actual value", POSITION_ACTUAL, 0, od.INTEGER32, "ro", 0, True))
