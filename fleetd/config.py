@@ -166,6 +166,9 @@ class SerialConfig(_Model):
     speed asked for, rounded."""
     feedback_timeout_ms: Positive = 500.0
     """No wheel feedback (0x8200 / 0x8800) for this long -> fault [ms]."""
+    safety_hz: Positive = 10.0
+    """Requested rate of the MCU's safety system status (0x8010: e-stop, lockout, command
+    timeout flags) [Hz]; the e-stop shows in the driver's ``state.hardware_estop``."""
 
 
 class LocalizationConfig(_Model):

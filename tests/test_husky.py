@@ -113,13 +113,15 @@ def test_registered_as_serial() -> None:
 def test_open_subscribes_both_feedbacks_and_stops_the_wheels(
     husky: HuskyBackend, mcu: HuskyMcu
 ) -> None:
-    """open() sends 0x4200 and 0x4800 at feedback_hz (50) and a zero speed command."""
+    """open() sends 0x4200 and 0x4800 at feedback_hz (50), 0x4010 at safety_hz (10), zero."""
+    assert wait_until(lambda: speed_frames(mcu))  # open() returns on data, maybe before this
     got = {f.type: f for f in mcu.received}
     for req in (0x4200, 0x4800):
         assert got[req].encode() == hand_frame(req, b"\x32\x00", got[req].timestamp)
+    assert got[0x4010].encode() == hand_frame(0x4010, b"\x0a\x00", got[0x4010].timestamp)
     zero = speed_frames(mcu)[0]
     assert zero.payload == struct.pack("<hhhh", 0, 0, 500, 500)
-    assert mcu.subscriptions() == {0x8200: 50.0, 0x8800: 50.0}
+    assert mcu.subscriptions() == {0x8200: 50.0, 0x8800: 50.0, 0x8010: 10.0}
     assert husky.status().fault is None
 
 
@@ -218,14 +220,15 @@ def test_silent_mcu_faults_stops_and_clears_only_when_back(
 
 def test_mcu_reset_is_resubscribed(husky: HuskyBackend, mcu: HuskyMcu) -> None:
     """Subscriptions lost at the MCU (e.g. a reset) are requested again, before any fault."""
-    pump_for(husky, 0.2)  # both subscriptions in place and streaming
-    assert mcu.subscriptions() == {0x8200: 50.0, 0x8800: 50.0}
+    pump_for(husky, 0.2)  # the subscriptions in place and streaming
+    subs = {0x8200: 50.0, 0x8800: 50.0, 0x8010: 10.0}
+    assert mcu.subscriptions() == subs
     with mcu._lock:  # the MCU forgets its subscriptions, as after a power cycle
         mcu._subs.clear()
     pump_for(husky, 0.5)
-    assert mcu.subscriptions() == {0x8200: 50.0, 0x8800: 50.0}
+    assert mcu.subscriptions() == subs
     st = husky.status()
-    assert st.counters["resubscribes"] >= 2 and st.fault is None
+    assert st.counters["resubscribes"] >= 3 and st.fault is None
 
 
 def test_close_unsubscribes_and_zeroes() -> None:
@@ -394,3 +397,94 @@ def test_without_dither_each_frame_is_the_rounded_speed(husky: HuskyBackend, mcu
         husky.set_wheel_speeds(1.5, -1.5)
     assert wait_until(lambda: len(speed_frames(mcu)) >= 11)
     assert {f.payload for f in speed_frames(mcu)[1:11]} == {struct.pack("<hhhh", 25, -25, 500, 500)}
+
+
+# --- issue 11, point 4: NACKed speed commands, the MCU's own e-stop and timeout -------------
+def settle(backend: HuskyBackend) -> None:
+    """Pump until every frame sent so far (open()'s zero speed) is acknowledged."""
+    assert wait_until(lambda: (backend.step(0.0), not backend._pending)[1])
+
+
+def test_a_speed_command_refused_after_the_retries_is_a_latched_fault(
+    husky: HuskyBackend, mcu: HuskyMcu
+) -> None:
+    """NACK of 0x0200 on every try (1 + retries 3): latched fault; then only zeros; clearable."""
+    settle(husky)
+    mcu.nack_speeds(4)
+    husky.set_wheel_speeds(2.0, 2.0)
+    pump_for(husky, 0.3)
+    st = husky.status()
+    assert st.fault is not None
+    assert "refused the speed command 0x0200 after 3 resends: value out of range" in st.fault
+    assert st.counters["speed_nacks"] == 4
+    husky.set_wheel_speeds(2.0, 2.0)
+    pump_for(husky, 0.1)
+    assert speed_frames(mcu)[-1].payload[:4] == b"\x00\x00\x00\x00"
+    assert mcu.targets() == (0.0, 0.0)
+    assert husky.clear_fault()
+    husky.set_wheel_speeds(2.0, 2.0)
+    assert wait_until(lambda: mcu.targets() == (0.33, 0.33))
+
+
+def test_a_speed_command_refused_once_is_resent_not_a_fault(
+    husky: HuskyBackend, mcu: HuskyMcu
+) -> None:
+    """One NACK of 0x0200: the same frame is resent and accepted; no fault."""
+    settle(husky)
+    mcu.nack_speeds(1)
+    husky.set_wheel_speeds(2.0, 2.0)
+    pump_for(husky, 0.2)
+    st = husky.status()
+    assert st.fault is None and st.counters["speed_nacks"] == 1 and st.counters["resends"] >= 1
+    assert mcu.targets() == (0.33, 0.33)
+
+
+def test_the_mcu_estop_is_reported_as_the_backends_estop(
+    husky: HuskyBackend, mcu: HuskyMcu
+) -> None:
+    """E-stop pressed on the robot: status().estop names it, wheels stop; released: None."""
+    pump_for(husky, 0.2, (2.0, 2.0))
+    assert husky.status().estop is None
+    assert mcu.wheel_speeds()[0] > 0.2
+    mcu.press_estop()
+    assert wait_until(lambda: (husky.step(0.0), husky.status().estop)[1] is not None)
+    assert husky.status().estop == "Husky MCU: emergency stop (flags 0x0008)"
+    pump_for(husky, 0.3, (2.0, 2.0))
+    assert mcu.wheel_speeds() == pytest.approx((0.0, 0.0), abs=0.01)
+    assert husky.status().fault is None  # an e-stop is not a fault: releasing it is enough
+    mcu.release_estop()
+    assert wait_until(lambda: (husky.step(0.0), husky.status().estop)[1] is None)
+
+
+def test_the_mcu_command_timeout_is_a_standing_warning() -> None:
+    """No speed command for the MCU's timeout: flag 0x0001 -> warning; commands clear it."""
+    with HuskyMcu(command_timeout=0.2) as mcu:
+        b = HuskyBackend(CFG, 0, port=mcu.port)
+        b.open()
+        try:
+            pump_for(b, 0.5)  # the driver sends nothing (as if its loop were stuck)
+            assert any("command timeout (flags 0x0001)" in w for w in b.status().warnings)
+            pump_for(b, 0.3, (0.0, 0.0))
+            assert b.status().warnings == []
+        finally:
+            b.close()
+
+
+def test_zero_sends_an_acknowledged_zero_speed(mcu: HuskyMcu) -> None:
+    """zero() (fleet-driver --zero): a zero speed frame, acknowledged; the port is released."""
+    summary = HuskyBackend(CFG, 0, port=mcu.port).zero()
+    assert summary == f"Husky MCU on {mcu.port}: zero speed acknowledged"
+    assert speed_frames(mcu)[-1].payload[:4] == b"\x00\x00\x00\x00"
+
+
+def test_zero_without_an_mcu_is_a_clear_error() -> None:
+    """zero() on a port where nothing answers: DriverError naming the port."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        port = os.ttyname(slave)
+        with pytest.raises(DriverError, match=f"{port} did not acknowledge the zero speed"):
+            HuskyBackend(CFG, 0, port=port).zero()
+    finally:
+        os.close(master)
+        os.close(slave)

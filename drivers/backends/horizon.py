@@ -22,6 +22,10 @@ Payloads used by fleetd (reference: ``husky/husky``, ``husky_base/src/horizon_le
   [m/s x 100], left acceleration, right acceleration [m/s^2 x 100] (wheel surface speeds).
 - ``DATA_ENCODER`` 0x8800 (request 0x4800): u8 count, then ``count`` int32 travels [mm], then
   ``count`` int16 speeds [mm/s]; index 0 is the left wheel, 1 the right one.
+- ``DATA_SAFETY_SYSTEM`` 0x8010 (request 0x4010): u16 flags, :data:`SAFETY_FLAGS`
+  (``husky_base/src/horizon_legacy/Message_data.cpp`` ``DataSafetySystemStatus::getFlags``;
+  the bit meanings from ``husky_base/src/husky_diagnostics.cpp``, which classes timeout, PC
+  pause and no battery as warnings and lockout, e-stop and current limit as errors).
 
 Scaled values are rounded to the nearest integer and saturated to the field's range.
 """
@@ -53,12 +57,36 @@ REQUEST_DIFF_WHEEL_SPEEDS = 0x4200
 DATA_DIFF_WHEEL_SPEEDS = 0x8200
 REQUEST_ENCODER = 0x4800
 DATA_ENCODER = 0x8800
+REQUEST_SAFETY_SYSTEM = 0x4010
+DATA_SAFETY_SYSTEM = 0x8010
 REQUEST_TO_DATA = 0x4000
 """``data type = request type + 0x4000``."""
 SUBSCRIBE_ONCE = 0
 """Request frequency: send the data once, now."""
 UNSUBSCRIBE = 0xFFFF
 """Request frequency: stop the subscription."""
+
+SAFETY_TIMEOUT = 0x0001
+"""Safety flag: the MCU's own command timeout stopped the wheels."""
+SAFETY_LOCKOUT = 0x0002
+"""Safety flag: motion locked out."""
+SAFETY_ESTOP = 0x0008
+"""Safety flag: the robot's emergency stop is pressed."""
+SAFETY_CCI = 0x0010
+"""Safety flag: motion paused by the PC ("ROS pause")."""
+SAFETY_PSU = 0x0020
+"""Safety flag: no battery."""
+SAFETY_CURRENT = 0x0040
+"""Safety flag: motor current limit reached."""
+SAFETY_FLAGS = {
+    SAFETY_ESTOP: "emergency stop",
+    SAFETY_LOCKOUT: "lockout",
+    SAFETY_TIMEOUT: "command timeout",
+    SAFETY_CURRENT: "current limit",
+    SAFETY_PSU: "no battery",
+    SAFETY_CCI: "paused by the PC",
+}
+"""Bits of ``DATA_SAFETY_SYSTEM``'s flags, most severe first."""
 
 ACK_OK = 0
 ACK_FLAGS = {
@@ -306,6 +334,32 @@ def parse_request(payload: bytes) -> int:
     if len(payload) != 2:
         raise ProtocolError(f"request payload has {len(payload)} bytes, expected 2")
     return int(struct.unpack("<H", payload)[0])
+
+
+def safety_payload(flags: int) -> bytes:
+    """Build a ``DATA_SAFETY_SYSTEM`` payload: u16 flags."""
+    return struct.pack("<H", flags & 0xFFFF)
+
+
+def parse_safety(payload: bytes) -> int:
+    """Return the flags of a ``DATA_SAFETY_SYSTEM`` payload.
+
+    Raises:
+        ProtocolError: the payload is not 2 bytes.
+
+    """
+    if len(payload) != 2:
+        raise ProtocolError(f"safety system payload has {len(payload)} bytes, expected 2")
+    return int(struct.unpack("<H", payload)[0])
+
+
+def safety_reason(flags: int) -> str:
+    """The names of the set safety flags, e.g. ``"emergency stop, lockout (flags 0x000A)"``."""
+    names = [name for bit, name in SAFETY_FLAGS.items() if flags & bit]
+    unknown = flags & ~sum(SAFETY_FLAGS)
+    if unknown:
+        names.append(f"unknown 0x{unknown:04X}")
+    return f"{', '.join(names) or 'none'} (flags 0x{flags:04X})"
 
 
 def ack_payload(code: int) -> bytes:

@@ -7,14 +7,17 @@ pseudo-terminal in a thread of the driver process (:mod:`drivers.devices.husky_m
 Behaviour:
 
 - ``open()`` subscribes wheel speeds (request 0x4200) and encoders (0x4800) at
-  ``serial.feedback_hz`` and sends a zero speed command; it raises
+  ``serial.feedback_hz``, the safety system status (0x4010) at ``serial.safety_hz``, and
+  sends a zero speed command; it raises
   :class:`~fleetd.errors.DriverError` if the port cannot be opened, if the MCU refuses a
   subscription, or if nothing (no acknowledgment, no data) comes back within
   ``ack_timeout_ms x (retries + 1)`` plus two feedback periods.
 - ``set_wheel_speeds(left, right)`` [rad/s] sends one ``SET_DIFF_WHEEL_SPEEDS`` frame: surface
   speeds ``omega r`` [m/s x 100] and ``serial.acceleration`` [m/s^2 x 100] on both wheels.
-- Every command and request must be acknowledged (same type) within ``ack_timeout_ms``; an
-  unacknowledged frame is resent up to ``retries`` times, and a result code with the
+- Every command and request must be acknowledged (same type; the echoed timestamp tells the
+  answer to a replaced older frame from the answer to its replacement) within
+  ``ack_timeout_ms``; an unacknowledged frame is resent up to ``retries`` times, a refused
+  speed command too, and a result code with the
   bad-checksum bit is resent at once. A newer speed command replaces an unacknowledged one, but
   the acknowledgment deadline runs from the first unacknowledged frame, so a mute MCU is
   noticed whatever the command rate.
@@ -22,12 +25,22 @@ Behaviour:
   angles ``travel / r`` [rad], from 0 at the first sample); ``0x8200`` [m/s x 100] is used for
   the speeds only while no encoder data is fresh. A data type missing for half of
   ``feedback_timeout_ms`` is subscribed again (e.g. after an MCU reset).
-- Faults (latched, see :meth:`HuskyBackend.status`): no acknowledgment after the resends, no
-  feedback for ``feedback_timeout_ms``, a serial I/O error. While faulted every speed command
-  sent is zero. :meth:`HuskyBackend.clear_fault` subscribes again and succeeds once the MCU
-  acknowledges a command and sends data.
+- The MCU's own safety system (``DATA_SAFETY_SYSTEM`` 0x8010 flags): the e-stop (0x0008) or a
+  lockout (0x0002) is reported as ``status().estop`` (the driver publishes it as
+  ``state.hardware_estop`` and commands zero, the daemon holds the fleet with the reason);
+  the MCU's command timeout (0x0001), current limit (0x0040), no battery (0x0020) and PC pause
+  (0x0010) as standing ``status().warnings``. An MCU that refuses the 0x4010 request, or whose
+  status is older than ``feedback_timeout_ms``, leaves a warning that its e-stop state is
+  unknown.
+- Faults (latched, see :meth:`HuskyBackend.status`): no acknowledgment after the resends, a
+  speed command refused (NACK) after ``retries`` resends, no feedback for
+  ``feedback_timeout_ms``, a serial I/O error. While faulted every speed command sent is zero.
+  :meth:`HuskyBackend.clear_fault` subscribes again and succeeds once the MCU acknowledges a
+  command and sends data.
 - Bytes that are not valid frames (garbage, bad CRC, truncated frames) are skipped and counted
   (``status().counters``), never raised.
+- After the process is gone: :meth:`HuskyBackend.zero` (``fleet-driver --zero``) opens the
+  port, sends a zero speed command and waits for its acknowledgment.
 """
 
 from __future__ import annotations
@@ -68,6 +81,14 @@ class _Pending:
     sent_at: float  # monotonic time of the last transmission [s]
     tries: int  # resends so far
     since: float  # first unacknowledged transmission of this type [s]
+    superseded: tuple[tuple[int, float], ...] = ()
+    """(timestamp [ms], first sent [s]) of the unacknowledged older frames this one replaced."""
+    first_sent: float = 0.0  # first transmission of this frame [s]
+
+    @property
+    def timestamp(self) -> int:
+        """The frame's timestamp, which its acknowledgment echoes [ms]."""
+        return int.from_bytes(self.frame[4:8], "little")
 
 
 @register_backend("serial")
@@ -111,6 +132,8 @@ class HuskyBackend(MotorBackend):
             "resubscribes": 0,
             "io_errors": 0,
             "tx_overflows": 0,
+            "speed_nacks": 0,
+            "stale_acks": 0,
         }
         self._last_ack = -1.0  # monotonic [s]
         self._last_data: dict[int, float] = {}
@@ -120,6 +143,9 @@ class HuskyBackend(MotorBackend):
         self._encoders: tuple[float, float, float, float, float] | None = None
         self._travel0: tuple[float, float] | None = None
         self._nack: str | None = None
+        self._safety: tuple[int, float] | None = None  # flags, monotonic time [s]
+        self._safety_refused: str | None = None
+        self._safety_freq = max(1, min(0xFFFE, round(self.settings.safety_hz)))
         s = self.settings
         self._ack_timeout = s.ack_timeout_ms / 1000.0
         self._chain_timeout = self._ack_timeout * (s.retries + 1)
@@ -150,6 +176,7 @@ class HuskyBackend(MotorBackend):
         with self._lock:
             self._watch_since = start
             self._subscribe(start)
+            self._subscribe_safety(start)
             self._send_speeds(0.0, 0.0, start)
         deadline = start + self._chain_timeout + 2.0 / self._freq
         while True:
@@ -215,7 +242,11 @@ class HuskyBackend(MotorBackend):
         with self._lock:
             if self._ser is not None:
                 try:
-                    for req in (hz.REQUEST_DIFF_WHEEL_SPEEDS, hz.REQUEST_ENCODER):
+                    for req in (
+                        hz.REQUEST_DIFF_WHEEL_SPEEDS,
+                        hz.REQUEST_ENCODER,
+                        hz.REQUEST_SAFETY_SYSTEM,
+                    ):
                         self._write(
                             hz.encode_frame(
                                 req, hz.request_payload(hz.UNSUBSCRIBE), self._timestamp()
@@ -237,11 +268,77 @@ class HuskyBackend(MotorBackend):
             self._pump(time.monotonic())
 
     def status(self) -> BackendStatus:
-        """Latched fault (None when healthy) and counters (the parser's and the link's)."""
+        """Latched fault, the MCU's e-stop / lockout, counters and standing warnings."""
         with self._lock:
+            now = time.monotonic()
             counters = dict(self._parser.counters)
             counters.update(self._counters)
-            return BackendStatus(fault=self._fault, counters=counters)
+            estop = None
+            warnings: list[str] = []
+            if self._safety_refused is not None:
+                warnings.append(f"e-stop state of the Husky MCU unknown: {self._safety_refused}")
+            elif self._safety is not None:
+                flags, t = self._safety
+                if now - t > self._feedback_timeout:
+                    warnings.append(
+                        "e-stop state of the Husky MCU unknown: no safety status (0x8010) for "
+                        f"{1000 * (now - t):.0f} ms"
+                    )
+                stop = flags & (hz.SAFETY_ESTOP | hz.SAFETY_LOCKOUT)
+                if stop:
+                    estop = f"Husky MCU: {hz.safety_reason(stop)}"
+                rest = flags & ~stop
+                if rest:
+                    warnings.append(f"Husky MCU safety system: {hz.safety_reason(rest)}")
+            elif self._ser is not None and now - self._watch_since > self._feedback_timeout:
+                warnings.append("e-stop state of the Husky MCU unknown: no safety status (0x8010)")
+            return BackendStatus(
+                fault=self._fault, counters=counters, estop=estop, warnings=warnings
+            )
+
+    def zero(self) -> str:
+        """Stop the wheels without the start-up (``fleet-driver --zero``, after the driver died).
+
+        Opens the port, sends ``SET_DIFF_WHEEL_SPEEDS`` 0 (resent as configured) and waits for
+        the MCU's acknowledgment. Returns one summary line.
+
+        Raises:
+            DriverError: the port cannot be opened, or the MCU does not acknowledge / refuses.
+
+        """
+        if self.simulate:
+            self.sim_mcu = HuskyMcu().start()
+            self.port_name = self.sim_mcu.port
+        try:
+            self._ser = serial.Serial(port=self.port_name, baudrate=self.settings.baud, timeout=0)
+            self._ser.reset_input_buffer()
+            os.set_blocking(self._ser.fileno(), False)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            self._stop_sim()
+            raise DriverError(f"cannot open serial port {self.port_name!r}: {exc}") from None
+        try:
+            start = time.monotonic()
+            with self._lock:
+                self._send_speeds(0.0, 0.0, start)
+            while True:
+                now = time.monotonic()
+                with self._lock:
+                    self._pump(now, latch=False)
+                    if self._fault is not None or self._nack is not None:
+                        raise DriverError(str(self._fault or self._nack))
+                    if self._last_ack >= start and hz.SET_DIFF_WHEEL_SPEEDS not in self._pending:
+                        return f"Husky MCU on {self.port_name}: zero speed acknowledged"
+                if now - start > self._chain_timeout:
+                    raise DriverError(
+                        f"the Husky MCU on {self.port_name} did not acknowledge the zero speed "
+                        f"command within {1000 * self._chain_timeout:.0f} ms "
+                        f"({self.settings.retries} resends)"
+                    )
+                time.sleep(POLL_S)
+        finally:
+            with self._lock:
+                self._close_port()
+            self._stop_sim()
 
     def clear_fault(self) -> bool:
         """Subscribe again and wait for an acknowledgment and fresh data; True when healthy."""
@@ -253,8 +350,10 @@ class HuskyBackend(MotorBackend):
             start = time.monotonic()
             self._pending.clear()
             self._last_data.clear()
+            self._nack = None
             self._watch_since = start
             self._subscribe(start)
+            self._subscribe_safety(start)
             self._send_speeds(0.0, 0.0, start)
         deadline = start + self._chain_timeout + 2.0 / self._freq
         while time.monotonic() < deadline:
@@ -305,7 +404,9 @@ class HuskyBackend(MotorBackend):
         frame = hz.encode_frame(msg_type, payload, self._timestamp())
         self._write(frame)
         prev = self._pending.get(msg_type)
-        self._pending[msg_type] = _Pending(frame, now, 0, prev.since if prev else now)
+        older = (*prev.superseded[-7:], (prev.timestamp, prev.first_sent)) if prev else ()
+        since = prev.since if prev else now
+        self._pending[msg_type] = _Pending(frame, now, 0, since, older, now)
 
     def _send_speeds(self, left: float, right: float, now: float) -> None:
         r = self._radius
@@ -328,6 +429,10 @@ class HuskyBackend(MotorBackend):
             req = data_type - hz.REQUEST_TO_DATA
             self._send(req, hz.request_payload(self._freq), now)
             self._last_sub[data_type] = now
+
+    def _subscribe_safety(self, now: float) -> None:
+        self._send(hz.REQUEST_SAFETY_SYSTEM, hz.request_payload(self._safety_freq), now)
+        self._last_sub[hz.DATA_SAFETY_SYSTEM] = now
 
     def _pump(self, now: float, latch: bool = True) -> None:
         """Read everything available, handle it, resend, check deadlines."""
@@ -367,6 +472,16 @@ class HuskyBackend(MotorBackend):
             ):
                 self._counters["resubscribes"] += 1
                 self._subscribe(now, (data_type,))
+        last_safety = self._safety[1] if self._safety is not None else None
+        since_sub = now - self._last_sub.get(hz.DATA_SAFETY_SYSTEM, now)
+        if (
+            self._safety_refused is None
+            and (last_safety is None or now - last_safety > self._feedback_timeout / 2)
+            and since_sub > self._feedback_timeout / 2
+            and hz.REQUEST_SAFETY_SYSTEM not in self._pending
+        ):
+            self._counters["resubscribes"] += 1
+            self._subscribe_safety(now)
 
     def _resend(self, now: float, latch: bool) -> None:
         for msg_type, p in list(self._pending.items()):
@@ -400,6 +515,18 @@ class HuskyBackend(MotorBackend):
             elif frame.type == hz.DATA_DIFF_WHEEL_SPEEDS:
                 sp = hz.parse_diff_speeds(frame.payload)
                 self._speeds_8200 = (sp.left, sp.right, now)
+            elif frame.type == hz.DATA_SAFETY_SYSTEM:
+                flags = hz.parse_safety(frame.payload)
+                before = self._safety[0] if self._safety is not None else 0
+                stop = hz.SAFETY_ESTOP | hz.SAFETY_LOCKOUT
+                if flags & stop and not before & stop:
+                    log.warning(
+                        "serial backend %s: Husky MCU e-stop: %s",
+                        self.robot_id,
+                        hz.safety_reason(flags),
+                    )
+                self._safety = (flags, now)
+                return
             else:
                 return
         except ProtocolError as exc:
@@ -409,10 +536,23 @@ class HuskyBackend(MotorBackend):
         self._last_data[frame.type] = now
 
     def _handle_ack(self, frame: hz.Frame, now: float) -> None:
-        p = self._pending.pop(frame.type, None)
+        p = self._pending.get(frame.type)
         if p is None:
             self._counters["unexpected_acks"] += 1
             return
+        older = [ts for ts, _ in p.superseded]
+        if frame.timestamp != p.timestamp and frame.timestamp in older:
+            # The answer to an older frame that a newer one of the same type replaced (its
+            # timestamp tells them apart): the newer frame still waits, its deadline now runs
+            # from the first frame sent after the answered one.
+            self._counters["stale_acks"] += 1
+            self._last_ack = now
+            i = older.index(frame.timestamp)
+            rest = p.superseded[i + 1 :]
+            p.since = rest[0][1] if rest else p.first_sent
+            p.superseded = rest
+            return
+        del self._pending[frame.type]
         try:
             code = hz.parse_ack(frame.payload)
         except ProtocolError:
@@ -424,13 +564,29 @@ class HuskyBackend(MotorBackend):
             self._counters["acks"] += 1
             return
         self._counters["nacks"] += 1
-        if code & hz.ACK_BAD_CHECKSUM and p.tries < self.settings.retries:
+        speed = frame.type == hz.SET_DIFF_WHEEL_SPEEDS
+        if speed:
+            self._counters["speed_nacks"] += 1
+        if (speed or code & hz.ACK_BAD_CHECKSUM) and p.tries < self.settings.retries:
             self._write(p.frame)
-            self._pending[frame.type] = _Pending(p.frame, now, p.tries + 1, p.since)
+            self._pending[frame.type] = _Pending(
+                p.frame, now, p.tries + 1, p.since, p.superseded, p.first_sent
+            )
             self._counters["resends"] += 1
             return
         reason = f"the Husky MCU refused 0x{frame.type:04X}: {hz.ack_reason(code)}"
+        if speed:
+            reason = (
+                f"the Husky MCU refused the speed command 0x0200 after {p.tries} resends: "
+                f"{hz.ack_reason(code)}"
+            )
+            self._nack = reason
+            self._latch(reason)
+            return
         log.warning("serial backend %s: %s", self.robot_id, reason)
+        if frame.type == hz.REQUEST_SAFETY_SYSTEM:
+            self._safety_refused = f"0x4010 refused: {hz.ack_reason(code)}"
+            return
         if frame.is_request:
             self._nack = reason
 

@@ -9,11 +9,20 @@ The MCU owns the master side of an ``os.openpty()`` pair; a backend opens :attr:
 - ``SET_DIFF_WHEEL_SPEEDS`` (0x0200) sets the wheel targets [m/s] and accelerations [m/s^2];
 - requests 0x4200 / 0x4800 subscribe ``0x8200`` (speeds, accelerations) / ``0x8800`` (encoder
   travels [mm], speeds [mm/s]) at the requested frequency [Hz] (0 = once, 0xFFFF = stop);
+- request 0x4010 subscribes ``0x8010`` (safety system status: u16 flags, 0x0008 e-stop, 0x0001
+  command timeout, ...);
 - each wheel follows its target with first-order dynamics (time constant ``tau`` [s]) whose
-  rate of change is limited by the commanded acceleration (0 = unlimited).
+  rate of change is limited by the commanded acceleration (0 = unlimited);
+- the e-stop (:meth:`press_estop` / :meth:`release_estop`) cuts the motors: targets 0, speed
+  commands acknowledged but ignored, flag 0x0008 set; released, the wheels stay at 0 until the
+  next speed command;
+- with ``command_timeout`` [s] set, no speed command for that long stops the wheels and sets
+  flag 0x0001 until the next one (the real MCU's timeout value is not public, so the default
+  is off; see docs/backends.md).
 
 Faults to inject: :meth:`corrupt_crc` (outgoing frames with a broken CRC), :meth:`drop_acks`,
-:meth:`send_garbage`, :meth:`truncate_next`, and :meth:`set_silent` (no acks, no data).
+:meth:`nack_speeds` (refuse speed commands), :meth:`send_garbage`, :meth:`truncate_next`, and
+:meth:`set_silent` (no acks, no data).
 Everything the MCU received is kept in :attr:`received` (decoded) and :attr:`received_raw`.
 """
 
@@ -48,6 +57,8 @@ class HuskyMcu:
         tau: first-order time constant of each wheel [s].
         rate_hz: simulation step rate [Hz].
         start_travel: initial encoder travels ``(left, right)`` [m].
+        command_timeout: stop the wheels after this long without a speed command [s] (None =
+            never).
 
     """
 
@@ -56,6 +67,7 @@ class HuskyMcu:
         tau: float = 0.05,
         rate_hz: float = 200.0,
         start_travel: tuple[float, float] = (0.0, 0.0),
+        command_timeout: float | None = None,
     ) -> None:
         if tau <= 0 or rate_hz <= 0:
             raise ValueError(f"tau and rate_hz must be > 0, got {tau}, {rate_hz}")
@@ -76,6 +88,10 @@ class HuskyMcu:
         self._truncate = 0
         self._drop_acks = 0
         self._garbage = bytearray()
+        self._flags = 0  # safety system flags
+        self._nack_speeds = 0
+        self.command_timeout = command_timeout
+        self._last_cmd = time.monotonic()
         self.received: deque[hz.Frame] = deque(maxlen=5000)
         self.received_raw: deque[bytes] = deque(maxlen=5000)
         self.counters: dict[str, int] = {
@@ -176,6 +192,29 @@ class HuskyMcu:
         with self._lock:
             self._drop_acks += n
 
+    def press_estop(self) -> None:
+        """Press the robot's e-stop: motors cut, flag 0x0008 in the safety status."""
+        with self._lock:
+            self._flags |= hz.SAFETY_ESTOP
+            self._target = [0.0, 0.0]
+            self._accel_cmd = [0.0, 0.0]
+
+    def release_estop(self) -> None:
+        """Release the e-stop (the wheels stay at 0 until the next speed command)."""
+        with self._lock:
+            self._flags &= ~hz.SAFETY_ESTOP
+
+    @property
+    def safety_flags(self) -> int:
+        """The safety system flags the MCU reports (0x8010)."""
+        with self._lock:
+            return self._flags
+
+    def nack_speeds(self, n: int) -> None:
+        """Refuse the next ``n`` speed commands (result 0x08 "value out of range")."""
+        with self._lock:
+            self._nack_speeds += n
+
     def send_garbage(self, data: bytes) -> None:
         """Write ``data`` raw to the host before the next frame."""
         with self._lock:
@@ -219,9 +258,19 @@ class HuskyMcu:
             except ProtocolError:
                 result = hz.ACK_BAD_FORMAT
             else:
-                self._target = [cmd.left, cmd.right]
-                self._accel_cmd = [abs(cmd.left_accel), abs(cmd.right_accel)]
-        elif frame.type in (hz.REQUEST_DIFF_WHEEL_SPEEDS, hz.REQUEST_ENCODER):
+                if self._nack_speeds > 0:
+                    self._nack_speeds -= 1
+                    result = 0x08  # value out of range
+                elif not self._flags & hz.SAFETY_ESTOP:
+                    self._target = [cmd.left, cmd.right]
+                    self._accel_cmd = [abs(cmd.left_accel), abs(cmd.right_accel)]
+                    self._last_cmd = now
+                    self._flags &= ~hz.SAFETY_TIMEOUT
+        elif frame.type in (
+            hz.REQUEST_DIFF_WHEEL_SPEEDS,
+            hz.REQUEST_ENCODER,
+            hz.REQUEST_SAFETY_SYSTEM,
+        ):
             try:
                 freq = hz.parse_request(frame.payload)
             except ProtocolError:
@@ -248,7 +297,9 @@ class HuskyMcu:
         self._write(hz.encode_frame(frame.type, hz.ack_payload(result), frame.timestamp))
 
     def _data_frame(self, data_type: int) -> bytes:
-        if data_type == hz.DATA_DIFF_WHEEL_SPEEDS:
+        if data_type == hz.DATA_SAFETY_SYSTEM:
+            payload = hz.safety_payload(self._flags)
+        elif data_type == hz.DATA_DIFF_WHEEL_SPEEDS:
             payload = hz.diff_speeds_payload(
                 hz.DiffSpeeds(self._speed[0], self._speed[1], self._accel[0], self._accel[1])
             )
@@ -256,7 +307,16 @@ class HuskyMcu:
             payload = hz.encoders_payload(hz.Encoders(tuple(self._travel), tuple(self._speed)))
         return hz.encode_frame(data_type, payload, self._timestamp())
 
-    def _integrate(self, dt: float) -> None:
+    def _integrate(self, dt: float, now: float) -> None:
+        if (
+            self.command_timeout is not None
+            and now - self._last_cmd > self.command_timeout
+            and not self._flags & hz.SAFETY_TIMEOUT
+        ):
+            self._flags |= hz.SAFETY_TIMEOUT
+            self._target = [0.0, 0.0]
+        if self._flags & hz.SAFETY_ESTOP:  # motors cut: no acceleration limit applies
+            self._accel_cmd = [0.0, 0.0]
         alpha = 1.0 - math.exp(-dt / self.tau)
         for i in (0, 1):
             dv = (self._target[i] - self._speed[i]) * alpha
@@ -293,7 +353,7 @@ class HuskyMcu:
                         self._handle(frame, now)
                 dt = now - last
                 if dt >= self.dt:
-                    self._integrate(dt)
+                    self._integrate(dt, now)
                     last = now
                 if self._silent:
                     self._once.clear()
