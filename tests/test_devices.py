@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import itertools
 import struct
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import can
@@ -20,6 +23,9 @@ from drivers.devices import cia402_od as od402
 from drivers.devices.cia402_od import State, decode_state
 from drivers.devices.cia402_sim import Cia402Drive
 from drivers.devices.husky_mcu import HuskyMcu
+
+BIN = Path(sys.executable).parent
+SQUARE4 = Path(__file__).resolve().parents[1] / "config" / "square4.yaml"
 
 
 def wait_until(pred: Callable[[], Any], timeout: float = 5.0) -> Any:
@@ -468,3 +474,48 @@ def test_object_dictionary_has_the_402_objects() -> None:
 def test_decode_state_ignores_unrelated_bits(sw: int, state: State) -> None:
     """Statusword patterns decode by their CiA 402 masks, whatever the other bits say."""
     assert decode_state(sw) == state
+
+
+# --- fleet-driver --zero as a real process, the device simulated inside it (issue 11, pt 5) -
+def run_zero(*args: str) -> subprocess.CompletedProcess[str]:
+    """``fleet-driver --config square4 --robot r1 ARGS --zero`` as a real process."""
+    return subprocess.run(
+        [str(BIN / "fleet-driver"), "--config", str(SQUARE4), "--robot", "r1", *args, "--zero"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_zero_process_stops_the_simulated_can_drives() -> None:
+    """--backend can --simulate --zero: both drives stopped and disabled, exit 0, one line."""
+    proc = run_zero("--backend", "can", "--simulate")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fleet-driver: --zero: CAN node 1 (left): ")
+    parts = lines[0].removeprefix("fleet-driver: --zero: ").split("; ")
+    assert [p.split(":")[0] for p in parts] == ["CAN node 1 (left)", "CAN node 2 (right)"]
+    assert all(p.endswith("-> SWITCH_ON_DISABLED") for p in parts), lines[0]
+
+
+def test_zero_process_stops_the_simulated_husky() -> None:
+    """--backend serial --simulate --zero: the zero speed acknowledged, exit 0."""
+    proc = run_zero("--backend", "serial", "--simulate")
+    assert proc.returncode == 0, proc.stderr
+    assert "zero speed acknowledged" in proc.stdout
+
+
+def test_zero_process_exit_codes() -> None:
+    """--zero: fake is a no-op (exit 0, says so); no device -> 1; an unknown robot -> 2."""
+    fake = run_zero("--backend", "fake")
+    assert fake.returncode == 0 and "nothing to stop" in fake.stdout
+    missing = run_zero("--backend", "serial", "--port", "/dev/does-not-exist-fleetd")
+    assert missing.returncode == 1
+    assert missing.stderr.startswith("fleet-driver: error: --zero: cannot open serial port")
+    bad = subprocess.run(
+        [str(BIN / "fleet-driver"), "--config", str(SQUARE4), "--robot", "nobody", "--zero"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "nobody" in bad.stderr

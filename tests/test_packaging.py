@@ -226,3 +226,17 @@ def test_constraints_agree_with_pyproject_pins():
         assert sep, f"pyproject dependency {dep!r} is not pinned"
         key = re.sub(r"[-_.]+", "-", name.split("[")[0]).lower()
         assert pins.get(key) == ver, f"{key}: pyproject {ver}, constraints {pins.get(key)}"
+
+
+def test_driver_unit_zeroes_the_wheels_after_the_driver_is_gone(units):
+    """fleet-driver@: ExecStopPost= runs the same fleet-driver with --zero (parsed by its CLI)."""
+    unit = units["fleet-driver@.service"]
+    (start,) = unit["Service"]["ExecStart"]
+    (post,) = unit["Service"]["ExecStopPost"]
+    assert post == f"{start} --zero", "the zeroing must address the same robot, backend and args"
+    argv = shlex.split(re.sub(r"\$[A-Z_]+_ARGS\b", "--backend can", post.replace("%i", "r3")))
+    assert Path(argv[0]).is_absolute() and Path(argv[0]).name == "fleet-driver"
+    args = driver_parser().parse_args(argv[1:])
+    assert args.zero and args.robot == "r3" and args.backend == "can"
+    # a "-" prefix would hide a failed zeroing from systemctl status: it must not be there
+    assert not post.startswith(("-", "@", "+", "!"))
