@@ -20,6 +20,7 @@ measured (``time.time()``) [s].
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
@@ -35,6 +36,8 @@ from fleetd.config import FleetConfig, LocalizationConfig
 from fleetd.errors import ConfigError, MessageError
 from fleetd.kinematics import from_wheels, integrate_unicycle, wrap_angle
 from fleetd.runtime.keys import Keys, PoseMsg, parse
+
+log = logging.getLogger(__name__)
 
 HISTORY_S = 5.0
 """Odometry increments kept to re-apply after a late external fix [s]."""
@@ -66,25 +69,46 @@ def compose(pose: tuple[float, float, float], inc: tuple[float, float, float]) -
     return np.array([x + c * dx - s * dy, y + s * dx + c * dy, float(wrap_angle(th + dth))])
 
 
+JUMP_FACTOR = 2.0
+"""A wheel angle step beyond ``JUMP_FACTOR x wheel_speed_max x dt + JUMP_MARGIN_RAD`` is a
+jump (no wheel turns twice as fast as its limit) [-]."""
+JUMP_MARGIN_RAD = 0.5
+"""Slack of the jump test for encoder quantisation and time-stamp jitter [rad]."""
+
+
 class Odometry:
     """Dead reckoning from wheel feedback, exact unicycle arcs between feedback samples.
+
+    A wheel angle step that no wheel could make in one sample (more than ``JUMP_FACTOR x
+    wheel_speed_max x dt + JUMP_MARGIN_RAD``: an MCU reset, a drive reboot, an encoder
+    roll-over) is dropped and counted in :attr:`jumps`; odometry re-anchors on the new sample
+    (the pose stays where it was, the next step is measured from the new angles).
 
     Args:
         start: initial pose ``(x [m], y [m], theta [rad])``.
         wheel_radius: ``r`` [m].
         track: ``b`` [m].
+        wheel_speed_max: the largest wheel speed the robot can reach [rad/s]; None = no jump
+            check.
 
     """
 
     def __init__(
-        self, start: tuple[float, float, float], wheel_radius: float, track: float
+        self,
+        start: tuple[float, float, float],
+        wheel_radius: float,
+        track: float,
+        wheel_speed_max: float | None = None,
     ) -> None:
         self.pose = np.array(start, dtype=float)  # (3,) [m, m, rad]
         self.r = wheel_radius
         self.b = track
+        self.wheel_speed_max = wheel_speed_max
         self._last: WheelFeedback | None = None
         self.invalid = 0
         """Feedback samples rejected (non-finite, time going backwards)."""
+        self.jumps = 0
+        """Wheel angle steps no wheel could make, dropped (odometry re-anchored)."""
 
     def advance(self, fb: WheelFeedback | None) -> tuple[float, float, float] | None:
         """Integrate up to ``fb.t``; return the robot-frame increment, None when nothing moved."""
@@ -111,8 +135,22 @@ class Odometry:
             and last.left_pos is not None
             and last.right_pos is not None
         ):
-            wl = (fb.left_pos - last.left_pos) / dt  # mean wheel speeds [rad/s]
-            wr = (fb.right_pos - last.right_pos) / dt
+            dl, dr = fb.left_pos - last.left_pos, fb.right_pos - last.right_pos  # [rad]
+            if self.wheel_speed_max is not None:
+                limit = JUMP_FACTOR * abs(self.wheel_speed_max) * dt + JUMP_MARGIN_RAD
+                if max(abs(dl), abs(dr)) > limit:
+                    self.jumps += 1
+                    log.warning(
+                        "odometry: wheel angle step (%.3f, %.3f) rad in %.3f s exceeds %.3f rad "
+                        "(reset or roll-over?): dropped, re-anchored",
+                        dl,
+                        dr,
+                        dt,
+                        limit,
+                    )
+                    return None  # self._last is the new sample: the next step starts there
+            wl = dl / dt  # mean wheel speeds [rad/s]
+            wr = dr / dt
         else:
             wl = 0.5 * (fb.left + last.left)
             wr = 0.5 * (fb.right + last.right)
@@ -193,10 +231,14 @@ class OdometrySource(PoseSource):
     name = "odometry"
 
     def __init__(
-        self, start: tuple[float, float, float], wheel_radius: float, track: float
+        self,
+        start: tuple[float, float, float],
+        wheel_radius: float,
+        track: float,
+        wheel_speed_max: float | None = None,
     ) -> None:
         super().__init__()
-        self.odometry = Odometry(start, wheel_radius, track)
+        self.odometry = Odometry(start, wheel_radius, track, wheel_speed_max)
 
     def update(
         self, backend: MotorBackend, fb: WheelFeedback | None, mono: float, wall: float
@@ -204,6 +246,7 @@ class OdometrySource(PoseSource):
         """Return the odometry pose, stamped with the feedback's measurement time."""
         self.odometry.advance(fb)
         self.counters["odometry_invalid"] = self.odometry.invalid
+        self.counters["odometry_jumps"] = self.odometry.jumps
         x, y, th = (float(v) for v in self.odometry.pose)
         return LocalizedPose(x, y, th, _feedback_wall_time(fb, mono, wall))
 
@@ -220,6 +263,8 @@ class ExternalPoseSource(PoseSource):
         stale_ms: a fix older than this makes the pose stale [ms].
         future_tolerance_ms: a fix stamped further than this in the future is dropped [ms].
         clock: wall clock for the callback's checks (``time.time``).
+        wheel_speed_max: the largest wheel speed [rad/s] for odometry's jump check (None =
+            none).
 
     """
 
@@ -235,10 +280,11 @@ class ExternalPoseSource(PoseSource):
         stale_ms: float,
         future_tolerance_ms: float,
         clock: Any = None,
+        wheel_speed_max: float | None = None,
     ) -> None:
         super().__init__()
         self.key = key
-        self.odometry = Odometry(start, wheel_radius, track)
+        self.odometry = Odometry(start, wheel_radius, track, wheel_speed_max)
         self.stale_s = stale_ms / 1000.0
         self.future_s = future_tolerance_ms / 1000.0
         self._clock = clock or time.time
@@ -304,6 +350,7 @@ class ExternalPoseSource(PoseSource):
             self._has_fix = True
         self._stale = not self._has_fix or last_t is None or wall - last_t > self.stale_s
         self.counters["odometry_invalid"] = self.odometry.invalid
+        self.counters["odometry_jumps"] = self.odometry.jumps
         if self._stale:
             return None
         x, y, th = (float(v) for v in self.odometry.pose)
@@ -365,8 +412,9 @@ def make_pose_source(
             "start pose (where dead reckoning begins)"
         )
     start = entry.start.as_tuple() if entry.start is not None else (0.0, 0.0, 0.0)
+    vmax = max(abs(params.wheel_speed_max), abs(params.wheel_speed_min))  # [rad/s]
     if source == "odometry":
-        return OdometrySource(start, params.wheel_radius, params.track)
+        return OdometrySource(start, params.wheel_radius, params.track, vmax)
     return ExternalPoseSource(
         session,
         localization_key(config, robot_index, keys),
@@ -375,4 +423,5 @@ def make_pose_source(
         params.track,
         lc.stale_ms,
         config.watchdog.future_tolerance_ms,
+        wheel_speed_max=vmax,
     )

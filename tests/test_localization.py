@@ -307,3 +307,63 @@ def test_odometry_source_over_fake_run() -> None:
         last = src.update(b, fb, clock.now, 0.0)
     assert last is not None
     assert np.allclose((last.x, last.y, last.theta), b.true_pose, atol=1e-9)
+
+
+# --- odometry that cannot jump (issue 11, point 7) --------------------------------------------
+def straight(odo: Odometry, t0: float, pos0: float, n: int, w: float, dt: float = 0.02) -> float:
+    """Feed ``n`` samples of both wheels turning at ``w`` [rad/s] from angle ``pos0``."""
+    pos = pos0
+    for k in range(n):
+        odo.advance(WheelFeedback(w, w, t=t0 + k * dt, left_pos=pos, right_pos=pos))
+        pos += w * dt
+    return pos
+
+
+def test_odometry_drops_a_wheel_angle_jump_and_re_anchors() -> None:
+    """A drive reboot (angles back to 0 mid-motion): dropped, counted, no teleport."""
+    r, b_ = 0.1, 0.5
+    odo = Odometry((0.0, 0.0, 0.0), r, b_, wheel_speed_max=6.0)
+    straight(odo, 0.0, 30.0, 51, 5.0)  # 1 s at 5 rad/s: 0.5 m
+    assert odo.pose == pytest.approx([0.5, 0.0, 0.0])
+    straight(odo, 1.02, 0.0, 51, 5.0)  # the angles restart from 0 (reboot), the robot goes on
+    assert odo.jumps == 1 and odo.invalid == 0
+    assert odo.pose == pytest.approx([1.0, 0.0, 0.0])  # the 20 ms of the jump sample are lost
+
+
+def test_odometry_drops_a_one_sided_encoder_roll_over() -> None:
+    """One wheel's angle steps by 2^32 counts' worth: dropped; the heading does not spin."""
+    odo = Odometry((0.0, 0.0, 0.0), 0.1, 0.5, wheel_speed_max=6.0)
+    odo.advance(WheelFeedback(0.0, 0.0, t=0.0, left_pos=1.0, right_pos=1.0))
+    odo.advance(WheelFeedback(0.0, 0.0, t=0.02, left_pos=1.0 + 2 * math.pi * 1e4, right_pos=1.0))
+    odo.advance(WheelFeedback(0.0, 0.0, t=0.04, left_pos=1.0 + 2 * math.pi * 1e4, right_pos=1.0))
+    assert odo.jumps == 1
+    assert odo.pose == pytest.approx([0.0, 0.0, 0.0])
+
+
+def test_odometry_keeps_the_fastest_real_step() -> None:
+    """A step at the wheel speed limit (and some jitter) is motion, not a jump."""
+    odo = Odometry((0.0, 0.0, 0.0), 0.1, 0.5, wheel_speed_max=6.0)
+    straight(odo, 0.0, 0.0, 11, 6.0, dt=0.05)
+    odo.advance(WheelFeedback(6.0, 6.0, t=0.5 + 0.2, left_pos=3.0 + 1.2, right_pos=3.0 + 1.2))
+    assert odo.jumps == 0
+    assert odo.pose[0] == pytest.approx(0.1 * (3.0 + 1.2))
+
+
+def test_pose_sources_publish_the_jump_counter() -> None:
+    """make_pose_source gives odometry the robot's wheel limit; odometry_jumps in counters."""
+    cfg = make_config(localization={"source": "odometry"})
+    src = make_pose_source(cfg, 0, NoPoseBackend(cfg, 0), None)
+    assert isinstance(src, OdometrySource)
+    assert src.odometry.wheel_speed_max == cfg.robot.wheel_speed_max
+    nb = NoPoseBackend(cfg, 0)
+    src.update(nb, WheelFeedback(0.0, 0.0, t=1.0, left_pos=0.0, right_pos=0.0), 1.0, 100.0)
+    before = tuple(src.odometry.pose)
+    src.update(nb, WheelFeedback(0.0, 0.0, t=1.02, left_pos=-500.0, right_pos=-500.0), 1.0, 100.0)
+    assert src.counters["odometry_jumps"] == 1
+    assert tuple(src.odometry.pose) == pytest.approx(before)
+    assert external()[0].odometry.wheel_speed_max is None  # built directly: no limit given
+    ext2 = make_pose_source(make_config(localization={"source": "external"}), 0, nb, None)
+    assert isinstance(ext2, ExternalPoseSource)
+    assert ext2.odometry.wheel_speed_max == cfg.robot.wheel_speed_max
+    ext2.update(nb, None, 1.0, 100.0)
+    assert ext2.counters["odometry_jumps"] == 0
