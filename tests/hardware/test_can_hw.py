@@ -36,8 +36,9 @@ def collect(bus: can.BusABC, seconds: float, during: object = None) -> list[can.
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         msg = bus.recv(timeout=0.01)
-        if msg is not None:
+        while msg is not None:  # drain what is queued before the next tick
             out.append(msg)
+            msg = bus.recv(timeout=0)
         if callable(during):
             during()
     return out
