@@ -25,7 +25,7 @@ from drivers.devices.husky_mcu import HuskyMcu
 from drivers.driver import Driver
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import ConfigError, DriverError
-from fleetd.runtime.keys import Keys, PoseMsg, WheelsMsg, parse
+from fleetd.runtime.keys import DriverStateMsg, Keys, PoseMsg, WheelsMsg, parse
 from tests.zenoh_util import client_conf, free_port, router
 
 SQUARE4 = Path(__file__).resolve().parents[1] / "config" / "square4.yaml"
@@ -488,3 +488,33 @@ def test_zero_without_an_mcu_is_a_clear_error() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_the_mcu_estop_reaches_the_drivers_state_over_zenoh() -> None:
+    """Through a Driver: the MCU's e-stop is state.hardware_estop; released, it clears."""
+    port = free_port()
+    with router(port):
+        s = zenoh.open(client_conf(port))
+        op = zenoh.open(client_conf(port))
+        try:
+            backend = HuskyBackend(CFG, 0, simulate=True)
+            driver = Driver(CFG, "r1", backend, s)
+            states = Collector(op, KEYS.state("r1"), DriverStateMsg)
+            th = threading.Thread(target=driver.run, daemon=True)
+            th.start()
+            try:
+                assert backend.sim_mcu is not None
+                assert wait_until(lambda: bool(states.msgs), 10.0)
+                assert states.msgs[-1].hardware_estop is None
+                backend.sim_mcu.press_estop()
+                want = "Husky MCU: emergency stop (flags 0x0008)"
+                assert wait_until(lambda: states.msgs[-1].hardware_estop == want, 10.0)
+                backend.sim_mcu.release_estop()
+                assert wait_until(lambda: states.msgs[-1].hardware_estop is None, 10.0)
+            finally:
+                driver.stop()
+                th.join(5.0)
+            assert not th.is_alive()
+        finally:
+            op.close()
+            s.close()
