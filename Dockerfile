@@ -16,11 +16,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /opt/fleetd/src
 # Direct dependencies are pinned (==) in pyproject.toml, every transitive one by constraints.txt;
-# the hardware extras bring the CANopen layer (can) and pyserial (serial) for the drivers.
+# the hardware extras bring the CANopen layer (can), pyserial (serial) and rosbags (ros2: ROS 2
+# robots over Zenoh) for the drivers, and the view extra the Foxglove server and MCAP records.
 COPY pyproject.toml README.md constraints.txt ./
 COPY fleetd/ fleetd/
 COPY drivers/ drivers/
-RUN pip install --constraint constraints.txt ".[can,serial]" \
+RUN pip install --constraint constraints.txt ".[can,serial,ros2,view]" \
     && useradd --system --uid 10001 --user-group --home-dir /var/lib/fleetd --create-home fleetd \
     && mkdir -p /etc/fleetd
 

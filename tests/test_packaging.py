@@ -187,7 +187,7 @@ def test_dockerfile_installs_the_package_and_runs_fleetd_run():
     instrs = dockerfile()
     assert instrs[0] == ("FROM", "python:3.11-slim")
     runs = [a for i, a in instrs if i == "RUN"]
-    assert any(re.search(r"pip install .*\"\.\[can,serial\]\"", r) for r in runs)
+    assert any(re.search(r"pip install .*\"\.\[can,serial,ros2,view\]\"", r) for r in runs)
     users = [a for i, a in instrs if i == "USER"]
     assert users and users[-1] not in ("root", "0")
     entry = [json.loads(a) for i, a in instrs if i == "ENTRYPOINT"]
@@ -212,7 +212,7 @@ def test_constraints_agree_with_pyproject_pins():
     """constraints.txt pins the same versions as pyproject's runtime and hardware dependencies."""
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())
     deps = list(data["project"]["dependencies"])
-    for extra in ("can", "serial"):
+    for extra in ("can", "serial", "ros2", "view"):
         deps += data["project"]["optional-dependencies"][extra]
     pins: dict[str, str] = {}
     for line in (ROOT / "constraints.txt").read_text().splitlines():
