@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, ClassVar, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
@@ -130,6 +130,13 @@ class Keys:
 class _Msg(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    MAX_BYTES: ClassVar[int] = 4096
+    """A valid message of this kind is never larger [bytes]: a larger payload is dropped before
+    it is parsed (a flood of big payloads costs the receiver nothing)."""
+    MAX_BRACKETS: ClassVar[int] = 8
+    """Most ``[`` plus ``{`` a valid message holds (checked before parsing, for the same
+    reason: a 20000-deep array or a 5000-point list is refused in microseconds)."""
+
 
 class _Stamped(_Msg):
     t: Finite
@@ -156,6 +163,9 @@ class WheelsMsg(_Stamped):
 class ObstaclesMsg(_Stamped):
     """Obstacle points ``[[x, y], ...]`` in the world frame [m]."""
 
+    MAX_BYTES: ClassVar[int] = 64 * (MAX_POINTS + 1)
+    MAX_BRACKETS: ClassVar[int] = MAX_POINTS + 2
+
     points: Annotated[list[tuple[Finite, Finite]], Field(max_length=MAX_POINTS)]
 
 
@@ -176,6 +186,9 @@ class CmdMsg(_Stamped):
 
 class DriverStateMsg(_Stamped):
     """A driver's own state, published at 5 Hz and on every change."""
+
+    MAX_BYTES: ClassVar[int] = 1 << 16
+    MAX_BRACKETS: ClassVar[int] = 64
 
     backend: str
     fault: str | None = None
@@ -203,9 +216,14 @@ class GoalPose(_Msg):
 class GoalMsg(_Msg):
     """A goal: one pose, a list of waypoints, or a cancel.
 
+    Its size bounds follow from ``MAX_WAYPOINTS`` waypoints.
+
     ``{"x": 12, "y": -4, "theta_deg": 90}`` | ``{"waypoints": [{...}, ...]}`` |
     ``{"cancel": true}``.
     """
+
+    MAX_BYTES: ClassVar[int] = 256 * (MAX_WAYPOINTS + 1)
+    MAX_BRACKETS: ClassVar[int] = MAX_WAYPOINTS + 4
 
     t: Finite | None = None
     seq: Count | None = None
@@ -277,7 +295,14 @@ def parse(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
     Raises:
         MessageError: with the first field path and reason.
     """
-    data = decode_json(payload)
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    limit = getattr(model, "MAX_BYTES", MAX_PAYLOAD_BYTES)
+    if len(raw) > limit:
+        raise MessageError(f"payload of {len(raw)} bytes exceeds {limit} for {model.__name__}")
+    brackets = getattr(model, "MAX_BRACKETS", None)
+    if brackets is not None and raw.count(b"[") + raw.count(b"{") > brackets:
+        raise MessageError(f"payload nests or lists more than {model.__name__} can hold")
+    data = decode_json(raw)
     if not isinstance(data, dict):
         raise MessageError(f"payload must be a JSON object, got {type(data).__name__}")
     try:

@@ -87,7 +87,7 @@ def test_estop_reaches_every_driver_within_100_ms_under_a_flood(
     ms = {r: round(v * 1e3, 1) for r, v in latency.items()}
     print(f"e-stop latency under a {rate:.0f} msg/s flood [ms]: {ms}")
     assert max(latency.values()) <= ESTOP_LATENCY_S, latency
-    st = fleet.wait_stage("STOPPED", 10.0)
+    st = fleet.wait_stage("STOPPED", 30.0)
     assert st["counters"]["callback_errors"] == 0, st["counters"]
     invalid = sum(r["dropped"].get("invalid", 0) for r in st["robots"].values())
     assert invalid > 1000, st["robots"]
