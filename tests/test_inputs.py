@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -255,21 +256,18 @@ def test_wait_fresh_waits_for_every_live_robot_pose_of_the_period() -> None:
 
 def test_payloads_bigger_or_deeper_than_any_valid_message_are_refused_before_parsing() -> None:
     """Size and bracket bounds per message kind: refused at once; valid maxima still parse."""
-    import json as _json
-
-    from fleetd.errors import MessageError
     from fleetd.runtime import keys as K
 
-    big_pose = _json.dumps({"t": 1.0, "seq": 1, "x": 0, "y": 0, "theta": 0, "p": "x" * 5000})
+    big_pose = json.dumps({"t": 1.0, "seq": 1, "x": 0, "y": 0, "theta": 0, "p": "x" * 5000})
     for model, payload in [
         (K.PoseMsg, big_pose),
-        (K.ObstaclesMsg, _json.dumps({"t": 1.0, "seq": 1, "points": [[0.5, 0.5]] * 5000})),
+        (K.ObstaclesMsg, json.dumps({"t": 1.0, "seq": 1, "points": [[0.5, 0.5]] * 5000})),
         (K.ObstaclesMsg, '{"t": 1, "seq": 1, "points": ' + "[" * 20000 + "]" * 20000 + "}"),
         (K.CmdMsg, '{"t": 1, "seq": 1, "v": [[[[[[[[[0]]]]]]]]]}'),
     ]:
-        with pytest.raises(MessageError, match="exceeds|nests or lists"):
+        with pytest.raises(MessageError, match=r"exceeds|nests or lists"):
             K.parse(model, payload)
     most = [[0.123456789, -12.123456789]] * K.MAX_POINTS
-    assert len(K.parse(K.ObstaclesMsg, _json.dumps({"t": 1.0, "seq": 1, "points": most})).points)
+    assert len(K.parse(K.ObstaclesMsg, json.dumps({"t": 1.0, "seq": 1, "points": most})).points)
     wps = [{"x": 1.123456789, "y": -2.123456789, "theta_deg": 12.5}] * K.MAX_WAYPOINTS
-    assert len(K.parse(K.GoalMsg, _json.dumps({"waypoints": wps})).waypoints or []) == 1000
+    assert len(K.parse(K.GoalMsg, json.dumps({"waypoints": wps})).waypoints or []) == 1000
