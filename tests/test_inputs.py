@@ -271,3 +271,33 @@ def test_payloads_bigger_or_deeper_than_any_valid_message_are_refused_before_par
     assert len(K.parse(K.ObstaclesMsg, json.dumps({"t": 1.0, "seq": 1, "points": most})).points)
     wps = [{"x": 1.123456789, "y": -2.123456789, "theta_deg": 12.5}] * K.MAX_WAYPOINTS
     assert len(K.parse(K.GoalMsg, json.dumps({"waypoints": wps})).waypoints or []) == 1000
+
+
+@settings(max_examples=200)
+@given(
+    st.one_of(
+        st.lists(st.lists(st.floats(allow_nan=True, allow_infinity=False), max_size=3), max_size=6),
+        st.lists(st.one_of(st.integers(), st.booleans(), st.text(max_size=2), st.none())),
+        st.recursive(st.integers(0, 3), lambda x: st.lists(x, max_size=3), max_leaves=8),
+    ),
+    st.one_of(st.integers(-2, 10**20), st.floats(), st.booleans()),
+)
+def test_the_dense_scan_fast_path_gives_the_models_verdict(points: object, seq: object) -> None:
+    """parse_obstacles accepts exactly what parse(ObstaclesMsg) accepts, with the same points."""
+    from fleetd.runtime import keys as K
+
+    try:
+        payload = json.dumps({"t": 1.5, "seq": seq, "points": points}, allow_nan=True)
+    except ValueError:
+        return
+    try:
+        ref = np.asarray(K.parse(K.ObstaclesMsg, payload).points, dtype=float).reshape(-1, 2)
+    except MessageError:
+        ref = None
+    try:
+        _, got = K.parse_obstacles(payload)
+    except MessageError:
+        got = None
+    assert (ref is None) == (got is None), payload
+    if ref is not None and got is not None:
+        np.testing.assert_array_equal(ref, got)

@@ -275,6 +275,7 @@ class Daemon:
             "record_errors": 0,
             "obstacle_points_old": 0,
             "obstacle_points_reduced": 0,
+            "obstacle_points_thinned": 0,
         }
         self._stalled = False
         self._goal: list[Pose] | None = None  # the full goal (all waypoints)
@@ -763,6 +764,7 @@ class Daemon:
         with self._lock:
             last_rejected = None if self._last_rejected is None else dict(self._last_rejected)
         self.counters["record_errors"] = self.sinks.errors
+        self.counters["obstacle_points_thinned"] = self.inputs.thinned
         loop = self.timer.stats()
         loop["step_us_p50"] = percentile(self._step_us, 50)
         loop["step_us_p99"] = percentile(self._step_us, 99)

@@ -40,6 +40,7 @@ from pydantic import BaseModel
 
 from fleetd.config import FleetConfig
 from fleetd.errors import MessageError
+from fleetd.geometry import nearest_per_sector
 from fleetd.runtime import keys as K
 
 LEAVES: dict[str, type[BaseModel]] = {
@@ -50,6 +51,8 @@ LEAVES: dict[str, type[BaseModel]] = {
 }
 """The driver -> daemon keys under ``robot/<id>/`` and their payload models."""
 
+THIN_FACTOR = 4
+"""A dense scan is thinned at receipt to this many times ``sensing.sectors`` around its robot."""
 MAX_UNKNOWN_IDS = 32
 """Distinct unknown robot ids counted by name; the rest only in the total."""
 
@@ -168,6 +171,14 @@ class FleetInputs:
         self.unknown: dict[str, int] = {}
         self._resume = K.Keys(config.fleet).resume
         self.max_points_age = config.sensing.max_age_ms / 1e3  # [s]
+        self._thin_sectors = THIN_FACTOR * config.sensing.sectors
+        shape = np.asarray(config.formation.shape, dtype=float)
+        span = float(np.max(np.linalg.norm(shape[:, None] - shape[None], axis=2)))
+        # a point this far from a robot can still be in range of another robot or the centroid
+        self._thin_range = config.safety.sensing_range + span + 1.0
+        self._offsets = {r.id: config.robot_params(i).offset for i, r in enumerate(config.robots)}
+        self.thinned = 0
+        """Obstacle points dropped at receipt by :meth:`_thin`, in all."""
 
     # ---------------------------------------------------------------- callbacks (any thread)
     def on_sample(self, leaf: str, robot_id: str, payload: bytes) -> str | None:
@@ -194,9 +205,11 @@ class FleetInputs:
         msg: Any = None
         points: np.ndarray | None = None
         try:
-            msg = K.parse(model, payload)
-            if leaf == "obstacles":
-                points = np.asarray(msg.points, dtype=float).reshape(-1, 2)
+            if leaf == "obstacles":  # dense scans: one array check, then thinned
+                msg, pts = K.parse_obstacles(payload)
+                points = self._thin(robot_id, pts)
+            else:
+                msg = K.parse(model, payload)
         except MessageError:
             msg = None
         with self.lock:
@@ -253,6 +266,31 @@ class FleetInputs:
             slot.alive = alive
             if not alive:
                 slot._reset_reference = True
+
+    def _thin(self, robot_id: str, points: np.ndarray) -> np.ndarray:
+        """Thin a dense scan at receipt: the nearest point per fine sector around the robot.
+
+        A scan is taken from its robot, so around the robot's offset point (at its latest pose)
+        only the nearest point of each of ``THIN_FACTOR x sensing.sectors`` angular sectors is
+        kept: a point behind a nearer one of nearly the same direction adds no avoidance row
+        that binds. Done once per message in the callback (10 Hz per robot), it leaves the tick's
+        own reduction (:class:`~fleetd.safety.obstacles.ObstacleMap`, every query point) a few
+        hundred points instead of thousands. Scans of at most ``4 x`` that many points, and
+        scans that arrive before the robot's first pose, are kept whole.
+        """
+        if self._thin_sectors <= 0 or len(points) <= 4 * self._thin_sectors:
+            return points
+        with self.lock:
+            p = self.slots[robot_id].latest.get("pose")
+            pose = None if p is None else (p.msg.x, p.msg.y, p.msg.theta)
+        if pose is None:
+            return points
+        off = self._offsets[robot_id]
+        q = np.array([[pose[0] + off * math.cos(pose[2]), pose[1] + off * math.sin(pose[2])]])
+        keep = nearest_per_sector(points, q, self._thin_range, self._thin_sectors)
+        with self.lock:
+            self.thinned += len(points) - len(keep)
+        return points[keep]
 
     # ---------------------------------------------------------------- checks
     def _age_at_rx(self, t: float, rx_wall: float) -> float:

@@ -261,6 +261,11 @@ class GoalMsg(_Msg):
 
 M = TypeVar("M", bound=BaseModel)
 
+try:
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - orjson is a dependency; the stdlib path still works
+    _orjson = None  # type: ignore[assignment]
+
 
 def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:
     """Decode a payload as UTF-8 JSON, whatever its Zenoh encoding.
@@ -271,6 +276,11 @@ def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:
     raw = payload.encode() if isinstance(payload, str) else bytes(payload)
     if len(raw) > MAX_PAYLOAD_BYTES:
         raise MessageError(f"payload of {len(raw)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    if _orjson is not None:
+        try:  # 2-3x faster on the numbers of dense scans; strict like the checks below
+            return _orjson.loads(raw)
+        except _orjson.JSONDecodeError:
+            pass  # the standard library says precisely why (or accepts it, as it always did)
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -313,6 +323,50 @@ def parse(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
         raise MessageError(f"{where}: {e['msg']}"[:300]) from None
     except Exception as exc:  # anything a hostile payload makes the validator raise
         raise MessageError(f"invalid payload: {type(exc).__name__}"[:300]) from None
+
+
+def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[ObstaclesMsg, Any]:
+    """Parse an :class:`ObstaclesMsg`; return it and its points as an ``(k, 2)`` array [m].
+
+    Dense scans (1000 points, 10 times a second per robot) skip the per-number model check in
+    the common case: a payload with exactly the keys ``t``, ``seq``, ``points`` and no string,
+    ``true``, ``false`` or ``null`` in it is checked as one numpy array (shape ``(k, 2)`` with
+    ``k <= MAX_POINTS``, finite; ``t`` a finite number, ``seq`` a non-negative integer). Anything
+    else goes through :func:`parse`, so the verdict is the model's either way.
+
+    Raises:
+        MessageError: as :func:`parse`.
+    """
+    import numpy as np
+
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    if (
+        len(raw) <= ObstaclesMsg.MAX_BYTES
+        and raw.count(b'"') == 6
+        and raw.count(b"[") <= ObstaclesMsg.MAX_BRACKETS
+        and b"true" not in raw
+        and b"false" not in raw
+        and b"null" not in raw
+    ):
+        data = decode_json(raw)
+        if isinstance(data, dict) and data.keys() == {"t", "seq", "points"}:
+            t, seq, pts = data["t"], data["seq"], data["points"]
+            if (
+                type(t) in (int, float)
+                and math.isfinite(t)
+                and type(seq) is int
+                and seq >= 0
+                and type(pts) is list
+                and len(pts) <= MAX_POINTS
+            ):
+                try:
+                    arr = np.array(pts, dtype=float) if pts else np.zeros((0, 2))
+                except (ValueError, TypeError):  # ragged, or not numbers
+                    arr = None
+                if arr is not None and arr.shape == (len(pts), 2) and np.isfinite(arr).all():
+                    return ObstaclesMsg.model_construct(t=float(t), seq=seq, points=[]), arr
+    msg = parse(ObstaclesMsg, raw)
+    return msg, np.asarray(msg.points, dtype=float).reshape(-1, 2)
 
 
 def encode(msg: BaseModel | dict[str, Any]) -> bytes:

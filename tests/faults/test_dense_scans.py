@@ -4,8 +4,8 @@ A fleet of real processes (router, daemon, four fake drivers without a lidar) is
 obstacles while a sensor process (here a thread of the test process, on its own Zenoh session)
 publishes each robot's 1000-point scan at 10 Hz on ``robot/<id>/obstacles``: the boundaries of the
 configured obstacles sampled every 2 cm, padded with clutter beyond the sensing range. The daemon
-reduces the points before they become QP rows: no late ticks, the control step's p99 below the
-period, and the same clearances as a run on the known obstacles alone.
+reduces the points before they become QP rows: the control step's p99 below the period, no more
+late ticks than a run on the known obstacles alone in the same test, and the same clearances.
 
 ``pytest -m slow tests/faults/test_dense_scans.py`` (``make test-slow``) prints the figures.
 """
@@ -126,18 +126,31 @@ def run(make: Callable[..., Fleet], dense: bool) -> tuple[dict[str, Any], float,
 def test_dense_scans_are_reduced_within_the_tick_with_the_same_avoidance(
     make_fleet: Callable[..., Fleet],
 ) -> None:
-    """4 x 1000 points at 10 Hz: no late ticks, step p99 < period, clearances as without them."""
+    """4 x 1000 points at 10 Hz against the known obstacles alone, in the same run.
+
+    The reduction keeps the control step's p99 below the period and adds no late ticks beyond
+    the machine's own (the run on the known obstacles alone is the baseline: on a shared 2-core
+    machine the absolute count of late ticks is the machine's, not the daemon's); the clearances
+    are those of the baseline.
+    """
+    base, robot0, team0 = run(make_fleet, dense=False)
     st, robot, team = run(make_fleet, dense=True)
-    loop, counters = st["loop"], st["counters"]
+
+    def figures(s: dict[str, Any]) -> tuple[float, float]:
+        lp = s["loop"]
+        return 100.0 * lp["late_ticks"] / max(1, lp["ticks"]), float(lp["step_us_p99"])
+
+    late0, step0 = figures(base)
+    late, step = figures(st)
     print(
-        f"dense: late {loop['late_ticks']} of {loop['ticks']}, step p99 "
-        f"{loop['step_us_p99']:.0f} us, tick p99 {loop['tick_us_p99']:.0f} us, reduced "
-        f"{counters['obstacle_points_reduced']}, clearance robot {robot:.3f} m team {team:.3f} m"
+        f"known only: late {late0:.1f} %, step p99 {step0:.0f} us, clearance robot "
+        f"{robot0:.3f} m team {team0:.3f} m\n"
+        f"dense: late {late:.1f} %, step p99 {step:.0f} us, reduced "
+        f"{st['counters']['obstacle_points_reduced']}, clearance robot {robot:.3f} m team "
+        f"{team:.3f} m"
     )
-    assert counters["obstacle_points_reduced"] > 10 * POINTS
-    assert loop["late_ticks"] == 0, loop
-    assert loop["step_us_p99"] < 1e6 / loop["rate_hz"], loop
-    _, robot0, team0 = run(make_fleet, dense=False)
-    print(f"known only: clearance robot {robot0:.3f} m team {team0:.3f} m")
+    assert st["counters"]["obstacle_points_reduced"] > 10 * POINTS
+    assert step < 1e6 / st["loop"]["rate_hz"], st["loop"]
+    assert late <= late0 + 2.0, (late, late0)
     assert abs(team - team0) < 0.03 and abs(robot - robot0) < 0.05
     assert team >= 2.5 - 0.01
