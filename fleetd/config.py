@@ -38,7 +38,7 @@ from pydantic import (
 
 from fleetd.errors import ConfigError
 from fleetd.geometry import Circle, Obstacle, Polygon
-from fleetd.graph import resolve_edges
+from fleetd.graph import is_degenerate, resolve_edges
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
 """Robot ids and fleet names appear in Zenoh keys: letters, digits, ``_`` and ``-`` only."""
@@ -210,6 +210,11 @@ class FormationConfig(_Model):
     """``all`` pairs (the paper), ``rigid`` (2n-3 edges) or an explicit list of index pairs."""
     heading_weights: list[NonNegative] | None = None
     """``a_i`` of eq. 12, summing to 1; default: the robots of the shape's largest ``x``."""
+    task: Literal["auto", "distances", "frame"] = "auto"
+    """How level 1 holds the shape: ``distances`` (the paper's inter-distances over ``edges``),
+    ``frame`` (each offset point's position relative to the centroid in the team frame; any
+    shape, lines included), ``auto`` (``distances`` unless the shape is degenerate for them,
+    e.g. collinear, then ``frame``)."""
 
 
 class Gains(_Model):
@@ -268,6 +273,17 @@ class Stages(_Model):
                 f"back_to_s1 ({self.back_to_s1}) must exceed enter_s2 ({self.enter_s2})"
             )
         return self
+
+
+class PlanningConfig(_Model):
+    """Settings of the team path planner (``planner: visibility``, fleetd/control/planner.py)."""
+
+    margin: NonNegative = 0.5
+    """Added to ``safety.team`` when the obstacles are inflated for planning [m]."""
+    circle_sides: Annotated[int, Field(ge=6, le=64)] = 16
+    """Sides of the polygon circumscribing each inflated circle (and round corner) [-]."""
+    point_radius: Positive = 0.1
+    """At a replan after a stall, each sensed obstacle point is a circle of this radius [m]."""
 
 
 class CircleObstacle(_Model):
@@ -460,6 +476,11 @@ class FleetConfig(_Model):
     timing: TimingConfig = TimingConfig()
     state_file: str | None = None
     """Where the daemon keeps its goal across restarts; None = no state file."""
+    planner: Literal["none", "visibility"] = "visibility"
+    """``visibility``: a goal is reached along the shortest path of the centroid around the
+    configured obstacles (inflated by ``safety.team`` + ``planning.margin``), as waypoints;
+    ``none``: straight to the goal (the paper's method)."""
+    planning: PlanningConfig = PlanningConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetConfig:
@@ -485,7 +506,7 @@ class FleetConfig(_Model):
         if float(d.min()) < 1e-3:
             raise ValueError("formation.shape has two points closer than 1 mm")
         try:
-            resolve_edges(shape, self.formation.edges)
+            resolve_edges(shape, self.formation.edges, self.formation_task() == "distances")
         except ValueError as exc:
             raise ValueError(f"formation.edges: {exc}") from None
         w = self.formation.heading_weights
@@ -533,9 +554,22 @@ class FleetConfig(_Model):
         front = shape[:, 0] >= shape[:, 0].max() - 1e-6
         return front / front.sum()
 
+    def formation_task(self) -> Literal["distances", "frame"]:
+        """The formation task level 1 uses: ``formation.task`` with ``auto`` resolved.
+
+        ``auto`` is ``distances`` unless the shape is degenerate for inter-distances
+        (:func:`fleetd.graph.is_degenerate`: collinear or nearly so), then ``frame``.
+        """
+        task = self.formation.task
+        if task == "auto":
+            degenerate = is_degenerate(np.asarray(self.formation.shape, dtype=float))
+            return "frame" if degenerate else "distances"
+        return task
+
     def edges(self) -> np.ndarray:
-        """The resolved edge array ``(m, 2)``."""
-        return resolve_edges(np.asarray(self.formation.shape, dtype=float), self.formation.edges)
+        """The resolved edge array ``(m, 2)`` (rigid when the formation task is ``distances``)."""
+        shape = np.asarray(self.formation.shape, dtype=float)
+        return resolve_edges(shape, self.formation.edges, self.formation_task() == "distances")
 
     def robot_ids(self) -> list[str]:
         """Robot ids in formation order."""

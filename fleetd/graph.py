@@ -113,19 +113,44 @@ def is_infinitesimally_rigid(points: NDArray[np.float64], edges: NDArray[np.int6
     return int(np.sum(s > 1e-8 * scale)) >= need
 
 
-def resolve_edges(shape: NDArray[np.float64], spec: EdgeSpec) -> NDArray[np.int64]:
+DEGENERATE_TOL = 1e-3
+"""A shape whose all-pairs rigidity matrix has its ``(2n - 3)``-th singular value below this
+share of its largest is degenerate for inter-distances (collinear or nearly so) [-]."""
+
+
+def is_degenerate(shape: NDArray[np.float64]) -> bool:
+    """Whether inter-distances cannot hold ``shape`` ``(n, 2)`` [m] well (e.g. a line).
+
+    True when even every pair of robots leaves the framework not infinitesimally rigid, or
+    rigid only by a thin margin: the ``(2n - 3)``-th singular value of the all-pairs rigidity
+    matrix is below :data:`DEGENERATE_TOL` of the largest. A straight line of robots is the
+    typical case (every edge length is stationary under sideways motions).
+    """
+    pts = np.asarray(shape, dtype=float)
+    n = len(pts)
+    if n < 3:
+        return False
+    s = np.linalg.svd(rigidity_matrix(pts, all_pairs(n)), compute_uv=False)
+    return bool(s[2 * n - 4] < DEGENERATE_TOL * s[0])
+
+
+def resolve_edges(
+    shape: NDArray[np.float64], spec: EdgeSpec, check_rigid: bool = True
+) -> NDArray[np.int64]:
     """Turn an edge specification into an edge array, validating it.
 
     Args:
         shape: formation points, shape ``(n, 2)`` [m].
         spec: ``"all"``, ``"rigid"`` or an explicit list of index pairs.
+        check_rigid: require the edges to make the formation infinitesimally rigid (the
+            distance task needs it; the team-frame task does not use edges to hold the shape).
 
     Returns:
         Edge array ``(m, 2)`` with ``i < j`` in each row.
 
     Raises:
-        ValueError: unknown keyword, index out of range, a self-loop, a duplicate edge, or an
-            explicit edge set that does not make the formation rigid.
+        ValueError: unknown keyword, index out of range, a self-loop, a duplicate edge, or
+            (with ``check_rigid``) an edge set that does not make the formation rigid.
     """
     pts = np.asarray(shape, dtype=float)
     n = len(pts)
@@ -136,12 +161,13 @@ def resolve_edges(shape: NDArray[np.float64], spec: EdgeSpec) -> NDArray[np.int6
             edges = minimally_rigid(pts)
         else:
             raise ValueError(f"edges must be 'all', 'rigid' or a list of pairs, got {spec!r}")
-        if not is_infinitesimally_rigid(pts, edges):
+        if check_rigid and not is_infinitesimally_rigid(pts, edges):
             # Collinear points: every edge length is stationary under sideways motions, so the
             # inter-distance task (eq. 10) cannot hold the robots on the line to first order.
             raise ValueError(
                 "the shape is degenerate (its points are collinear or nearly so): "
-                "inter-distances cannot hold it; move a point off the line"
+                "inter-distances cannot hold it; use formation.task: frame (or auto), "
+                "or move a point off the line"
             )
         return edges
     seen: set[tuple[int, int]] = set()
@@ -160,9 +186,9 @@ def resolve_edges(shape: NDArray[np.float64], spec: EdgeSpec) -> NDArray[np.int6
         seen.add(key)
         out.append(key)
     edges = np.array(out, dtype=np.int64).reshape(-1, 2)
-    if not is_infinitesimally_rigid(pts, edges):
+    if check_rigid and not is_infinitesimally_rigid(pts, edges):
         raise ValueError(
             f"the {len(edges)} edges listed do not make the formation rigid "
-            f"(need rank {2 * n - 3}; use 'rigid' or add edges)"
+            f"(need rank {2 * n - 3}; use 'rigid', add edges, or formation.task: frame)"
         )
     return edges

@@ -6,9 +6,12 @@ writes PNG files with the matplotlib Agg backend (no display needed):
 * ``trajectories.png``: the offset point path of every robot, the formation polygon drawn at
   regular intervals, the centroid path, start and goal (an arrow gives the goal heading), the
   obstacles with their safety contours (``safety.individual`` around each obstacle, dotted, and
-  ``safety.team``, dashed: the centroid stays outside the latter in S2);
+  ``safety.team``, dashed: the centroid stays outside the latter in S2), and the planned path
+  of the centroid when the record carries one (``planner: visibility``);
 * ``formation_error.png``: the inter-distance errors ``d - d*`` per edge [m] over time with the
-  stages shaded, and the same magnified to the S2 range (the paper's Fig. 7a-b);
+  stages shaded, and the same magnified to the S2 range (the paper's Fig. 7a-b); with
+  ``formation.task: frame`` each robot's distance from its place in the team frame
+  ``||e_i||`` [m] instead;
 * ``heading_error.png``: the team heading error [deg] with a +-5 deg band (Fig. 7c);
 * ``wheels.png``: every robot's left and right wheel speed [rad/s] against its limits.
 
@@ -20,6 +23,7 @@ inter-distance errors side by side (the paper's Fig. 6).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Sequence
@@ -108,6 +112,9 @@ class Series:
         centroid: ``(T, 2)`` [m].
         heading_error: team heading error ``(T,)`` [rad] (NaN without goal).
         goals: the distinct goals ``(x, y, theta)`` [m, m, rad] in order of appearance.
+        plans: the distinct planned centroid paths ``(k, 2)`` [m] in order of appearance (the
+            simulator's header ``sim.plan``, the daemon's telemetry ``plan``).
+        error_labels: one label per column of ``formation_error``.
 
     """
 
@@ -122,6 +129,28 @@ class Series:
     centroid: Array
     heading_error: Array
     goals: list[tuple[float, float, float]]
+    plans: list[Array] = dataclasses.field(default_factory=list)
+    error_labels: list[str] = dataclasses.field(default_factory=list)
+
+
+def _plan_paths(header: dict[str, Any], ticks: list[dict[str, Any]]) -> list[Array]:
+    """The distinct planned paths of a record (header ``sim.plan``, then tick ``plan``)."""
+    found: list[Any] = []
+    sim = header.get("sim")
+    if isinstance(sim, dict):
+        plans = sim.get("plans") or ([sim["plan"]] if sim.get("plan") else [])
+        found += [p for p in plans if isinstance(p, dict)]
+    found += [tk["plan"] for tk in ticks if isinstance(tk.get("plan"), dict)]
+    out: list[Array] = []
+    for plan in found:
+        try:
+            path = np.asarray(plan.get("path"), dtype=float)
+        except (TypeError, ValueError):
+            continue
+        if path.ndim == 2 and path.shape[1] == 2 and len(path) >= 2:
+            if not any(q.shape == path.shape and np.allclose(q, path) for q in out):
+                out.append(path)
+    return out
 
 
 def _label(record: Record, path: Path) -> str:
@@ -205,6 +234,8 @@ def load_series(path: str | Path, label: str | None = None) -> Series:
         centroid=cen,
         heading_error=he,
         goals=goals,
+        plans=_plan_paths(rec.header, ticks),
+        error_labels=geo.error_labels(),
     )
 
 
@@ -310,6 +341,11 @@ def draw_trajectories(ax: Axes, s: Series, snapshots: int = 8) -> None:
         ax.plot(*s.points[-1, i], "s", color=cols[i], ms=4, zorder=6)
     ax.plot(s.centroid[:, 0], s.centroid[:, 1], "--", color="k", lw=1.0, label="centroid",
             zorder=5)
+    for j, path in enumerate(s.plans):
+        last = j == len(s.plans) - 1
+        ax.plot(path[:, 0], path[:, 1], "-" if last else ":", color="#8e44ad", lw=1.6,
+                marker="o", ms=3, alpha=0.9 if last else 0.6, zorder=6,
+                label="planned path" if last else "earlier plan")
     for g in s.goals:
         ax.plot(g[0], g[1], "*", color="#27ae60", ms=14, mec="k", zorder=7)
         ax.annotate("", xy=(g[0] + 0.8 * math.cos(g[2]), g[1] + 0.8 * math.sin(g[2])),
@@ -380,7 +416,9 @@ def _edge_labels(cfg: FleetConfig) -> list[str]:
 def draw_formation_error(ax: Axes, s: Series, *, magnify: bool = False) -> None:
     """Inter-distance errors per edge over time, stages shaded; ``magnify``: zoom on S2."""
     patches = shade_stages(ax, s)
-    labels = _edge_labels(s.config)
+    labels = s.error_labels or _edge_labels(s.config)
+    frame = s.config.formation_task() == "frame"
+    what = "||e_i||" if frame else "|d - d*|"
     m = s.formation_error.shape[1]
     cols = plt.get_cmap("tab10" if m <= 10 else "tab20")
     for e in range(m):
@@ -390,7 +428,7 @@ def draw_formation_error(ax: Axes, s: Series, *, magnify: bool = False) -> None:
     if magnify and in_s2.any():
         peak = float(np.abs(s.formation_error[in_s2]).max())
         settled = settled_s2(s)
-        title = f"magnified to S2: max |d - d*| = {peak * 1000:.3g} mm"
+        title = f"magnified to S2: max {what} = {peak * 1000:.3g} mm"
         if settled.any():
             late = float(np.abs(s.formation_error[settled]).max())
             title += f"; from 5 s after entering S2: {late * 1000:.3g} mm"
@@ -399,7 +437,7 @@ def draw_formation_error(ax: Axes, s: Series, *, magnify: bool = False) -> None:
         ax.set_ylim(-lim, lim)
         ax.set_title(title, fontsize=9)
     ax.set_xlabel("t [s]")
-    ax.set_ylabel("d - d* [m]")
+    ax.set_ylabel("||e_i|| (team frame) [m]" if frame else "d - d* [m]")
     ax.grid(True, alpha=0.3)
     handles, names = ax.get_legend_handles_labels()
     if len(handles) > 15:

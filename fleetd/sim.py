@@ -115,6 +115,7 @@ class FleetGeometry:
     def __init__(self, config: FleetConfig) -> None:
         self.n = len(config.robots)
         self.shape: Array = np.asarray(config.formation.shape, dtype=float)  # (n, 2) [m]
+        self.task = config.formation_task()  # "distances" | "frame" (formation.task)
         self.edges = config.edges()  # (m, 2)
         self.d_star: Array = np.linalg.norm(
             self.shape[self.edges[:, 1]] - self.shape[self.edges[:, 0]], axis=1
@@ -136,9 +137,41 @@ class FleetGeometry:
         return kin.offset_points(poses, self.offset)
 
     def formation_error(self, points: Array) -> Array:
-        """``d - d*`` per edge ``(m,)`` [m] (eq. 7, 10)."""
+        """The formation task's error, as ``StepResult.formation_error`` reports it [m].
+
+        ``formation.task`` ``distances``: ``d - d*`` per edge ``(m,)`` (eq. 7, 10); ``frame``:
+        ``||e_i||`` per robot ``(n,)``, the distance of each offset point from its place in the
+        team frame (centroid and team heading of ``points``).
+        """
+        if self.task == "frame":
+            c = points.mean(axis=0)
+            th = self.heading(points)
+            cs, sn = math.cos(th), math.sin(th)
+            q = (points - c) @ np.array([[cs, -sn], [sn, cs]])  # rows R^T (p_i - p_c)
+            e = q - (self.shape - self.shape_centroid)
+            return np.asarray(np.hypot(e[:, 0], e[:, 1]), dtype=float)
         d = np.linalg.norm(points[self.edges[:, 1]] - points[self.edges[:, 0]], axis=1)
         return np.asarray(d - self.d_star, dtype=float)
+
+    def error_labels(self) -> list[str]:
+        """One label per column of :meth:`formation_error` (``d12`` per edge, ``|e_r1|``...)."""
+        if self.task == "frame":
+            return [f"|e{i + 1}|" for i in range(self.n)]
+        return [f"d{i + 1}{j + 1}" for i, j in self.edges]
+
+    def shape_error(self, points: Array) -> float:
+        """Largest distance of an offset point from the shape fitted rigidly to ``points`` [m].
+
+        The rigid best fit (rotation and translation, least squares: Kabsch) of the configured
+        shape onto the points; the same measure for every formation task.
+        """
+        a = self.shape - self.shape_centroid
+        b = points - points.mean(axis=0)
+        u, _, vt = np.linalg.svd(a.T @ b)
+        d = np.sign(np.linalg.det(u @ vt)) or 1.0
+        rot = u @ np.diag([1.0, d]) @ vt  # a @ rot ~ b
+        r = a @ rot - b
+        return float(np.hypot(r[:, 0], r[:, 1]).max())
 
     def centroid(self, points: Array) -> Array:
         """Return the formation centroid ``(2,)`` [m] (eq. 11)."""
@@ -317,8 +350,9 @@ class SimResult:
         detail: a human-readable sentence on how the run ended.
         t_arrive: simulated time of the final ARRIVED [s], None if never.
         arrivals: times of ARRIVED for each goal of the run (``goal`` then each ``then``) [s].
-        max_formation_error_s2: max ``|d - d*|`` over edges and S2 ticks, true poses [m]
-            (NaN when the run never was in S2).
+        max_formation_error_s2: max ``|formation_error|`` over its columns and the S2 ticks,
+            true poses [m]: ``|d - d*|`` per edge with ``formation.task`` ``distances``,
+            ``||e_i||`` per robot with ``frame`` (NaN when the run never was in S2).
         max_formation_error_s2_settled: the same from 5 s after each entry into S2 on [m].
         min_clearance: least distance of a robot's true offset point to an obstacle over the
             run [m] (``inf`` without obstacles).
@@ -340,7 +374,8 @@ class SimResult:
         horizon: how far each pose was rolled forward ``(T, n)`` [s].
         u: commands ``(T, n, 2)`` [m/s, rad/s].
         wheels: commanded wheel speeds ``(T, n, 2)`` [rad/s].
-        formation_error: true ``d - d*`` ``(T, m)`` [m].
+        formation_error: true formation error ``(T, m)`` [m] (:meth:`FleetGeometry.formation_error`:
+            ``m`` edges with ``distances``, ``n`` robots with ``frame``).
         centroid: true centroid ``(T, 2)`` [m].
         heading: true team heading ``(T,)`` [rad].
         heading_error: true heading error to the current goal ``(T,)`` [rad] (NaN without goal).
@@ -350,6 +385,9 @@ class SimResult:
         cmd_latency_expected_ms: the command latency the predictor assumed [ms].
         stalled_s: at the end of the run, how long the fleet had been in S2 without progress
             towards its target (``StepResult.stalled_s``) [s]; None when it was progressing.
+        max_shape_error_s2: largest distance of a true offset point from the shape fitted
+            rigidly to the offset points (:meth:`FleetGeometry.shape_error`) over the S2 ticks
+            [m], the same measure for every ``formation.task`` (NaN without S2).
 
     """
 
@@ -387,6 +425,7 @@ class SimResult:
     filtered: bool = False
     cmd_latency_expected_ms: float = 0.0
     stalled_s: float | None = None
+    max_shape_error_s2: float = math.nan
 
     @property
     def exit_code(self) -> int:
@@ -426,6 +465,7 @@ class SimResult:
             "step_us_median": num(self.step_us_median),
             "wall_s": num(self.wall_s),
             "stalled_s": num(self.stalled_s),
+            "max_shape_error_s2_m": num(self.max_shape_error_s2),
         }
 
 
@@ -879,7 +919,7 @@ def _result(
     stages: list[str],
     stalled: float | None,
 ) -> SimResult:
-    n, m = geo.n, len(geo.edges)
+    n, m = geo.n, len(geo.error_labels())
     t_arr = np.asarray(ts, dtype=float)
     fe_arr = np.asarray(fe, dtype=float).reshape(-1, m)
     w_arr = np.asarray(wheels, dtype=float).reshape(-1, n, 2)
@@ -902,6 +942,8 @@ def _result(
         neg = np.where(w_arr < 0, w_arr / np.minimum(geo.wheel_min, -1e-12)[None, :, None], 0.0)
         ratio = float(np.maximum(pos, neg).max())
     he_arr = np.asarray(he, dtype=float)
+    pose_arr = np.asarray(poses, dtype=float).reshape(-1, n, 3)
+    shape_err = [geo.shape_error(geo.points(pose_arr[k])) for k in np.flatnonzero(in_s2)]
     return SimResult(
         arrived=reason == "arrived",
         reason=reason,
@@ -922,7 +964,7 @@ def _result(
         wall_s=wall,
         controller=controller,
         t=t_arr,
-        poses=np.asarray(poses, dtype=float).reshape(-1, n, 3),
+        poses=pose_arr,
         measured=np.asarray(meas, dtype=float).reshape(-1, n, 3),
         u=np.asarray(u, dtype=float).reshape(-1, n, 2),
         wheels=w_arr,
@@ -937,6 +979,7 @@ def _result(
         filtered=setup[1],
         cmd_latency_expected_ms=setup[2],
         stalled_s=stalled,
+        max_shape_error_s2=max(shape_err) if shape_err else math.nan,
     )
 
 
@@ -1034,6 +1077,7 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
         f"(settled {mm(s['max_formation_error_s2_settled_m'])}), final heading error "
         f"{s['final_heading_error_deg']} deg"
     )
+    print(f"  shape error in S2 (rigid best fit) {mm(s.get('max_shape_error_s2_m'))}")
     print(
         f"  min clearance: offset points {m(s['min_clearance_m'])}, centres "
         f"{m(s['min_clearance_centre_m'])}, centroid {m(s['min_team_clearance_m'])}; max |wheel| "

@@ -114,10 +114,12 @@ BAD = [
     (_set("robots.0.id", "bad id/with slash"), "robots.0.id", "pattern"),
     (_set("robots.3.id", "fleetd"), "robots", "reserved"),
     (
-        _set("formation.shape", [[0, 0], [1, 0], [2, 0], [3.5, 0]]),
+        _set("formation", {"shape": [[0, 0], [1, 0], [2, 0], [3.5, 0]], "task": "distances"}),
         "formation.edges",
         "collinear",
     ),
+    (_set("planner", "astar"), "planner", "'none' or 'visibility'"),
+    (_set("planning.circle_sides", 3), "planning.circle_sides", "greater than or equal to 6"),
     (_set("stages.payload", "later"), "stages.payload", "'auto' or 'confirm'"),
 ]
 

@@ -26,6 +26,7 @@ from fleetd.control.hqp import HQPSolver, Level, build_problem
 from fleetd.control.progress import ProgressMonitor
 from fleetd.control.tasks.base import Array, FleetState
 from fleetd.control.tasks.formation import FormationTask
+from fleetd.control.tasks.formation_frame import FrameFormationTask
 from fleetd.control.tasks.navigation import NavigationTask, wrap
 from fleetd.control.tasks.obstacles import IndividualObstacles, TeamObstacles
 from fleetd.control.tasks.wheel_limits import WheelSpeedLimit
@@ -56,9 +57,12 @@ class StepResult:
         wheels: ``(n, 2)`` wheel speeds ``(left, right)`` [rad/s] (eq. 21), within the limits.
         stage: ``"IDLE" | "S1" | "S2" | "ARRIVED" | "WAIT_CONFIRM"``; with ``step(stage=...)``
             the stage that was solved.
-        formation_error: ``(m,)`` ``d - d*`` per edge [m], in the edge order of
-            :attr:`Controller.edges`.
-        formation_error_norm: ``||d - d*||`` [m].
+        formation_error: with ``formation.task`` ``distances``: ``(m,)`` ``d - d*`` per edge
+            [m], in the edge order of :attr:`Controller.edges`; with ``frame``: ``(n,)``
+            ``||e_i||`` per robot [m], how far each offset point is from its place in the team
+            frame (:class:`~fleetd.control.tasks.formation_frame.FrameFormationTask`).
+        formation_error_norm: ``||d - d*||`` (``distances``) or ``||e||`` (``frame``) [m]; the
+            S1/S2 thresholds compare this.
         centroid: ``(2,)`` centroid of the offset points [m] (eq. 11).
         heading: team heading [rad] (see ``docs/control.md``), in ``(-pi, pi]``.
         heading_error: ``heading - goal heading`` wrapped to ``(-pi, pi]`` [rad]; 0 without a
@@ -95,6 +99,30 @@ class StepResult:
     step_us: float
     qp_solves: int = 0
     stalled_s: float | None = None
+
+
+def make_formation_task(config: FleetConfig) -> FormationTask | FrameFormationTask:
+    """Level 1's formation task for ``config.formation.task`` (``auto`` resolved), gain included.
+
+    ``distances``: :class:`FormationTask` over ``config.edges()`` (eq. 7-10); ``frame``:
+    :class:`FrameFormationTask` (the team frame, any shape).
+    """
+    shape = np.asarray(config.formation.shape, dtype=float)
+    gain = config.gains.formation
+    if config.formation_task() == "frame":
+        return FrameFormationTask(shape, config.heading_weights(), gain)
+    return FormationTask.from_shape(shape, config.edges(), gain)
+
+
+def formation_error_of(task: FormationTask | FrameFormationTask, state: FleetState) -> Array:
+    """What :attr:`StepResult.formation_error` reports for ``task`` at ``state`` [m].
+
+    ``(m,)`` ``d - d*`` per edge for :class:`FormationTask`; ``(n,)`` ``||e_i||`` per robot
+    for :class:`FrameFormationTask`.
+    """
+    if isinstance(task, FrameFormationTask):
+        return task.point_errors(state)
+    return task.compute_error(state)
 
 
 def parse_goal(goal: GoalLike) -> tuple[Waypoint, ...] | None:
@@ -164,7 +192,10 @@ class Controller:
         self.shape = shape
         self.edges = config.edges()
         gains, safety = config.gains, config.safety
-        self.formation = FormationTask.from_shape(shape, self.edges, gains.formation)
+        self.formation_task = config.formation_task()
+        self.formation = make_formation_task(config)
+        self._d_star = np.linalg.norm(shape[self.edges[:, 1]] - shape[self.edges[:, 0]], axis=1)
+        self._d_star.setflags(write=False)
         self.navigation = NavigationTask.from_shape(
             shape, config.heading_weights(), gains.position, gains.heading
         )
@@ -293,6 +324,8 @@ class Controller:
         state = FleetState.from_poses(p, self.offset, obs)
         ferr = self.formation.compute_error(state)
         fnorm = float(np.sqrt(ferr @ ferr))
+        if self.formation_task == "frame":
+            ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
         centroid = state.centroid
         heading = self.navigation.team_heading(state)
 
@@ -368,11 +401,11 @@ class Controller:
 
     @property
     def d_star(self) -> Array:
-        """Desired edge lengths ``(m,)`` [m], in the order of :attr:`edges`."""
-        return self.formation.d_star
+        """Desired edge lengths ``(m,)`` [m] of the shape, in the order of :attr:`edges`."""
+        return self._d_star
 
     def __repr__(self) -> str:
         return f"Controller(n={self.n}, edges={len(self.edges)}, stage={self.stage})"
 
 
-__all__ = ["Controller", "StepResult", "parse_goal"]
+__all__ = ["Controller", "StepResult", "formation_error_of", "make_formation_task", "parse_goal"]

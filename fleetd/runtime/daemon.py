@@ -146,13 +146,15 @@ class Measure:
     """
 
     def __init__(self, config: FleetConfig) -> None:
-        from fleetd.control import FleetState, FormationTask, NavigationTask
+        from fleetd.control import FleetState, NavigationTask
+        from fleetd.control.controller import formation_error_of, make_formation_task
 
         n = len(config.robots)
         shape = np.asarray(config.formation.shape, dtype=float)
         self.offsets = np.array([config.robot_params(i).offset for i in range(n)])
         self.state = FleetState
-        self.formation = FormationTask.from_shape(shape, config.edges(), 1.0)
+        self.formation = make_formation_task(config)  # follows formation.task (issue 14)
+        self.error_of = formation_error_of
         self.navigation = NavigationTask.from_shape(shape, config.heading_weights(), 1.0, 1.0)
 
     def __call__(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -163,7 +165,7 @@ class Measure:
         if not np.isfinite(poses).all():
             return None
         st = self.state.from_poses(poses, self.offsets)
-        fe = np.asarray(self.formation.compute_error(st), dtype=float)
+        fe = np.asarray(self.error_of(self.formation, st), dtype=float)
         return fe, np.asarray(st.centroid, dtype=float), self.navigation.team_heading(st)
 
 

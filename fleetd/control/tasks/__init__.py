@@ -8,6 +8,7 @@ from fleetd.control.tasks.base import (
     Task,
 )
 from fleetd.control.tasks.formation import FormationTask
+from fleetd.control.tasks.formation_frame import FrameFormationTask
 from fleetd.control.tasks.navigation import NavigationTask, heading_offset
 from fleetd.control.tasks.obstacles import IndividualObstacles, TeamObstacles
 from fleetd.control.tasks.wheel_limits import WheelSpeedLimit
@@ -15,6 +16,7 @@ from fleetd.control.tasks.wheel_limits import WheelSpeedLimit
 __all__ = [
     "FleetState",
     "FormationTask",
+    "FrameFormationTask",
     "IndividualObstacles",
     "Inequality",
     "InequalityTask",
