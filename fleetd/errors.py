@@ -59,6 +59,14 @@ class NoSolutionFound(ControlError):
         self.problem = problem or {}
 
 
+class PlanningError(ControlError):
+    """The team's path planner cannot serve a goal (``fleetd/control/planner.py``).
+
+    Examples: no path keeps the centroid ``safety.team + planning.margin`` from the obstacles;
+    the goal (or the start) lies inside an inflated obstacle.
+    """
+
+
 class MessageError(FleetError, ValueError):
     """A message on a Zenoh key cannot be used.
 

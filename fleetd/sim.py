@@ -385,6 +385,9 @@ class SimResult:
         cmd_latency_expected_ms: the command latency the predictor assumed [ms].
         stalled_s: at the end of the run, how long the fleet had been in S2 without progress
             towards its target (``StepResult.stalled_s``) [s]; None when it was progressing.
+        plans: with ``planner: visibility``, the plan of each leg (``goal`` then each
+            ``then``) as :meth:`~fleetd.control.planner.Plan.as_dict` (``path`` [m],
+            ``waypoints`` [m, m, deg], ``length_m``, ``direct``); empty with ``planner: none``.
         max_shape_error_s2: largest distance of a true offset point from the shape fitted
             rigidly to the offset points (:meth:`FleetGeometry.shape_error`) over the S2 ticks
             [m], the same measure for every ``formation.task`` (NaN without S2).
@@ -426,6 +429,7 @@ class SimResult:
     cmd_latency_expected_ms: float = 0.0
     stalled_s: float | None = None
     max_shape_error_s2: float = math.nan
+    plans: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def exit_code(self) -> int:
@@ -466,6 +470,8 @@ class SimResult:
             "wall_s": num(self.wall_s),
             "stalled_s": num(self.stalled_s),
             "max_shape_error_s2_m": num(self.max_shape_error_s2),
+            "plan": self.plans[0] if self.plans else None,
+            "plans": self.plans,
         }
 
 
@@ -687,6 +693,12 @@ def simulate(
 
     legs: list[tuple[list[Goal], Goal]] = [([*wps, final], final)]
     legs += [([g], g) for g in nexts]
+    # The planner serves fleetd's controller (and controller objects); the leader-follower
+    # baseline stays the paper's obstacle-blind comparison.
+    plans = [] if controller == "leader-follower" else plan_legs(config, geo, poses0, legs)
+    if plans:
+        legs = [(list(p.waypoints), leg[1]) for p, leg in zip(plans, legs, strict=True)]
+    plan_dicts = [p.as_dict() for p in plans]
     leg = 0
     writer = None
     if record is not None:
@@ -711,6 +723,9 @@ def simulate(
                     "prediction": config.prediction,
                     "filter": filter_on,
                     "cmd_latency_expected_ms": config.timing.cmd_latency_ms,
+                    "planner": config.planner,
+                    "plan": plan_dicts[0] if plan_dicts else None,
+                    "plans": plan_dicts,
                 }
             },
         )
@@ -867,7 +882,7 @@ def simulate(
             "the goal: blocked by obstacles (the obstacle tasks only keep the fleet away; "
             "add waypoints around them)"
         )
-    return _result(
+    result = _result(
         geo,
         label,
         reason,
@@ -892,6 +907,34 @@ def simulate(
         stages,
         stalled,
     )
+    result.plans = plan_dicts
+    return result
+
+
+def plan_legs(
+    config: FleetConfig, geo: FleetGeometry, poses: Array, legs: Sequence[tuple[list[Goal], Goal]]
+) -> list[Any]:
+    """Plan every leg of a run with ``planner: visibility`` (none: ``[]``).
+
+    The first leg starts at the centroid and team heading of ``poses`` ``(n, 3)``, each further
+    leg at the previous leg's goal. Returns one :class:`~fleetd.control.planner.Plan` per leg.
+
+    Raises:
+        PlanningError: a leg has no path, or its start or goal is refused.
+    """
+    if config.planner != "visibility":
+        return []
+    from fleetd.control.planner import TeamPlanner
+
+    planner = TeamPlanner.from_config(config)
+    pts = geo.points(poses)
+    c = geo.centroid(pts)
+    here: Goal = (float(c[0]), float(c[1]), geo.heading(pts))
+    out = []
+    for goals, final in legs:
+        out.append(planner.plan(here, goals))
+        here = final
+    return out
 
 
 def _result(
@@ -1078,6 +1121,10 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
         f"{s['final_heading_error_deg']} deg"
     )
     print(f"  shape error in S2 (rigid best fit) {mm(s.get('max_shape_error_s2_m'))}")
+    for k, plan in enumerate(s.get("plans") or []):
+        what = "straight to the goal" if plan["direct"] else (
+            f"{len(plan['waypoints'])} waypoints around the obstacles")
+        print(f"  plan, leg {k + 1}: {what}, {plan['length_m']:.2f} m")
     print(
         f"  min clearance: offset points {m(s['min_clearance_m'])}, centres "
         f"{m(s['min_clearance_centre_m'])}, centroid {m(s['min_team_clearance_m'])}; max |wheel| "

@@ -349,16 +349,16 @@ def test_cli_baseline_writes_both_records_and_the_comparison(tmp_path):
 def test_a_fleet_blocked_by_obstacles_times_out_as_stalled(tmp_path):
     """Two obstacles whose team safety circles overlap across the way: a stall, then timeout.
 
-    The obstacle tasks keep the fleet safe but cannot take it around (no planner): it comes to
-    rest in S2. The verdict says so, the record marks the stalled ticks, and the fleet never
-    comes closer than ``safety.team`` to either obstacle.
+    The obstacle tasks keep the fleet safe but cannot take it around (``planner: none``): it
+    comes to rest in S2. The verdict says so, the record marks the stalled ticks, and the fleet
+    never comes closer than ``safety.team`` to either obstacle.
     """
     obstacles = [
         {"circle": {"center": [6.0, 1.2], "radius": 0.3}},
         {"circle": {"center": [6.0, -1.2], "radius": 0.3}},
     ]
     cfg = ring_fleet(3, 1.0, obstacles)
-    cfg = override_config(cfg, ["stages.stall_s=3"])
+    cfg = override_config(cfg, ["stages.stall_s=3", "planner=none"])
     rec = tmp_path / "r.jsonl"
     r = simulate(cfg, (12.0, 0.0, 0.0), duration=25, record=rec)
     assert r.reason == "timeout" and r.exit_code == 3

@@ -1,0 +1,509 @@
+"""The team's path: the centroid's shortest path around the inflated map, as waypoints.
+
+Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``):
+
+1. **Inflate.** Every obstacle grows by ``safety.team + planning.margin`` (the centroid's
+   clearance plus a margin) and is approximated from outside by convex polygons: a circle by
+   the circumscribed regular polygon of ``planning.circle_sides`` sides, a convex polygon by the
+   hull of such polygons around its vertices (round corners), a non-convex one (a U, an L) edge
+   by edge (one hull per edge). A path outside these polygons keeps the centroid at least
+   ``safety.team + margin`` from every obstacle.
+2. **Search.** The shortest path among polygons bends only at their vertices, so it is the
+   shortest path on the visibility graph of the start, the goal and the free polygon vertices
+   (those inside no other polygon). Only the edges tangent to their polygons at both ends can
+   be on it (the reduced visibility graph); they are checked for visibility lazily, as A* with
+   the straight-line distance to the goal expands the nodes.
+3. **Headings.** The path's vertices become waypoints ``(x, y, theta)``: the heading goes from
+   the start heading to the goal heading the short way round, in proportion to the distance
+   travelled along the path (no waypoint asks the team to turn more than the goal does, and
+   none makes it spin). When the straight line is free the plan is the goal alone: the
+   controller gets exactly the goal it would get without a planner.
+
+A start or goal inside an inflated obstacle: the goal is refused when closer than
+``safety.team`` to an obstacle (the daemon's goal check), the start when closer than
+``safety.team - margin`` (a fleet that stopped at its safety distance can still replan); in the
+margin between, the segments leaving that point are checked against the obstacle grown only to
+the point's own distance. No path, or a refused start or goal, raises
+:class:`~fleetd.errors.PlanningError` with the reason.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fleetd.errors import PlanningError
+from fleetd.geometry import Circle, Obstacle, Polygon
+
+if TYPE_CHECKING:
+    from fleetd.config import FleetConfig
+
+Array = NDArray[np.float64]
+Waypoint = tuple[float, float, float]
+
+TOL = 1e-7
+"""Distance within which a point counts as on a polygon's boundary, not inside it [m]."""
+
+
+def _wrap(a: float) -> float:
+    w = math.remainder(a, 2.0 * math.pi)
+    return math.pi if w <= -math.pi else w
+
+
+def _hull(points: Array) -> Array:
+    """Convex hull ``(h, 2)`` of ``points``, counter-clockwise (monotone chain)."""
+    pts = sorted({(float(x), float(y)) for x, y in points})
+    if len(pts) < 3:
+        return np.asarray(pts, dtype=float)
+
+    def half(seq: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        out: list[tuple[float, float]] = []
+        for p in seq:
+            while len(out) >= 2:
+                (ox, oy), (ax, ay) = out[-2], out[-1]
+                if (ax - ox) * (p[1] - oy) - (ay - oy) * (p[0] - ox) > 1e-12:
+                    break
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.asarray(lower[:-1] + upper[:-1], dtype=float)
+
+
+def _ngon(center: Array, radius: float, sides: int) -> Array:
+    """The regular polygon circumscribing the circle ``(center, radius)`` ``(sides, 2)`` [m]."""
+    a = 2.0 * math.pi * (np.arange(sides) + 0.5) / sides
+    r = radius / math.cos(math.pi / sides)
+    return np.asarray(center, dtype=float) + r * np.column_stack([np.cos(a), np.sin(a)])
+
+
+def _cross(a: Array, b: Array) -> Array:
+    """The z of ``a x b``, row by row (broadcast) [m^2]."""
+    return np.asarray(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+
+
+def _is_convex(v: Array) -> bool:
+    d = np.roll(v, -1, axis=0) - v
+    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
+    return bool(np.all(cross >= -1e-12) or np.all(cross <= 1e-12))
+
+
+@dataclass(frozen=True)
+class _Part:
+    """One convex piece of an obstacle, grown and approximated from outside.
+
+    The core is a circle's centre, a convex polygon's vertices, or one edge of a non-convex one.
+    """
+
+    obstacle: int
+    core: Array  # (k, 2) [m]
+    base: float  # radius of the core itself (a circle's), 0 for polygons [m]
+
+    def polygon(self, grow: float, sides: int) -> Array:
+        """The convex polygon containing every point within ``base + grow`` of the core."""
+        if len(self.core) == 1:
+            return _ngon(self.core[0], self.base + grow, sides)
+        if grow <= 0.0:
+            return _hull(self.core)
+        return _hull(np.vstack([_ngon(c, grow, sides) for c in self.core]))
+
+    def distance(self, p: Array) -> float:
+        """Distance of ``p`` to the core grown by ``base`` (the obstacle's part) [m]."""
+        if len(self.core) == 1:
+            return max(0.0, float(np.hypot(*(p - self.core[0]))) - self.base)
+        if len(self.core) == 2:
+            a, b = self.core
+            ab = b - a
+            t = float(np.clip(np.dot(p - a, ab) / max(float(ab @ ab), 1e-300), 0.0, 1.0))
+            return float(np.hypot(*(p - a - t * ab)))
+        poly = Polygon(vertices=tuple((float(x), float(y)) for x, y in self.core))
+        return poly.distance(p)
+
+
+class _Pieces:
+    """Padded arrays of convex CCW polygons, for vectorised point and segment tests."""
+
+    def __init__(self, polys: Sequence[Array]) -> None:
+        e = max((len(p) for p in polys), default=1)
+        m = len(polys)
+        self.a = np.zeros((m, e, 2))  # edge starts
+        self.d = np.zeros((m, e, 2))  # edge vectors
+        self.valid = np.zeros((m, e), dtype=bool)
+        self.lo = np.zeros((m, 2))
+        self.hi = np.zeros((m, 2))
+        for k, p in enumerate(polys):
+            q = len(p)
+            self.a[k, :q] = p
+            self.d[k, :q] = np.roll(p, -1, axis=0) - p
+            self.valid[k, :q] = True
+            self.lo[k], self.hi[k] = p.min(axis=0), p.max(axis=0)
+        self.tol = TOL * np.hypot(self.d[..., 0], self.d[..., 1])  # (m, e)
+        self._circles()
+
+    def _circles(self) -> None:
+        """Bounding circles of the pieces (the fast rejection of far segments)."""
+        self.center = 0.5 * (self.lo + self.hi)  # (m, 2)
+        rel = self.a - self.center[:, None, :]
+        r = np.where(self.valid, np.hypot(rel[..., 0], rel[..., 1]), 0.0).max(axis=1, initial=0.0)
+        self.radius = np.where(np.isfinite(self.lo[:, 0]), r + 1e-9, -np.inf)
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+    def replaced(self, index: int, poly: Array | None) -> _Pieces:
+        """A copy with piece ``index`` replaced by ``poly`` (None: removed, never blocks)."""
+        out = object.__new__(_Pieces)
+        out.a, out.d, out.valid = self.a.copy(), self.d.copy(), self.valid.copy()
+        out.lo, out.hi, out.tol = self.lo.copy(), self.hi.copy(), self.tol.copy()
+        e = self.a.shape[1]
+        if poly is None or len(poly) > e or len(poly) < 3:
+            out.valid[index] = True  # an empty intersection: lo > hi below
+            out.lo[index], out.hi[index] = (np.inf, np.inf), (-np.inf, -np.inf)
+            out._circles()
+            return out
+        q = len(poly)
+        out.a[index], out.d[index] = 0.0, 0.0
+        out.a[index, :q] = poly
+        out.d[index, :q] = np.roll(poly, -1, axis=0) - poly
+        out.valid[index] = False
+        out.valid[index, :q] = True
+        out.lo[index], out.hi[index] = poly.min(axis=0), poly.max(axis=0)
+        out.tol[index] = TOL * np.hypot(out.d[index, :, 0], out.d[index, :, 1])
+        out._circles()
+        return out
+
+    def inside(self, pts: Array) -> NDArray[np.bool_]:
+        """``(k, m)``: point ``k`` strictly inside piece ``m`` (farther than TOL from its edges)."""
+        out = np.zeros((len(pts), len(self)), dtype=bool)
+        rel_c = pts[:, None, :] - self.center[None]
+        ki, mi = np.nonzero(np.hypot(rel_c[..., 0], rel_c[..., 1]) < self.radius[None])
+        if len(ki):
+            rel = pts[ki][:, None, :] - self.a[mi]  # (q, e, 2)
+            cross = self.d[mi, :, 0] * rel[..., 1] - self.d[mi, :, 1] * rel[..., 0]
+            ok = (cross > self.tol[mi]) | ~self.valid[mi]
+            out[ki, mi] = np.all(ok, axis=1)
+        return out
+
+    def blocked(self, p0: Array, p1: Array) -> NDArray[np.bool_]:
+        """``(k,)``: segment ``p0[k] -> p1[k]`` passes through the interior of some piece."""
+        k = len(p1)
+        out = np.zeros(k, dtype=bool)
+        if k == 0 or len(self) == 0:
+            return out
+        p0 = np.broadcast_to(p0, p1.shape)
+        # Far pieces first: the segment misses the piece's bounding circle.
+        seg0 = p1 - p0  # (k, 2)
+        rel_c = self.center[None] - p0[:, None, :]  # (k, m, 2)
+        ll = np.maximum((seg0 * seg0).sum(axis=1), 1e-300)[:, None]
+        t_c = np.clip((rel_c * seg0[:, None, :]).sum(axis=2) / ll, 0.0, 1.0)
+        gap = rel_c - t_c[..., None] * seg0[:, None, :]
+        near = np.hypot(gap[..., 0], gap[..., 1]) < self.radius[None]
+        si, pi = np.nonzero(near)
+        if not len(si):
+            return out
+        a, d, tol, valid = self.a[pi], self.d[pi], self.tol[pi], self.valid[pi]  # (q, e, ...)
+        s0 = p0[si][:, None, :]
+        seg = (p1[si] - p0[si])[:, None, :]
+        rel = s0 - a
+        alpha = d[..., 0] * rel[..., 1] - d[..., 1] * rel[..., 0] - tol  # > 0 inside at t = 0
+        beta = d[..., 0] * seg[..., 1] - d[..., 1] * seg[..., 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -alpha / beta
+        pos, neg = (beta > 1e-15) & valid, (beta < -1e-15) & valid
+        lower = np.max(np.where(pos, t, 0.0), axis=1, initial=0.0)
+        upper = np.min(np.where(neg, t, 1.0), axis=1, initial=1.0)
+        flat = valid & ~pos & ~neg & (alpha <= 0.0)  # parallel to an edge, on its outer side
+        hit = (upper - lower > 1e-9) & ~np.any(flat, axis=1)
+        out[si[hit]] = True
+        return out
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned centroid path and the waypoints that follow it.
+
+    Attributes:
+        path: ``(k, 2)`` the path's vertices from the start to the last goal [m].
+        waypoints: ``path[1:]`` with headings ``(x [m], y [m], theta [rad])``: the controller's
+            goal (the last is the goal itself).
+        legs: for each waypoint, the index of the requested goal (waypoint) it leads to.
+        length: the path's length [m].
+        direct: every leg is the straight line (the plan is the requested goal itself).
+    """
+
+    path: Array
+    waypoints: tuple[Waypoint, ...]
+    legs: tuple[int, ...]
+    length: float
+    direct: bool
+
+    def as_dict(self) -> dict[str, Any]:
+        """The plan as JSON-ready data.
+
+        ``path`` [[x, y], ...] [m], ``waypoints`` [[x, y, theta_deg], ...], ``length_m``,
+        ``direct``.
+        """
+        return {
+            "path": [[round(float(x), 4), round(float(y), 4)] for x, y in self.path],
+            "waypoints": [
+                [round(x, 4), round(y, 4), round(math.degrees(t), 3)] for x, y, t in self.waypoints
+            ],
+            "length_m": round(self.length, 4),
+            "direct": self.direct,
+        }
+
+
+class TeamPlanner:
+    """Plans the centroid's path over a map of obstacles (``planner: visibility``).
+
+    Args:
+        obstacles: the map (:class:`~fleetd.geometry.Circle`, :class:`~fleetd.geometry.Polygon`).
+        clearance: the centroid's safety distance ``safety.team`` [m].
+        margin: added to ``clearance`` for planning (``planning.margin``) [m].
+        sides: sides of the polygon circumscribing each inflated circle (``circle_sides``).
+
+    Raises:
+        PlanningError: a bad argument.
+    """
+
+    def __init__(
+        self, obstacles: Sequence[Obstacle], clearance: float, margin: float, sides: int = 16
+    ) -> None:
+        if not (math.isfinite(clearance) and clearance >= 0.0):
+            raise PlanningError(f"planner: clearance must be >= 0 [m], got {clearance!r}")
+        if not (math.isfinite(margin) and margin >= 0.0):
+            raise PlanningError(f"planner: margin must be >= 0 [m], got {margin!r}")
+        if int(sides) < 6:
+            raise PlanningError(f"planner: circle sides must be >= 6, got {sides!r}")
+        self.obstacles = list(obstacles)
+        self.clearance, self.margin, self.sides = float(clearance), float(margin), int(sides)
+        self.grow = self.clearance + self.margin
+        parts: list[_Part] = []
+        self._solids: list[Polygon] = []  # non-convex polygons: their interiors block nodes
+        for k, o in enumerate(self.obstacles):
+            if isinstance(o, Circle):
+                parts.append(_Part(k, np.array([o.center], dtype=float), float(o.radius)))
+                continue
+            v = np.asarray(o.vertices, dtype=float)
+            if _is_convex(v):
+                parts.append(_Part(k, v, 0.0))
+            else:
+                self._solids.append(o)
+                for i in range(len(v)):
+                    parts.append(_Part(k, np.vstack([v[i], v[(i + 1) % len(v)]]), 0.0))
+        self._parts = parts
+        polys = [p.polygon(self.grow, self.sides) for p in parts]
+        self._pieces = _Pieces(polys)
+        nodes, piece, prev, nxt = [], [], [], []
+        for k, poly in enumerate(polys):
+            nodes.append(poly)
+            piece += [k] * len(poly)
+            prev.append(np.roll(poly, 1, axis=0))
+            nxt.append(np.roll(poly, -1, axis=0))
+        if nodes:
+            pts = np.vstack(nodes)
+            prv, nx = np.vstack(prev), np.vstack(nxt)
+            free = ~np.any(self._pieces.inside(pts), axis=1)
+            for solid in self._solids:
+                free &= np.array([not solid.contains(p) for p in pts])
+            self._nodes = pts[free]
+            self._to_prev, self._to_next = prv[free] - pts[free], nx[free] - pts[free]
+        else:
+            self._nodes = self._to_prev = self._to_next = np.zeros((0, 2))
+
+    @classmethod
+    def from_config(cls, config: FleetConfig) -> TeamPlanner:
+        """The planner of ``config``: its obstacles, ``safety.team`` and ``planning``."""
+        pc = config.planning
+        return cls(config.obstacle_shapes(), config.safety.team, pc.margin, pc.circle_sides)
+
+    def with_points(self, points: Array, radius: float) -> TeamPlanner:
+        """This map plus a circle of ``radius`` [m] around each point ``(k, 2)`` [m]."""
+        extra = [Circle(center=(float(x), float(y)), radius=float(radius)) for x, y in points]
+        return TeamPlanner([*self.obstacles, *extra], self.clearance, self.margin, self.sides)
+
+    @property
+    def nodes(self) -> Array:
+        """The free vertices of the inflated polygons ``(k, 2)`` [m] (the graph's nodes)."""
+        return self._nodes
+
+    def inflated(self) -> list[Array]:
+        """The inflated convex polygons ``[(k, 2), ...]`` [m], counter-clockwise."""
+        return [p.polygon(self.grow, self.sides) for p in self._parts]
+
+    def blocked(self, p0: Array, p1: Array) -> NDArray[np.bool_]:
+        """``(k,)``: segment ``p0 -> p1[k]`` [m] enters an inflated obstacle."""
+        return self._pieces.blocked(np.asarray(p0, dtype=float), np.asarray(p1, dtype=float))
+
+    # -- endpoints ----------------------------------------------------------------------------
+
+    def _endpoint(self, p: Array, what: str, least: float, base: _Pieces) -> _Pieces:
+        """The pieces that segments from ``p`` are checked against; refuses a ``p`` too close.
+
+        ``p`` is refused when closer than ``least`` [m] to an obstacle.
+
+        A piece of ``base`` that contains ``p`` is replaced by the same part grown only to
+        ``p``'s own distance (so ``p`` lies outside it), or dropped when that is nothing.
+        """
+        for k, o in enumerate(self.obstacles):
+            if isinstance(o, Polygon) and o.contains(p):
+                raise PlanningError(f"the {what} ({p[0]:g}, {p[1]:g}) lies inside obstacle {k}")
+        pieces = base
+        if not len(pieces):
+            return pieces
+        inside = np.flatnonzero(base.inside(p[None, :])[0])
+        for j in inside.tolist():
+            part = self._parts[j]
+            d = part.distance(p)
+            if d < least:
+                raise PlanningError(
+                    f"the {what} ({p[0]:g}, {p[1]:g}) is {d:.2f} m from obstacle {part.obstacle}, "
+                    f"closer than {least:.2f} m"
+                    + (" (safety.team)" if what == "goal" else " (safety.team - margin)")
+                )
+            # Grow this piece only to p's own distance (its polygon stays within it).
+            grow = (part.base + d - 1e-6) * math.cos(math.pi / self.sides) - part.base
+            poly = part.polygon(grow, self.sides) if grow > 0.0 else None
+            if poly is not None and (len(poly) < 3 or _Pieces([poly]).inside(p[None, :])[0, 0]):
+                poly = None
+            pieces = pieces.replaced(j, poly)
+        return pieces
+
+    def _ends(self, s: Array, g: Array, base: _Pieces) -> tuple[_Pieces, _Pieces, _Pieces]:
+        """Pieces for segments from the start, into the goal, and the start-goal segment."""
+        from_s = self._endpoint(s, "start", max(0.0, self.clearance - self.margin), base)
+        from_g = self._endpoint(g, "goal", self.clearance, base)
+        both = from_s if from_g is base else from_g
+        if from_s is not base and from_g is not base:
+            both = _merge(from_s, from_g, base)
+        return from_s, from_g, both
+
+    # -- search -------------------------------------------------------------------------------
+
+    def path(self, start: Sequence[float], goal: Sequence[float]) -> Array:
+        """The shortest path ``(k, 2)`` [m] from ``start`` to ``goal`` (centroid positions [m]).
+
+        Raises:
+            PlanningError: the start or the goal is refused, or no path exists.
+        """
+        s = np.asarray(start[:2], dtype=float)
+        g = np.asarray(goal[:2], dtype=float)
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(g))):
+            raise PlanningError("planner: start and goal must be finite [m]")
+        from_s, from_g, direct = self._ends(s, g, self._pieces)
+        if not direct.blocked(s, g[None, :])[0]:
+            return np.vstack([s, g])
+        nodes = np.vstack([self._nodes, s, g])
+        n = len(self._nodes)
+        si, gi = n, n + 1
+        # Edges into the goal are checked from the goal's side (its pieces).
+        to_goal = ~from_g.blocked(g, self._nodes) if n else np.zeros(0, dtype=bool)
+        dist_g = np.hypot(*(nodes - g).T)
+        cost = np.full(n + 2, np.inf)
+        parent = np.full(n + 2, -1)
+        closed = np.zeros(n + 2, dtype=bool)
+        cost[si] = 0.0
+        heap = [(float(dist_g[si]), si)]
+        while heap:
+            _, u = heapq.heappop(heap)
+            if closed[u]:
+                continue
+            closed[u] = True
+            if u == gi:
+                break
+            pu = nodes[u]
+            d = self._nodes - pu
+            cand = ~closed[:n]
+            # Tangent at the far end (the node's polygon on one side of the line; not required
+            # from a start inside an inflated polygon, which may leave through it)...
+            if u != si or from_s is self._pieces:
+                cand &= _cross(d, self._to_prev) * _cross(d, self._to_next) >= -1e-12
+            if u < n:  # ... and at this end
+                cand &= _cross(d, self._to_prev[u]) * _cross(d, self._to_next[u]) >= -1e-12
+            step = np.hypot(d[:, 0], d[:, 1])
+            cand &= cost[u] + step < cost[:n]
+            idx = np.flatnonzero(cand)
+            if len(idx):
+                pieces = from_s if u == si else self._pieces
+                ok = idx[~pieces.blocked(pu, nodes[idx])]
+                new = cost[u] + step[ok]
+                cost[ok], parent[ok] = new, u
+                for v, c in zip(ok.tolist(), new.tolist(), strict=True):
+                    heapq.heappush(heap, (c + float(dist_g[v]), v))
+            # The goal: visible from here?
+            if u < n and to_goal[u]:
+                dg = g - pu
+                side = _cross(dg, self._to_prev[u]) * _cross(dg, self._to_next[u])
+                tangent = float(side) >= -1e-12 or from_g is not self._pieces
+                c = cost[u] + float(dist_g[u])
+                if tangent and c < cost[gi]:
+                    cost[gi], parent[gi] = c, u
+                    heapq.heappush(heap, (c, gi))
+        if not math.isfinite(cost[gi]):
+            raise PlanningError(
+                f"no path from ({s[0]:g}, {s[1]:g}) to ({g[0]:g}, {g[1]:g}) that keeps the "
+                f"centroid {self.grow:g} m (safety.team + planning.margin) from every obstacle"
+            )
+        chain = [gi]
+        while chain[-1] != si:
+            chain.append(int(parent[chain[-1]]))
+        return np.asarray(nodes[chain[::-1]], dtype=float)
+
+    def plan(self, start: Sequence[float], goals: Sequence[Sequence[float]]) -> Plan:
+        """Plan from ``start`` ``(x, y, theta)`` through every goal ``(x, y, theta)`` in turn.
+
+        Headings are interpolated along each leg from the previous heading to the leg's goal
+        heading, the short way round, in proportion to the distance travelled (module doc).
+
+        Raises:
+            PlanningError: no goals, a refused start or goal, or no path.
+        """
+        if not len(goals):
+            raise PlanningError("planner: no goal to plan for")
+        here = (float(start[0]), float(start[1]), float(start[2]))
+        path = [np.array(here[:2])]
+        wps: list[Waypoint] = []
+        legs: list[int] = []
+        direct = True
+        for k, goal in enumerate(goals):
+            gx, gy, gt = (float(goal[0]), float(goal[1]), float(goal[2]))
+            leg = self.path(here[:2], (gx, gy))
+            direct &= len(leg) == 2
+            seg = np.hypot(*np.diff(leg, axis=0).T)
+            total = float(seg.sum())
+            turn = _wrap(gt - here[2])
+            done = np.cumsum(seg)
+            for j in range(1, len(leg)):
+                last = j == len(leg) - 1
+                frac = 1.0 if last or total <= 0.0 else float(done[j - 1]) / total
+                th = gt if last else _wrap(here[2] + turn * frac)
+                wps.append((float(leg[j, 0]), float(leg[j, 1]), th))
+                legs.append(k)
+            path += list(leg[1:])
+            here = (gx, gy, gt)
+        arr = np.asarray(path, dtype=float)
+        length = float(np.hypot(*np.diff(arr, axis=0).T).sum())
+        return Plan(arr, tuple(wps), tuple(legs), length, direct)
+
+
+def _merge(a: _Pieces, b: _Pieces, base: _Pieces) -> _Pieces:
+    """Pieces with the replacements of both ``a`` and ``b`` (each made from ``base``)."""
+    out = a.replaced(0, None) if len(base) else a  # a copy
+    for j in range(len(base)):
+        if np.array_equal(a.a[j], base.a[j]) and np.array_equal(a.lo[j], base.lo[j]):
+            out.a[j], out.d[j], out.valid[j] = b.a[j], b.d[j], b.valid[j]
+            out.lo[j], out.hi[j], out.tol[j] = b.lo[j], b.hi[j], b.tol[j]
+        else:
+            out.a[j], out.d[j], out.valid[j] = a.a[j], a.d[j], a.valid[j]
+            out.lo[j], out.hi[j], out.tol[j] = a.lo[j], a.hi[j], a.tol[j]
+    return out
+
+
+__all__ = ["Plan", "TeamPlanner"]
