@@ -149,7 +149,9 @@ class _Pieces:
 
     def _circles(self) -> None:
         """Bounding circles of the pieces (the fast rejection of far segments)."""
-        self.center = 0.5 * (self.lo + self.hi)  # (m, 2)
+        finite = np.isfinite(self.lo[:, :1])
+        self.center = np.where(finite, 0.5 * (np.where(finite, self.lo, 0.0)
+                                              + np.where(finite, self.hi, 0.0)), 0.0)  # (m, 2)
         rel = self.a - self.center[:, None, :]
         r = np.where(self.valid, np.hypot(rel[..., 0], rel[..., 1]), 0.0).max(axis=1, initial=0.0)
         self.radius = np.where(np.isfinite(self.lo[:, 0]), r + 1e-9, -np.inf)

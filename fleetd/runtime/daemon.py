@@ -46,12 +46,13 @@ from threadpoolctl import threadpool_limits
 
 from fleetd.config import RESERVED_ID, FleetConfig
 from fleetd.control.filter import PosePipeline
-from fleetd.errors import FleetError, MessageError
+from fleetd.errors import FleetError, MessageError, PlanningError
 from fleetd.geometry import clearance
 from fleetd.kinematics import wrap_angle
 from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
+from fleetd.runtime.planning import GoalPlanning
 from fleetd.runtime.rate import RateTimer, percentile
 from fleetd.runtime.record import RecordWriter, encode_line, jsonable
 from fleetd.runtime.state import Pose, SavedState, StateFile
@@ -220,6 +221,7 @@ class Daemon:
         self.timer = RateTimer(config.rate_hz, clock, phase=0.0, wall=wall)
         self.gate = GoalGate(config)
         self.measure = Measure(config)
+        self.planning = GoalPlanning(config, self.measure)  # issue 14: the team's path planner
         self.pipeline = PosePipeline(config)  # issue 8: filter + state predictor
         self._fused: list[tuple[int, float] | None] = [None] * self.n  # (seq, t) fused last
         self._prediction_view: dict[str, Any] = {}
@@ -426,9 +428,16 @@ class Daemon:
         with self._lock:
             pending, self._pending_goal = self._pending_goal, None
             confirms, self._confirms = self._confirms, 0
+        if pending is not None and pending[1] is not None:  # issue 14: plan the goal
+            try:
+                pending = (True, self.planning.goal_applied(pending[1], self._view.get("poses")))
+            except PlanningError as exc:
+                self._reject(str(exc))  # like other bad goals: the old goal stays
+                pending = None
         if pending is not None:
             _, goal = pending
             if goal is None:
+                self.planning.cancelled()  # issue 14
                 self._goal = None
                 self._wp_offset = self._wp_index = 0
                 self.ctrl.reset()
@@ -549,6 +558,10 @@ class Daemon:
             log.info("stage %s -> %s: %s", self.stage, stage, reason)
         self.stage, self.reason = stage, reason
         line = self._line(snap, res, stage, reason, u, wheels)
+        replanned = self.planning.on_tick(res, snap.obstacles, self._wp_index - self._wp_offset)
+        if replanned is not None:  # issue 14: replanned once on a stall, from the fleet
+            self._goal, self._wp_offset, self._wp_index = replanned, 0, 0
+        line["plan"] = self.planning.view()  # issue 14
         line.update(self._prediction_fields(pred if res is not None else None, filtered))
         self._emit(line)
         self.tick_count += 1
@@ -747,6 +760,7 @@ class Daemon:
                 "solved": v.get("solved"),
                 "solver_status": v.get("status"),
                 "stalled_s": v.get("stalled_s"),
+                "plan": self.planning.view(),  # issue 14
                 "loop": loop,
                 "prediction": dict(self._prediction_view) or None,
             }

@@ -1,0 +1,92 @@
+"""The daemon's planning (fleetd/runtime/planning.py): planned goals, refusals, a replan."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from fleetd.config import parse_config
+from fleetd.runtime.daemon import Measure
+from fleetd.runtime.planning import GoalPlanning
+from tests.conftest import wait_for
+from tests.test_daemon import BASE, Harness, config, harness  # noqa: F401  (the fixture)
+
+
+def walled(**over: Any) -> Any:
+    """square4 with a short stall time and ``over``."""
+    return config(stages={**BASE.stages.model_dump(), "stall_s": 1.0}, **over)
+
+
+def test_goal_planning_plans_refuses_and_replans_once() -> None:
+    """The adapter alone: a wall is planned around; a stall replans once, with sensed points.
+
+    With ``planner: none`` the goal passes unchanged and nothing is reported.
+    """
+    cfg = walled(obstacles=[{"polygon": [[7.8, -7.0], [8.2, -7.0], [8.2, 2.0], [7.8, 2.0]]}])
+    gp = GoalPlanning(cfg, Measure(cfg))
+    assert gp.view() == {"status": "no goal", "replans": 0, "sensed_obstacles": 0}
+    wps = gp.goal_applied([(14.0, -2.0, 0.0)], None)  # no poses yet: the config's starts
+    view = gp.view()
+    assert view is not None and view["status"] == "planned" and not view["direct"]
+    assert len(wps) >= 2 and wps[-1] == (14.0, -2.0, 0.0)
+    stalled = type("R", (), {"stalled_s": 10.0, "centroid": np.array([3.0, 3.0]),
+                             "heading": 0.0})()
+    pts = np.column_stack([np.full(30, 6.0), np.linspace(0.0, 6.0, 30)])
+    again = gp.on_tick(stalled, pts, 0)
+    view = gp.view()
+    assert again is not None and again[-1] == (14.0, -2.0, 0.0)
+    assert view is not None and view["replans"] == 1 and view["status"].startswith("replanned")
+    assert view["sensed_obstacles"] > 0
+    assert gp.on_tick(stalled, pts, 0) is None  # once per goal
+    off = GoalPlanning(parse_config({**cfg.model_dump(), "planner": "none"}), Measure(cfg))
+    assert off.goal_applied([(14.0, -2.0, 0.0)], None) == [(14.0, -2.0, 0.0)]
+    assert off.view() is None and off.on_tick(stalled, pts, 0) is None
+
+
+def test_daemon_rejects_a_goal_without_a_path(harness: Callable[..., Harness]) -> None:  # noqa: F811
+    """A goal sealed off by walls: last_rejected names the reason, the fleet stays IDLE."""
+    walls = [[[6, -6], [18, -6], [18, -5.7], [6, -5.7]], [[6, 5.7], [18, 5.7], [18, 6], [6, 6]],
+             [[17.7, -6], [18, -6], [18, 6], [17.7, 6]], [[6, -6], [6.3, -6], [6.3, 6], [6, 6]]]
+    h = harness(walled(obstacles=[{"polygon": w} for w in walls]))
+    h.wait_stage("IDLE")
+    h.put(h.keys.goal, json.dumps({"x": 12.0, "y": 0.0, "theta_deg": 0.0}))
+    st = wait_for(lambda: (s := h.status())["last_rejected"] and s, 5.0, what="last_rejected")
+    assert "no path" in st["last_rejected"]["reason"]
+    assert st["goal"] is None and st["stage"] == "IDLE"
+    assert st["plan"]["status"] == "no goal"
+
+
+def test_daemon_plans_then_replans_around_sensed_obstacles(
+    harness: Callable[..., Harness],  # noqa: F811
+) -> None:
+    """The status and telemetry carry the plan; a replan around an unmapped wall.
+
+    Blocked by a wall that only the sensors see, the fleet stalls at its safety distance, and
+    the daemon replans once from where it is, around the sensed points.
+    """
+    h = harness(walled())
+    h.wait_stage("IDLE")
+    h.put(h.keys.goal, json.dumps({"x": 12.0, "y": -4.0, "theta_deg": 0.0}))
+    h.wait_stage("S2", 30.0)
+    st = h.status()
+    assert st["plan"]["status"] == "direct" and st["plan"]["path"][-1] == [12.0, -4.0]
+    assert h.last()["plan"]["path"] == st["plan"]["path"]
+    c = np.asarray(h.last()["centroid"])
+    ahead = (np.array([12.0, -4.0]) - c) / np.linalg.norm(np.array([12.0, -4.0]) - c)
+    side = np.array([-ahead[1], ahead[0]])
+    wall = [(c + 3.4 * ahead + y * side).tolist() for y in np.linspace(-6.0, 6.0, 49)]
+    h.put(h.keys.obstacles("r1"), json.dumps({"t": time.time(), "seq": 1, "points": wall}))
+    st = wait_for(
+        lambda: (s := h.status())["plan"]["replans"] == 1 and s, 15.0, what="a replan"
+    )
+    assert st["plan"]["status"].startswith("replanned"), st["plan"]["status"]
+    assert not st["plan"]["direct"] and st["plan"]["sensed_obstacles"] > 0
+    assert len(st["goal"]["waypoints"]) >= 2
+    assert st["goal"]["x"] == 12.0 and math.isclose(st["goal"]["y"], -4.0)
+    lateral = max(abs(float((np.asarray(p) - c) @ side)) for p in st["plan"]["path"])
+    assert lateral > 6.0 + BASE.safety.team  # around an end of the sensed wall
