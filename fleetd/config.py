@@ -209,7 +209,8 @@ class FormationConfig(_Model):
     edges: Literal["all", "rigid"] | list[tuple[int, int]] = "all"
     """``all`` pairs (the paper), ``rigid`` (2n-3 edges) or an explicit list of index pairs."""
     heading_weights: list[NonNegative] | None = None
-    """``a_i`` of eq. 12, summing to 1; default: the robots of the shape's largest ``x``."""
+    """``a_i`` of eq. 12, summing to 1; default: the robots of the shape's largest ``x`` (of its
+    largest ``y`` when every robot has the largest ``x``: a line across the x axis)."""
     task: Literal["auto", "distances", "frame"] = "auto"
     """How level 1 holds the shape: ``distances`` (the paper's inter-distances over ``edges``),
     ``frame`` (each offset point's position relative to the centroid in the team frame; any
@@ -547,11 +548,17 @@ class FleetConfig(_Model):
             raise ValueError(f"robots.{i}: {exc.errors()[0]['msg']}") from None
 
     def heading_weights(self) -> np.ndarray:
-        """``a_i`` (eq. 12) as an ``(n,)`` array; default: robots at the shape's largest x."""
+        """``a_i`` (eq. 12) as an ``(n,)`` array; default: robots at the shape's largest x.
+
+        When every robot is at the largest x (a line across the x axis), the robots at the
+        largest y.
+        """
         if self.formation.heading_weights is not None:
             return np.asarray(self.formation.heading_weights, dtype=float)
         shape = np.asarray(self.formation.shape, dtype=float)
         front = shape[:, 0] >= shape[:, 0].max() - 1e-6
+        if front.all():  # a line across the x axis (a load carried sideways): largest y
+            front = shape[:, 1] >= shape[:, 1].max() - 1e-6
         return front / front.sum()
 
     def formation_task(self) -> Literal["distances", "frame"]:

@@ -126,6 +126,9 @@ def test_config_picks_frame_for_lines_and_refuses_distances() -> None:
         assert Controller(cfg).formation_task == "frame"
         assert make_config(line(4, 1.5), edges=spec,
                            formation={"task": "frame"}).formation_task() == "frame"
+    across = make_config(line(4, 1.5)[:, ::-1])  # along y: carried sideways
+    assert across.formation_task() == "frame"
+    assert across.heading_weights().tolist() == [0.0, 0.0, 0.0, 1.0]  # the largest y
     with pytest.raises(ConfigError) as info:
         parse_config(config_dict(line(4, 1.5), formation={"task": "distances"}), "f.yaml")
     assert any(p == "formation.edges" and "formation.task" in m for p, m in info.value.errors)

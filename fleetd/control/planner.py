@@ -431,6 +431,7 @@ class TeamPlanner:
                 cand &= _cross(d, self._to_prev[u]) * _cross(d, self._to_next[u]) >= -1e-12
             step = np.hypot(d[:, 0], d[:, 1])
             cand &= cost[u] + step < cost[:n]
+            cand &= cost[u] + step + dist_g[:n] < cost[gi]  # no better than a path found
             idx = np.flatnonzero(cand)
             if len(idx):
                 pieces = from_s if u == si else self._pieces
