@@ -113,7 +113,8 @@ class Series:
         heading_error: team heading error ``(T,)`` [rad] (NaN without goal).
         goals: the distinct goals ``(x, y, theta)`` [m, m, rad] in order of appearance.
         plans: the distinct planned centroid paths ``(k, 2)`` [m] in order of appearance (the
-            simulator's header ``sim.plan``, the daemon's telemetry ``plan``).
+            simulator's header ``sim.plans``, one per leg, or the daemon's telemetry ``plan``).
+        replanned: the plans come from the daemon's ticks: the later replace the earlier.
         error_labels: one label per column of ``formation_error``.
 
     """
@@ -130,17 +131,23 @@ class Series:
     heading_error: Array
     goals: list[tuple[float, float, float]]
     plans: list[Array] = dataclasses.field(default_factory=list)
+    replanned: bool = False
     error_labels: list[str] = dataclasses.field(default_factory=list)
 
 
 def _plan_paths(header: dict[str, Any], ticks: list[dict[str, Any]]) -> list[Array]:
-    """The distinct planned paths of a record (header ``sim.plan``, then tick ``plan``)."""
+    """The distinct planned paths of a record, oldest first.
+
+    The simulator's header ``sim.plans`` (one per leg) or else the daemon's tick ``plan``
+    fields (a replan adds one).
+    """
     found: list[Any] = []
     sim = header.get("sim")
     if isinstance(sim, dict):
         plans = sim.get("plans") or ([sim["plan"]] if sim.get("plan") else [])
         found += [p for p in plans if isinstance(p, dict)]
-    found += [tk["plan"] for tk in ticks if isinstance(tk.get("plan"), dict)]
+    if not found:
+        found += [tk["plan"] for tk in ticks if isinstance(tk.get("plan"), dict)]
     out: list[Array] = []
     for plan in found:
         try:
@@ -235,6 +242,7 @@ def load_series(path: str | Path, label: str | None = None) -> Series:
         heading_error=he,
         goals=goals,
         plans=_plan_paths(rec.header, ticks),
+        replanned=not isinstance(rec.header.get("sim"), dict),
         error_labels=geo.error_labels(),
     )
 
@@ -342,10 +350,12 @@ def draw_trajectories(ax: Axes, s: Series, snapshots: int = 8) -> None:
     ax.plot(s.centroid[:, 0], s.centroid[:, 1], "--", color="k", lw=1.0, label="centroid",
             zorder=5)
     for j, path in enumerate(s.plans):
-        last = j == len(s.plans) - 1
-        ax.plot(path[:, 0], path[:, 1], "-" if last else ":", color="#8e44ad", lw=1.6,
-                marker="o", ms=3, alpha=0.9 if last else 0.6, zorder=6,
-                label="planned path" if last else "earlier plan")
+        # The simulator's plans are its legs; the daemon's later plans replace earlier ones.
+        old = s.replanned and j < len(s.plans) - 1
+        label = ("earlier plan" if j == 0 else None) if old else (
+            "planned path" if j == (len(s.plans) - 1 if s.replanned else 0) else None)
+        ax.plot(path[:, 0], path[:, 1], ":" if old else "-", color="#8e44ad", lw=1.6,
+                marker="o", ms=3, alpha=0.6 if old else 0.9, zorder=6, label=label)
     for g in s.goals:
         ax.plot(g[0], g[1], "*", color="#27ae60", ms=14, mec="k", zorder=7)
         ax.annotate("", xy=(g[0] + 0.8 * math.cos(g[2]), g[1] + 0.8 * math.sin(g[2])),

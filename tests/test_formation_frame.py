@@ -211,10 +211,8 @@ def line_fleet(n: int, spacing: float, shape: np.ndarray | None = None) -> Any:
         th = float(rng.normal(0.0, 0.15))
         px, py = x + rng.normal(0.0, 0.1), y + rng.normal(0.0, 0.1)
         starts.append((px - 0.3 * math.cos(th), py - 0.3 * math.sin(th), th))
-    front = pts[:, 0] >= pts[:, 0].max() - 1e-9
     return make_config(
         pts,
-        heading_weights=front / front.sum(),
         starts=np.array(starts),
         safety={"individual": 0.4, "team": max(2.5, radius + 0.6), "sensing_range": radius + 3},
         obstacles=[{"circle": {"center": [7.0, 0.9], "radius": 0.3}},

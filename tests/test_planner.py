@@ -17,6 +17,7 @@ from fleetd.config import load_config
 from fleetd.control.planner import Plan, TeamPlanner
 from fleetd.errors import ControlError, PlanningError
 from fleetd.geometry import Circle, Obstacle, Polygon, closest_many
+from fleetd.plot import load_series, plot_series
 from fleetd.sim import override_config, simulate
 from tests.fleets import make_config, poses_on_shape
 
@@ -300,18 +301,22 @@ def test_fifty_obstacles_plan_on_every_random_map() -> None:
             assert float(distance(obs, samples(plan.path, 0.05)).min()) >= 1.3 - 1e-6
 
 
-def test_a_team_sent_behind_a_wall_arrives_safely() -> None:
+def test_a_team_sent_behind_a_wall_arrives_safely(tmp_path: Path) -> None:
     """End to end in the simulator: around the wall to the goal, safely.
 
     The centroid never within safety.team of the wall, no robot within safety.individual;
     with ``planner: none`` the same run stalls.
     """
     cfg = load_config(WALL)
-    r = simulate(cfg, (14.0, -2.0, 0.0), duration=90)
+    rec = tmp_path / "wall.jsonl"
+    r = simulate(cfg, (14.0, -2.0, 0.0), duration=90, record=rec)
     assert r.arrived, r.detail
     assert r.min_team_clearance >= cfg.safety.team
     assert min(r.min_clearance, r.min_clearance_centre) >= cfg.safety.individual
     assert r.plans and not r.plans[0]["direct"] and r.summary()["plan"] == r.plans[0]
+    series = load_series(rec)  # fleetd plot draws the plan from the record
+    assert len(series.plans) == 1 and series.plans[0].tolist() == r.plans[0]["path"]
+    assert (plot_series(series, tmp_path)[0]).stat().st_size > 20_000
     off = simulate(override_config(cfg, ["planner=none"]), (14.0, -2.0, 0.0), duration=30)
     assert not off.arrived and off.stalled_s is not None and off.plans == []
 
