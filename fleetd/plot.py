@@ -484,7 +484,9 @@ def fig_formation_error(s: Series, path: Path) -> Path:
     """``formation_error.png``: full range and magnified to S2."""
     fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
     draw_formation_error(axes[0], s)
-    axes[0].set_title(f"{s.config.fleet} [{s.label}]: inter-distance errors")
+    what = ("formation errors in the team frame" if s.config.formation_task() == "frame"
+            else "inter-distance errors")
+    axes[0].set_title(f"{s.config.fleet} [{s.label}]: {what}")
     draw_formation_error(axes[1], s, magnify=True)
     return _save(fig, path)
 

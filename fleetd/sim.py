@@ -22,6 +22,13 @@ Each tick ``k`` (``t_k = k / rate`` [s]) the simulator
    takes effect; the predictor records it (its expected latency is ``timing.cmd_latency_ms``,
    which the simulator sets to ``cmd_latency_ms`` unless the config sets it).
 
+With ``planner: visibility`` (the default; not for the leader-follower baseline) every leg is
+planned before the run by :class:`fleetd.control.planner.TeamPlanner`: the first from the start
+centroid and team heading, each ``then`` leg from the previous goal; the controller tracks the
+planned waypoints (the goal itself when the straight line is free), the record header's ``sim``
+block and the summary carry ``plan`` / ``plans`` and a goal without a path raises
+:class:`~fleetd.errors.PlanningError` before anything runs.
+
 A run ends at the first of:
 
 * ``arrived`` (exit 0): the controller reports ``ARRIVED`` for the final goal;
