@@ -15,6 +15,7 @@ from fleetd.control import Controller
 from fleetd.control.tasks import FleetState, FrameFormationTask, NavigationTask
 from fleetd.errors import ConfigError, ControlError
 from fleetd.kinematics import integrate_unicycle
+from fleetd.runtime.daemon import Measure
 from fleetd.sim import FleetGeometry, simulate
 from tests.fleets import (
     config_dict,
@@ -148,6 +149,9 @@ def test_step_result_reports_per_robot_errors_for_frame() -> None:
     geo = FleetGeometry(cfg)
     np.testing.assert_allclose(geo.formation_error(geo.points(poses)), res.formation_error,
                                atol=1e-12)
+    measured = Measure(cfg)(poses)  # the daemon's figures on ticks without a step
+    assert measured is not None
+    np.testing.assert_allclose(measured[0], res.formation_error, atol=1e-12)
     assert geo.shape_error(geo.points(poses_on_shape(cfg, (3.0, 1.0), 2.0))) < 1e-12
 
 

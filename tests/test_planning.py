@@ -29,7 +29,7 @@ def test_goal_planning_plans_refuses_and_replans_once() -> None:
     """
     cfg = walled(obstacles=[{"polygon": [[7.8, -7.0], [8.2, -7.0], [8.2, 2.0], [7.8, 2.0]]}])
     gp = GoalPlanning(cfg, Measure(cfg))
-    assert gp.view() == {"status": "no goal", "replans": 0, "sensed_obstacles": 0}
+    assert gp.view() == {"status": "nothing planned", "replans": 0, "sensed_obstacles": 0}
     wps = gp.goal_applied([(14.0, -2.0, 0.0)], None)  # no poses yet: the config's starts
     view = gp.view()
     assert view is not None and view["status"] == "planned" and not view["direct"]
@@ -43,6 +43,8 @@ def test_goal_planning_plans_refuses_and_replans_once() -> None:
     assert view is not None and view["replans"] == 1 and view["status"].startswith("replanned")
     assert view["sensed_obstacles"] > 0
     assert gp.on_tick(stalled, pts, 0) is None  # once per goal
+    gp.cancelled()
+    assert gp.view() == {"status": "no goal", "replans": 0, "sensed_obstacles": 0}
     off = GoalPlanning(parse_config({**cfg.model_dump(), "planner": "none"}), Measure(cfg))
     assert off.goal_applied([(14.0, -2.0, 0.0)], None) == [(14.0, -2.0, 0.0)]
     assert off.view() is None and off.on_tick(stalled, pts, 0) is None
@@ -58,7 +60,7 @@ def test_daemon_rejects_a_goal_without_a_path(harness: Callable[..., Harness]) -
     st = wait_for(lambda: (s := h.status())["last_rejected"] and s, 5.0, what="last_rejected")
     assert "no path" in st["last_rejected"]["reason"]
     assert st["goal"] is None and st["stage"] == "IDLE"
-    assert st["plan"]["status"] == "no goal"
+    assert st["plan"]["status"] == "nothing planned"
 
 
 def test_daemon_plans_then_replans_around_sensed_obstacles(

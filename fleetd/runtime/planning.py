@@ -58,7 +58,7 @@ class GoalPlanning:
             self._start = None
         self.request: list[Pose] | None = None  # the operator's goal (waypoints)
         self.plan: Plan | None = None
-        self.status = "no goal"
+        self.status = "nothing planned"
         self.replans = 0
         self.sensed = 0
         self._view: dict[str, Any] | None = None
@@ -112,7 +112,8 @@ class GoalPlanning:
 
     def cancelled(self) -> None:
         """The goal was cancelled: nothing planned any more."""
-        self.request, self.plan, self.status, self.replans = None, None, "no goal", 0
+        self.request, self.plan, self.status = None, None, "no goal"
+        self.replans = self.sensed = 0
         self._update()
 
     def on_tick(self, res: Any, obstacles: Any, index: int) -> list[Pose] | None:
@@ -179,7 +180,9 @@ class GoalPlanning:
         """The status / telemetry ``plan`` field (None with ``planner: none``).
 
         ``status`` (``direct``, ``planned``, ``unplanned: ...``, ``replanned ...``,
-        ``replan failed: ...``, ``no goal``), ``replans``, ``sensed_obstacles``, and with a
+        ``replan failed: ...``, ``no goal`` after a cancel, ``nothing planned`` before the first
+        goal and for a goal restored from the state file), ``replans``, ``sensed_obstacles``,
+        and with a
         plan ``path`` [[x, y], ...] [m], ``waypoints`` [[x, y, theta_deg], ...], ``length_m``,
         ``direct``.
         """
