@@ -49,6 +49,9 @@ Waypoint = tuple[float, float, float]
 
 TOL = 1e-7
 """Distance within which a point counts as on a polygon's boundary, not inside it [m]."""
+COARSE_SIDES = 8
+"""Sides of the polygons circumscribing sensed obstacle points (:meth:`TeamPlanner.with_points`;
+8: 8 % larger than the circle)."""
 
 
 def _wrap(a: float) -> float:
@@ -105,9 +108,11 @@ class _Part:
     obstacle: int
     core: Array  # (k, 2) [m]
     base: float  # radius of the core itself (a circle's), 0 for polygons [m]
+    sides: int = 0  # sides of its circumscribed polygons; 0 = the planner's
 
     def polygon(self, grow: float, sides: int) -> Array:
         """The convex polygon containing every point within ``base + grow`` of the core."""
+        sides = self.sides or sides
         if len(self.core) == 1:
             return _ngon(self.core[0], self.base + grow, sides)
         if grow <= 0.0:
@@ -270,13 +275,20 @@ class TeamPlanner:
         clearance: the centroid's safety distance ``safety.team`` [m].
         margin: added to ``clearance`` for planning (``planning.margin``) [m].
         sides: sides of the polygon circumscribing each inflated circle (``circle_sides``).
+        coarse: the obstacles from index ``coarse`` on (when > 0) are circles drawn with
+            :data:`COARSE_SIDES` sides (sensed points at a replan: many small circles).
 
     Raises:
         PlanningError: a bad argument.
     """
 
     def __init__(
-        self, obstacles: Sequence[Obstacle], clearance: float, margin: float, sides: int = 16
+        self,
+        obstacles: Sequence[Obstacle],
+        clearance: float,
+        margin: float,
+        sides: int = 16,
+        coarse: int = 0,
     ) -> None:
         if not (math.isfinite(clearance) and clearance >= 0.0):
             raise PlanningError(f"planner: clearance must be >= 0 [m], got {clearance!r}")
@@ -289,9 +301,11 @@ class TeamPlanner:
         self.grow = self.clearance + self.margin
         parts: list[_Part] = []
         self._solids: list[Polygon] = []  # non-convex polygons: their interiors block nodes
+        self.coarse = int(coarse)
         for k, o in enumerate(self.obstacles):
             if isinstance(o, Circle):
-                parts.append(_Part(k, np.array([o.center], dtype=float), float(o.radius)))
+                few = COARSE_SIDES if 0 < self.coarse <= k else 0
+                parts.append(_Part(k, np.array([o.center], dtype=float), float(o.radius), few))
                 continue
             v = np.asarray(o.vertices, dtype=float)
             if _is_convex(v):
@@ -327,9 +341,16 @@ class TeamPlanner:
         return cls(config.obstacle_shapes(), config.safety.team, pc.margin, pc.circle_sides)
 
     def with_points(self, points: Array, radius: float) -> TeamPlanner:
-        """This map plus a circle of ``radius`` [m] around each point ``(k, 2)`` [m]."""
+        """This map plus a circle of ``radius`` [m] around each point ``(k, 2)`` [m].
+
+        The points' circles are drawn with :data:`COARSE_SIDES` sides (a sensed wall is many
+        overlapping circles: fewer vertices keep the search fast).
+        """
         extra = [Circle(center=(float(x), float(y)), radius=float(radius)) for x, y in points]
-        return TeamPlanner([*self.obstacles, *extra], self.clearance, self.margin, self.sides)
+        first = self.coarse or len(self.obstacles)
+        return TeamPlanner(
+            [*self.obstacles, *extra], self.clearance, self.margin, self.sides, first
+        )
 
     @property
     def nodes(self) -> Array:
@@ -371,7 +392,8 @@ class TeamPlanner:
                     + (" (safety.team)" if what == "goal" else " (safety.team - margin)")
                 )
             # Grow this piece only to p's own distance (its polygon stays within it).
-            grow = (part.base + d - 1e-6) * math.cos(math.pi / self.sides) - part.base
+            grow = (part.base + d - 1e-6) * math.cos(math.pi / (part.sides or self.sides))
+            grow -= part.base
             poly = part.polygon(grow, self.sides) if grow > 0.0 else None
             if poly is not None and (len(poly) < 3 or _Pieces([poly]).inside(p[None, :])[0, 0]):
                 poly = None

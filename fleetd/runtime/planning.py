@@ -31,8 +31,11 @@ from fleetd.runtime.state import Pose
 
 log = logging.getLogger("fleetd.planning")
 
-MAX_SENSED = 400
-"""At most this many sensed points (thinned on a grid of ``2 * point_radius``) join a replan."""
+MAX_SENSED = 64
+"""At most this many sensed points join a replan: thinned to one per cell of the larger of
+``2 * point_radius`` and ``planning.margin`` (the inflation closes the gaps), the nearest to the
+centroid first. 64 keeps a replan near 0.1 s on this machine (it runs in the control tick, once,
+with the fleet at rest)."""
 
 Measure = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, float] | None]
 """``poses (n, 3) -> (formation error, centroid (2,) [m], heading [rad])`` or None."""
@@ -50,6 +53,7 @@ class GoalPlanning:
         self.enabled = config.planner == "visibility"
         self.planner = TeamPlanner.from_config(config) if self.enabled else None
         self.point_radius = config.planning.point_radius
+        self.cell = max(2.0 * self.point_radius, config.planning.margin)
         self.measure = measure
         self._start: np.ndarray | None = None
         try:
@@ -140,7 +144,8 @@ class GoalPlanning:
         if self.plan is not None and self.plan.legs:
             first = self.plan.legs[min(max(index, 0), len(self.plan.legs) - 1)]
         goals = self.request[first:]
-        sensed = _thin(np.asarray(obstacles, dtype=float).reshape(-1, 2), 2 * self.point_radius)
+        centre = np.asarray(res.centroid, dtype=float)
+        sensed = _thin(np.asarray(obstacles, dtype=float).reshape(-1, 2), self.cell, centre)
         self.sensed = len(sensed)
         here = (float(res.centroid[0]), float(res.centroid[1]), float(res.heading))
         try:
@@ -189,14 +194,16 @@ class GoalPlanning:
         return self._view
 
 
-def _thin(points: np.ndarray, cell: float) -> np.ndarray:
-    """One point per grid cell of ``cell`` [m], at most :data:`MAX_SENSED`, in sensed order."""
+def _thin(points: np.ndarray, cell: float, centre: np.ndarray) -> np.ndarray:
+    """One point per grid cell of ``cell`` [m], at most :data:`MAX_SENSED`, nearest first."""
     if not len(points) or not math.isfinite(cell) or cell <= 0.0:
         return points[:0]
     points = points[np.all(np.isfinite(points), axis=1)]
     keys = np.floor(points / cell).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
-    return np.asarray(points[np.sort(first)][:MAX_SENSED], dtype=float)
+    kept = points[first]
+    order = np.argsort(np.hypot(*(kept - centre).T), kind="stable")
+    return np.asarray(kept[order][:MAX_SENSED], dtype=float)
 
 
 __all__ = ["GoalPlanning"]
