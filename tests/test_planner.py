@@ -331,3 +331,11 @@ def test_the_simulator_refuses_a_goal_without_a_path() -> None:
     )
     with pytest.raises(PlanningError, match="no path"):
         simulate(cfg, (0.0, 0.0, 0.0), duration=5)
+
+
+def test_start_and_goal_both_in_the_margin_still_go_around() -> None:
+    """Both ends in the margin band of the obstacle between them: no straight line through it."""
+    obs = [Circle(center=(5.0, 0.0), radius=0.5)]
+    plan = TeamPlanner(obs, 2.0, 1.0).plan((2.2, 0.0, 0.0), [(7.8, 0.0, 0.0)])
+    assert not plan.direct
+    assert float(distance(obs, samples(plan.path)).min()) >= 2.3 * math.cos(math.pi / 16) - 1e-6

@@ -153,7 +153,9 @@ class _Pieces:
         self._circles()
 
     def _circles(self) -> None:
-        """Bounding circles of the pieces (the fast rejection of far segments)."""
+        """Bounding circles of the pieces (the fast rejection of far segments), edge normals."""
+        self.nrm = np.stack([-self.d[..., 1], self.d[..., 0]], axis=-1)  # (m, e, 2)
+        self.off = np.einsum("mej,mej->me", self.nrm, self.a) + self.tol  # (m, e)
         finite = np.isfinite(self.lo[:, :1])
         self.center = np.where(finite, 0.5 * (np.where(finite, self.lo, 0.0)
                                               + np.where(finite, self.hi, 0.0)), 0.0)  # (m, 2)
@@ -215,12 +217,12 @@ class _Pieces:
         si, pi = np.nonzero(near)
         if not len(si):
             return out
-        a, d, tol, valid = self.a[pi], self.d[pi], self.tol[pi], self.valid[pi]  # (q, e, ...)
-        s0 = p0[si][:, None, :]
-        seg = (p1[si] - p0[si])[:, None, :]
-        rel = s0 - a
-        alpha = d[..., 0] * rel[..., 1] - d[..., 1] * rel[..., 0] - tol  # > 0 inside at t = 0
-        beta = d[..., 0] * seg[..., 1] - d[..., 1] * seg[..., 0]
+        # cross(d, x - a) = nrm . x - off with nrm = (-d_y, d_x), off = nrm . a (+ tol)
+        nrm, valid = self.nrm[pi], self.valid[pi]  # (q, e, 2), (q, e)
+        s0 = p0[si]
+        seg = p1[si] - s0
+        alpha = np.einsum("qej,qj->qe", nrm, s0) - self.off[pi]  # > 0 inside at t = 0
+        beta = np.einsum("qej,qj->qe", nrm, seg)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -alpha / beta
         pos, neg = (beta > 1e-15) & valid, (beta < -1e-15) & valid
@@ -315,6 +317,11 @@ class TeamPlanner:
                 for i in range(len(v)):
                     parts.append(_Part(k, np.vstack([v[i], v[(i + 1) % len(v)]]), 0.0))
         self._parts = parts
+        self._boxes = {  # bounding boxes of the polygons, for the inside-an-obstacle check
+            k: (o, np.min(o.vertices, axis=0), np.max(o.vertices, axis=0))
+            for k, o in enumerate(self.obstacles)
+            if isinstance(o, Polygon)
+        }
         polys = [p.polygon(self.grow, self.sides) for p in parts]
         self._pieces = _Pieces(polys)
         nodes, piece, prev, nxt = [], [], [], []
@@ -375,8 +382,8 @@ class TeamPlanner:
         A piece of ``base`` that contains ``p`` is replaced by the same part grown only to
         ``p``'s own distance (so ``p`` lies outside it), or dropped when that is nothing.
         """
-        for k, o in enumerate(self.obstacles):
-            if isinstance(o, Polygon) and o.contains(p):
+        for k, (solid, lo, hi) in self._boxes.items():
+            if np.all(p >= lo) and np.all(p <= hi) and solid.contains(p):
                 raise PlanningError(f"the {what} ({p[0]:g}, {p[1]:g}) lies inside obstacle {k}")
         pieces = base
         if not len(pieces):
@@ -528,6 +535,7 @@ def _merge(a: _Pieces, b: _Pieces, base: _Pieces) -> _Pieces:
         else:
             out.a[j], out.d[j], out.valid[j] = a.a[j], a.d[j], a.valid[j]
             out.lo[j], out.hi[j], out.tol[j] = a.lo[j], a.hi[j], a.tol[j]
+    out._circles()
     return out
 
 
