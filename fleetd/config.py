@@ -38,7 +38,7 @@ from pydantic import (
 
 from fleetd.errors import ConfigError
 from fleetd.geometry import Circle, Obstacle, Polygon
-from fleetd.graph import resolve_edges
+from fleetd.graph import is_degenerate, resolve_edges
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
 """Robot ids and fleet names appear in Zenoh keys: letters, digits, ``_`` and ``-`` only."""
@@ -298,7 +298,13 @@ class FormationConfig(_Model):
     edges: Literal["all", "rigid"] | list[tuple[int, int]] = "all"
     """``all`` pairs (the paper), ``rigid`` (2n-3 edges) or an explicit list of index pairs."""
     heading_weights: list[NonNegative] | None = None
-    """``a_i`` of eq. 12, summing to 1; default: the robots of the shape's largest ``x``."""
+    """``a_i`` of eq. 12, summing to 1; default: the robots of the shape's largest ``x`` (of its
+    largest ``y`` when every robot has the largest ``x``: a line across the x axis)."""
+    task: Literal["auto", "distances", "frame"] = "auto"
+    """How level 1 holds the shape: ``distances`` (the paper's inter-distances over ``edges``),
+    ``frame`` (each offset point's position relative to the centroid in the team frame; any
+    shape, lines included), ``auto`` (``distances`` unless the shape is degenerate for them,
+    e.g. collinear, then ``frame``)."""
 
 
 class Gains(_Model):
@@ -387,6 +393,17 @@ class Stages(_Model):
                 f"back_to_s1 ({self.back_to_s1}) must exceed enter_s2 ({self.enter_s2})"
             )
         return self
+
+
+class PlanningConfig(_Model):
+    """Settings of the team path planner (``planner: visibility``, fleetd/control/planner.py)."""
+
+    margin: NonNegative = 0.5
+    """Added to ``safety.team`` when the obstacles are inflated for planning [m]."""
+    circle_sides: Annotated[int, Field(ge=6, le=64)] = 16
+    """Sides of the polygon circumscribing each inflated circle (and round corner) [-]."""
+    point_radius: Positive = 0.1
+    """At a replan after a stall, each sensed obstacle point is a circle of this radius [m]."""
 
 
 class CircleObstacle(_Model):
@@ -584,6 +601,11 @@ class FleetConfig(_Model):
     timing: TimingConfig = TimingConfig()
     state_file: str | None = None
     """Where the daemon keeps its goal across restarts; None = no state file."""
+    planner: Literal["none", "visibility"] = "visibility"
+    """``visibility``: a goal is reached along the shortest path of the centroid around the
+    configured obstacles (inflated by ``safety.team`` + ``planning.margin``), as waypoints;
+    ``none``: straight to the goal (the paper's method)."""
+    planning: PlanningConfig = PlanningConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetConfig:
@@ -609,7 +631,7 @@ class FleetConfig(_Model):
         if float(d.min()) < 1e-3:
             raise ValueError("formation.shape has two points closer than 1 mm")
         try:
-            resolve_edges(shape, self.formation.edges)
+            resolve_edges(shape, self.formation.edges, self.formation_task() == "distances")
         except ValueError as exc:
             raise ValueError(f"formation.edges: {exc}") from None
         w = self.formation.heading_weights
@@ -650,16 +672,35 @@ class FleetConfig(_Model):
             raise ValueError(f"robots.{i}: {exc.errors()[0]['msg']}") from None
 
     def heading_weights(self) -> np.ndarray:
-        """``a_i`` (eq. 12) as an ``(n,)`` array; default: robots at the shape's largest x."""
+        """``a_i`` (eq. 12) as an ``(n,)`` array; default: robots at the shape's largest x.
+
+        When every robot is at the largest x (a line across the x axis), the robots at the
+        largest y.
+        """
         if self.formation.heading_weights is not None:
             return np.asarray(self.formation.heading_weights, dtype=float)
         shape = np.asarray(self.formation.shape, dtype=float)
         front = shape[:, 0] >= shape[:, 0].max() - 1e-6
+        if front.all():  # a line across the x axis (a load carried sideways): largest y
+            front = shape[:, 1] >= shape[:, 1].max() - 1e-6
         return front / front.sum()
 
+    def formation_task(self) -> Literal["distances", "frame"]:
+        """The formation task level 1 uses: ``formation.task`` with ``auto`` resolved.
+
+        ``auto`` is ``distances`` unless the shape is degenerate for inter-distances
+        (:func:`fleetd.graph.is_degenerate`: collinear or nearly so), then ``frame``.
+        """
+        task = self.formation.task
+        if task == "auto":
+            degenerate = is_degenerate(np.asarray(self.formation.shape, dtype=float))
+            return "frame" if degenerate else "distances"
+        return task
+
     def edges(self) -> np.ndarray:
-        """The resolved edge array ``(m, 2)``."""
-        return resolve_edges(np.asarray(self.formation.shape, dtype=float), self.formation.edges)
+        """The resolved edge array ``(m, 2)`` (rigid when the formation task is ``distances``)."""
+        shape = np.asarray(self.formation.shape, dtype=float)
+        return resolve_edges(shape, self.formation.edges, self.formation_task() == "distances")
 
     def robot_ids(self) -> list[str]:
         """Robot ids in formation order."""

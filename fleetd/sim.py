@@ -22,6 +22,13 @@ Each tick ``k`` (``t_k = k / rate`` [s]) the simulator
    takes effect; the predictor records it (its expected latency is ``timing.cmd_latency_ms``,
    which the simulator sets to ``cmd_latency_ms`` unless the config sets it).
 
+With ``planner: visibility`` (the default; not for the leader-follower baseline) every leg is
+planned before the run by :class:`fleetd.control.planner.TeamPlanner`: the first from the start
+centroid and team heading, each ``then`` leg from the previous goal; the controller tracks the
+planned waypoints (the goal itself when the straight line is free), the record header's ``sim``
+block and the summary carry ``plan`` / ``plans`` and a goal without a path raises
+:class:`~fleetd.errors.PlanningError` before anything runs.
+
 A run ends at the first of:
 
 * ``arrived`` (exit 0): the controller reports ``ARRIVED`` for the final goal;
@@ -248,8 +255,9 @@ class SimResult:
         detail: a human-readable sentence on how the run ended.
         t_arrive: simulated time of the final ARRIVED [s], None if never.
         arrivals: times of ARRIVED for each goal of the run (``goal`` then each ``then``) [s].
-        max_formation_error_s2: max ``|d - d*|`` over edges and S2 ticks, true poses [m]
-            (NaN when the run never was in S2).
+        max_formation_error_s2: max ``|formation_error|`` over its columns and the S2 ticks,
+            true poses [m]: ``|d - d*|`` per edge with ``formation.task`` ``distances``,
+            ``||e_i||`` per robot with ``frame`` (NaN when the run never was in S2).
         max_formation_error_s2_settled: the same from 5 s after each entry into S2 on [m].
         min_clearance: least distance of a robot's true offset point to an obstacle over the
             run [m] (``inf`` without obstacles).
@@ -271,7 +279,8 @@ class SimResult:
         horizon: how far each pose was rolled forward ``(T, n)`` [s].
         u: commands ``(T, n, 2)`` [m/s, rad/s].
         wheels: commanded wheel speeds ``(T, n, 2)`` [rad/s].
-        formation_error: true ``d - d*`` ``(T, m)`` [m].
+        formation_error: true formation error ``(T, m)`` [m] (:meth:`FleetGeometry.formation_error`:
+            ``m`` edges with ``distances``, ``n`` robots with ``frame``).
         centroid: true centroid ``(T, 2)`` [m].
         heading: true team heading ``(T,)`` [rad].
         heading_error: true heading error to the current goal ``(T,)`` [rad] (NaN without goal).
@@ -281,6 +290,12 @@ class SimResult:
         cmd_latency_expected_ms: the command latency the predictor assumed [ms].
         stalled_s: at the end of the run, how long the fleet had been in S2 without progress
             towards its target (``StepResult.stalled_s``) [s]; None when it was progressing.
+        plans: with ``planner: visibility``, the plan of each leg (``goal`` then each
+            ``then``) as :meth:`~fleetd.control.planner.Plan.as_dict` (``path`` [m],
+            ``waypoints`` [m, m, deg], ``length_m``, ``direct``); empty with ``planner: none``.
+        max_shape_error_s2: largest distance of a true offset point from the shape fitted
+            rigidly to the offset points (:meth:`FleetGeometry.shape_error`) over the S2 ticks
+            [m], the same measure for every ``formation.task`` (NaN without S2).
 
     """
 
@@ -318,6 +333,8 @@ class SimResult:
     filtered: bool = False
     cmd_latency_expected_ms: float = 0.0
     stalled_s: float | None = None
+    max_shape_error_s2: float = math.nan
+    plans: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def exit_code(self) -> int:
@@ -357,6 +374,9 @@ class SimResult:
             "step_us_median": num(self.step_us_median),
             "wall_s": num(self.wall_s),
             "stalled_s": num(self.stalled_s),
+            "max_shape_error_s2_m": num(self.max_shape_error_s2),
+            "plan": self.plans[0] if self.plans else None,
+            "plans": self.plans,
         }
 
 
@@ -584,6 +604,12 @@ def simulate(
 
     legs: list[tuple[list[Goal], Goal]] = [([*wps, final], final)]
     legs += [([g], g) for g in nexts]
+    # The planner serves fleetd's controller (and controller objects); the leader-follower
+    # baseline stays the paper's obstacle-blind comparison.
+    plans = [] if controller == "leader-follower" else plan_legs(config, geo, poses0, legs)
+    if plans:
+        legs = [(list(p.waypoints), leg[1]) for p, leg in zip(plans, legs, strict=True)]
+    plan_dicts = [p.as_dict() for p in plans]
     leg = 0
     from fleetd.runtime.record import Sinks, open_record
 
@@ -609,6 +635,9 @@ def simulate(
                     "prediction": config.prediction,
                     "filter": filter_on,
                     "cmd_latency_expected_ms": config.timing.cmd_latency_ms,
+                    "planner": config.planner,
+                    "plan": plan_dicts[0] if plan_dicts else None,
+                    "plans": plan_dicts,
                 }
             },
         ))
@@ -766,7 +795,7 @@ def simulate(
             "the goal: blocked by obstacles (the obstacle tasks only keep the fleet away; "
             "add waypoints around them)"
         )
-    return _result(
+    result = _result(
         geo,
         label,
         reason,
@@ -791,6 +820,34 @@ def simulate(
         stages,
         stalled,
     )
+    result.plans = plan_dicts
+    return result
+
+
+def plan_legs(
+    config: FleetConfig, geo: FleetGeometry, poses: Array, legs: Sequence[tuple[list[Goal], Goal]]
+) -> list[Any]:
+    """Plan every leg of a run with ``planner: visibility`` (none: ``[]``).
+
+    The first leg starts at the centroid and team heading of ``poses`` ``(n, 3)``, each further
+    leg at the previous leg's goal. Returns one :class:`~fleetd.control.planner.Plan` per leg.
+
+    Raises:
+        PlanningError: a leg has no path, or its start or goal is refused.
+    """
+    if config.planner != "visibility":
+        return []
+    from fleetd.control.planner import TeamPlanner
+
+    planner = TeamPlanner.from_config(config)
+    pts = geo.points(poses)
+    c = geo.centroid(pts)
+    here: Goal = (float(c[0]), float(c[1]), geo.heading(pts))
+    out = []
+    for goals, final in legs:
+        out.append(planner.plan(here, goals))
+        here = final
+    return out
 
 
 def _result(
@@ -818,7 +875,7 @@ def _result(
     stages: list[str],
     stalled: float | None,
 ) -> SimResult:
-    n, m = geo.n, len(geo.edges)
+    n, m = geo.n, len(geo.error_labels())
     t_arr = np.asarray(ts, dtype=float)
     fe_arr = np.asarray(fe, dtype=float).reshape(-1, m)
     w_arr = np.asarray(wheels, dtype=float).reshape(-1, n, 2)
@@ -841,6 +898,8 @@ def _result(
         neg = np.where(w_arr < 0, w_arr / np.minimum(geo.wheel_min, -1e-12)[None, :, None], 0.0)
         ratio = float(np.maximum(pos, neg).max())
     he_arr = np.asarray(he, dtype=float)
+    pose_arr = np.asarray(poses, dtype=float).reshape(-1, n, 3)
+    shape_err = [geo.shape_error(geo.points(pose_arr[k])) for k in np.flatnonzero(in_s2)]
     return SimResult(
         arrived=reason == "arrived",
         reason=reason,
@@ -861,7 +920,7 @@ def _result(
         wall_s=wall,
         controller=controller,
         t=t_arr,
-        poses=np.asarray(poses, dtype=float).reshape(-1, n, 3),
+        poses=pose_arr,
         measured=np.asarray(meas, dtype=float).reshape(-1, n, 3),
         u=np.asarray(u, dtype=float).reshape(-1, n, 2),
         wheels=w_arr,
@@ -876,6 +935,7 @@ def _result(
         filtered=setup[1],
         cmd_latency_expected_ms=setup[2],
         stalled_s=stalled,
+        max_shape_error_s2=max(shape_err) if shape_err else math.nan,
     )
 
 
@@ -977,6 +1037,11 @@ def _print_summary(summary: dict[str, Any], as_json: bool) -> None:
         f"(settled {mm(s['max_formation_error_s2_settled_m'])}), final heading error "
         f"{s['final_heading_error_deg']} deg"
     )
+    print(f"  shape error in S2 (rigid best fit) {mm(s.get('max_shape_error_s2_m'))}")
+    for k, plan in enumerate(s.get("plans") or []):
+        what = "straight to the goal" if plan["direct"] else (
+            f"{len(plan['waypoints'])} waypoints around the obstacles")
+        print(f"  plan, leg {k + 1}: {what}, {plan['length_m']:.2f} m")
     print(
         f"  min clearance: offset points {m(s['min_clearance_m'])}, centres "
         f"{m(s['min_clearance_centre_m'])}, centroid {m(s['min_team_clearance_m'])}; max |wheel| "

@@ -37,6 +37,7 @@ class FleetGeometry:
     def __init__(self, config: FleetConfig) -> None:
         self.n = len(config.robots)
         self.shape: Array = np.asarray(config.formation.shape, dtype=float)  # (n, 2) [m]
+        self.task = config.formation_task()  # "distances" | "frame" (formation.task)
         self.edges = config.edges()  # (m, 2)
         self.d_star: Array = np.linalg.norm(
             self.shape[self.edges[:, 1]] - self.shape[self.edges[:, 0]], axis=1
@@ -58,9 +59,41 @@ class FleetGeometry:
         return kin.offset_points(poses, self.offset)
 
     def formation_error(self, points: Array) -> Array:
-        """``d - d*`` per edge ``(m,)`` [m] (eq. 7, 10)."""
+        """The formation task's error, as ``StepResult.formation_error`` reports it [m].
+
+        ``formation.task`` ``distances``: ``d - d*`` per edge ``(m,)`` (eq. 7, 10); ``frame``:
+        ``||e_i||`` per robot ``(n,)``, the distance of each offset point from its place in the
+        team frame (centroid and team heading of ``points``).
+        """
+        if self.task == "frame":
+            c = points.mean(axis=0)
+            th = self.heading(points)
+            cs, sn = math.cos(th), math.sin(th)
+            q = (points - c) @ np.array([[cs, -sn], [sn, cs]])  # rows R^T (p_i - p_c)
+            e = q - (self.shape - self.shape_centroid)
+            return np.asarray(np.hypot(e[:, 0], e[:, 1]), dtype=float)
         d = np.linalg.norm(points[self.edges[:, 1]] - points[self.edges[:, 0]], axis=1)
         return np.asarray(d - self.d_star, dtype=float)
+
+    def error_labels(self) -> list[str]:
+        """One label per column of :meth:`formation_error` (``d12`` per edge, ``|e_r1|``...)."""
+        if self.task == "frame":
+            return [f"|e{i + 1}|" for i in range(self.n)]
+        return [f"d{i + 1}{j + 1}" for i, j in self.edges]
+
+    def shape_error(self, points: Array) -> float:
+        """Largest distance of an offset point from the shape fitted rigidly to ``points`` [m].
+
+        The rigid best fit (rotation and translation, least squares: Kabsch) of the configured
+        shape onto the points; the same measure for every formation task.
+        """
+        a = self.shape - self.shape_centroid
+        b = points - points.mean(axis=0)
+        u, _, vt = np.linalg.svd(a.T @ b)
+        d = np.sign(np.linalg.det(u @ vt)) or 1.0
+        rot = u @ np.diag([1.0, d]) @ vt  # a @ rot ~ b
+        r = a @ rot - b
+        return float(np.hypot(r[:, 0], r[:, 1]).max())
 
     def centroid(self, points: Array) -> Array:
         """Return the formation centroid ``(2,)`` [m] (eq. 11)."""

@@ -46,12 +46,13 @@ from threadpoolctl import threadpool_limits
 
 from fleetd.config import RESERVED_ID, FleetConfig
 from fleetd.control.filter import PosePipeline
-from fleetd.errors import FleetError, MessageError
+from fleetd.errors import FleetError, MessageError, PlanningError
 from fleetd.geometry import clearance
 from fleetd.kinematics import wrap_angle
 from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
+from fleetd.runtime.planning import GoalPlanning
 from fleetd.runtime.rate import RateTimer, percentile
 from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
 from fleetd.runtime.site import POSE_WILDCARD, OtherTeams
@@ -156,13 +157,15 @@ class Measure:
     """
 
     def __init__(self, config: FleetConfig) -> None:
-        from fleetd.control import FleetState, FormationTask, NavigationTask
+        from fleetd.control import FleetState, NavigationTask
+        from fleetd.control.controller import formation_error_of, make_formation_task
 
         n = len(config.robots)
         shape = np.asarray(config.formation.shape, dtype=float)
         self.offsets = np.array([config.robot_params(i).offset for i in range(n)])
         self.state = FleetState
-        self.formation = FormationTask.from_shape(shape, config.edges(), 1.0)
+        self.formation = make_formation_task(config)  # follows formation.task (issue 14)
+        self.error_of = formation_error_of
         self.navigation = NavigationTask.from_shape(shape, config.heading_weights(), 1.0, 1.0)
 
     def __call__(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
@@ -173,7 +176,7 @@ class Measure:
         if not np.isfinite(poses).all():
             return None
         st = self.state.from_poses(poses, self.offsets)
-        fe = np.asarray(self.formation.compute_error(st), dtype=float)
+        fe = np.asarray(self.error_of(self.formation, st), dtype=float)
         return fe, np.asarray(st.centroid, dtype=float), self.navigation.team_heading(st)
 
 
@@ -232,6 +235,7 @@ class Daemon:
         self.timer = RateTimer(config.rate_hz, clock, phase=0.0, wall=wall)
         self.gate = GoalGate(config)
         self.measure = Measure(config)
+        self.planning = GoalPlanning(config, self.measure)  # issue 14: the team's path planner
         self.pipeline = PosePipeline(config)  # issue 8: filter + state predictor
         self._fused: list[tuple[int, float] | None] = [None] * self.n  # (seq, t) fused last
         self._prediction_view: dict[str, Any] = {}
@@ -460,9 +464,16 @@ class Daemon:
         with self._lock:
             pending, self._pending_goal = self._pending_goal, None
             confirms, self._confirms = self._confirms, 0
+        if pending is not None and pending[1] is not None:  # issue 14: plan the goal
+            try:
+                pending = (True, self.planning.goal_applied(pending[1], self._view.get("poses")))
+            except PlanningError as exc:
+                self._reject(str(exc))  # like other bad goals: the old goal stays
+                pending = None
         if pending is not None:
             _, goal = pending
             if goal is None:
+                self.planning.cancelled()  # issue 14
                 self._goal = None
                 self._wp_offset = self._wp_index = 0
                 self.ctrl.reset()
@@ -579,6 +590,10 @@ class Daemon:
             log.info("stage %s -> %s: %s", self.stage, stage, reason)
         self.stage, self.reason = stage, reason
         line = self._line(snap, res, stage, reason, u, wheels)
+        replanned = self.planning.on_tick(res, snap.obstacles, self._wp_index - self._wp_offset)
+        if replanned is not None:  # issue 14: replanned once on a stall, from the fleet
+            self._goal, self._wp_offset, self._wp_index = replanned, 0, 0
+        line["plan"] = self.planning.view()  # issue 14
         line.update(self._prediction_fields(pred if res is not None else None, filtered))
         self._emit(line, snap.obstacles if tick_points is None else tick_points)
         self.tick_count += 1
@@ -798,6 +813,7 @@ class Daemon:
                 "solved": v.get("solved"),
                 "solver_status": v.get("status"),
                 "stalled_s": v.get("stalled_s"),
+                "plan": self.planning.view(),  # issue 14
                 "loop": loop,
                 "prediction": dict(self._prediction_view) or None,
             }
