@@ -187,6 +187,7 @@ def test_probe_measures_an_idle_loop_on_the_daemons_timer() -> None:
     assert bad.returncode == 2 and "must be > 0" in bad.stderr
 
 
+@pytest.mark.slow  # the site run of make bench; 9 s
 def test_site_run_measures_every_team_and_process() -> None:
     """Two teams on one router, drivers in one process each: per-team latency, every CPU."""
     from tools.bench.site import run_site, site_table

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import pytest
 
 from fleetd.config import parse_config
 from fleetd.runtime.daemon import Measure
@@ -63,6 +65,7 @@ def test_daemon_rejects_a_goal_without_a_path(harness: Callable[..., Harness]) -
     assert st["plan"]["status"] == "nothing planned"
 
 
+@pytest.mark.slow  # 19 s of fleet motion; the adapter's replan is tested above without it
 def test_daemon_plans_then_replans_around_sensed_obstacles(
     harness: Callable[..., Harness],  # noqa: F811
 ) -> None:
@@ -82,10 +85,24 @@ def test_daemon_plans_then_replans_around_sensed_obstacles(
     ahead = (np.array([12.0, -4.0]) - c) / np.linalg.norm(np.array([12.0, -4.0]) - c)
     side = np.array([-ahead[1], ahead[0]])
     wall = [(c + 3.4 * ahead + y * side).tolist() for y in np.linspace(-6.0, 6.0, 49)]
-    h.put(h.keys.obstacles("r1"), json.dumps({"t": time.time(), "seq": 1, "points": wall}))
-    st = wait_for(
-        lambda: (s := h.status())["plan"]["replans"] == 1 and s, 15.0, what="a replan"
-    )
+    stop = threading.Event()
+
+    def sensor() -> None:  # a sensor publishes all the time (older points expire: sensing)
+        seq = 0
+        while not stop.wait(0.1):
+            seq += 1
+            msg = {"t": time.time(), "seq": seq, "points": wall}
+            h.put(h.keys.obstacles("r1"), json.dumps(msg))
+
+    th = threading.Thread(target=sensor, daemon=True)
+    th.start()
+    try:
+        st = wait_for(
+            lambda: (s := h.status())["plan"]["replans"] == 1 and s, 15.0, what="a replan"
+        )
+    finally:
+        stop.set()
+        th.join(2.0)
     assert st["plan"]["status"].startswith("replanned"), st["plan"]["status"]
     assert not st["plan"]["direct"] and st["plan"]["sensed_obstacles"] > 0
     assert len(st["goal"]["waypoints"]) >= 2

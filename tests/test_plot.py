@@ -87,6 +87,7 @@ def test_one_record_gives_four_readable_figures(tmp_path):
     assert has_colour(img, STAGE_COLOURS["S1"]) and has_colour(img, STAGE_COLOURS["S2"])
 
 
+@pytest.mark.slow  # 12 s of rendering; the comparison is also drawn by test_sim's baseline run
 def test_two_records_give_a_comparison(tmp_path):
     """Two records -> each one's figures with its label, and comparison.png."""
     a = synthetic_record(tmp_path / "hqp.jsonl")

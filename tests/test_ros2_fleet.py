@@ -37,7 +37,11 @@ def cli_status(port: int) -> dict[str, Any] | None:
     return json.loads(lines[-1]) if lines else None
 
 
-@pytest.mark.parametrize("transport", ["rmw_zenoh", "bridge"])
+@pytest.mark.parametrize(
+    "transport",
+    # the bridge run is slow-marked (19 s): its keys and payloads are tested in test_ros2_backend
+    ["rmw_zenoh", pytest.param("bridge", marks=pytest.mark.slow)],
+)
 def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
     transport: str, procs: Procs, loopback: Loopback, tmp_path: Path
 ) -> None:

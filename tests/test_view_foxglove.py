@@ -155,6 +155,7 @@ def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
     assert daemon.stop() == 0, daemon.output()[-2000:]
 
 
+@pytest.mark.slow  # 15 s; fleetd run --foxglove is tested above, MCAP records in test_record_mcap
 def test_demo_records_mcap_and_serves_foxglove(tmp_path: Path) -> None:
     """`fleetd demo --record run.mcap --foxglove`: the daemon serves and records MCAP to ARRIVED."""
     ws_port, out = free_port(), tmp_path / "demo"

@@ -122,6 +122,9 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
         "target_time": _num("wall-clock time the poses were predicted for [s]"),
         "filtered": _arr("[[x [m], y [m], theta [rad]], ...] the filter's estimates"),
         "measured": _arr("[[x [m], y [m], theta [rad]], ...] the poses received (sim)"),
+        "plan": {"type": ["object", "null"], "description": "the planned path of the goal: "
+                 "{status, path [[x, y] [m]], waypoints, length_m [m], replans, ...} "
+                 "(docs/control.md)"},
         "clearance": _num("least robot-obstacle distance (sim) [m]"),
         "team_clearance": _num("centroid-obstacle distance (sim) [m]"),
     },

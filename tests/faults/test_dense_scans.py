@@ -98,7 +98,8 @@ class Scanner:
 
 def run(make: Callable[..., Fleet], dense: bool) -> tuple[dict[str, Any], float, float]:
     """One run to the goal; returns the final status and the least robot / team clearances."""
-    fleet = make({"obstacles": OBSTACLES, "fake": {"lidar": False}}, name=f"dense-{dense}")
+    over = {"obstacles": OBSTACLES, "fake": {"lidar": False}, "planner": "none"}
+    fleet = make(over, name=f"dense-{dense}")
     fleet.start()
     scanner = Scanner(fleet) if dense else None
     try:
