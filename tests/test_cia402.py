@@ -558,6 +558,35 @@ def test_independent_drive_stops_within_host_timeout_when_the_backend_goes_silen
         b.close()
 
 
+def test_a_driver_loop_that_hangs_while_its_process_lives_stops_the_drives(
+    channel: str, independent: list[IndependentDrive]
+) -> None:
+    """A hung driver loop (the process alive, the bus open) stops the drives by itself.
+
+    Nothing calls the backend any more (a deadlock, a stuck call): the host heartbeat follows the
+    loop's life, goes silent within half the host timeout, and every drive quick-stops within
+    host_timeout_ms + 100 ms of the last heartbeat.
+    """
+    b = Cia402Backend(make_config(channel, host_timeout_ms=300), 0)
+    b.open()
+    try:
+        drive_for(b, 0.3, (2.0, 2.0))
+        assert wait_until(lambda: all(abs(d.velocity) == 1592 for d in independent))
+        t_hang = time.monotonic()  # from here on nothing calls the backend: a hung loop
+        assert wait_until(lambda: all(d.stopped_t is not None for d in independent), 5.0)
+        for d in independent:
+            assert d.last_host_heartbeat_t is not None and d.stopped_t is not None
+            assert d.last_host_heartbeat_t - t_hang <= 0.15 + 0.1  # silent within the grace
+            assert d.stopped_t - d.last_host_heartbeat_t <= 0.3 + 0.1
+            # the drive stopped by itself: its target was still non-zero when it stopped (the
+            # backend, alive, zeroes the targets only after the drive's EMCY that follows)
+            before = [v for when, v in d.targets if when <= d.stopped_t]
+            assert "QUICK_STOP_ACTIVE" in d.states() and before and before[-1] != 0
+        assert b.network is not None  # the bus was open all along: not a kill
+    finally:
+        b.close()
+
+
 def test_a_drive_refusing_0x1016_fails_the_start_up(channel: str) -> None:
     """A drive without 0x1016: start-up DriverError naming 0x1016 and the abort code."""
     with IndependentDrive(channel, 1), IndependentDrive(channel, 2, refuse={0x1016}):

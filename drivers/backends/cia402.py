@@ -7,7 +7,8 @@ simulated drives (:mod:`drivers.devices.cia402_sim`) in the driver process on a 
 ``virtual`` channel.
 
 Start-up (:meth:`Cia402Backend.open`): the host's own heartbeat starts (COB-ID ``0x700 +
-can.host_node_id``, one byte 0x05 = OPERATIONAL, every ``can.host_heartbeat_ms``), then for
+can.host_node_id``, one byte 0x05 = OPERATIONAL, every ``can.host_heartbeat_ms``, only while
+the driver loop is alive: :meth:`Cia402Backend._start_host_heartbeat`), then for
 each drive:
 
 1. NMT PRE-OPERATIONAL; heartbeat producer 0x1017 = ``can.heartbeat_period_ms`` by SDO (a node
@@ -218,7 +219,9 @@ class Cia402Backend(MotorBackend):
             self.host_timeout_ms = max(
                 self.host_timeout_ms, round(1000 * SIMULATED_HEARTBEAT_TIMEOUT_S)
             )
-        self._host_heartbeat: Any = None  # canopen PeriodicMessageTask
+        self._host_heartbeat: Any = None  # (stop event, thread) of the host heartbeat
+        self._busy = 0  # > 0 while the backend brings drives up (open, clear_fault)
+        self._loop_seen = time.monotonic()  # the driver loop's last sign of life [s]
         self._warnings: list[str] = []
         self._state_timeout = s.state_timeout_ms / 1000.0
         self._counters: dict[str, int] = {
@@ -251,6 +254,7 @@ class Cia402Backend(MotorBackend):
                 f"cannot open CAN bus {s.interface}:{s.channel} at {s.bitrate} bit/s: {exc}"
             ) from None
         self.network = net
+        self._busy += 1
         try:
             self._add_wheels(net)
             for wheel in self._wheels:
@@ -266,6 +270,9 @@ class Cia402Backend(MotorBackend):
             self._stop_sims()
             self._wheels.clear()
             raise
+        finally:
+            self._busy -= 1
+            self._loop_seen = time.monotonic()
         with self._lock:
             self._armed = True
 
@@ -273,6 +280,7 @@ class Cia402Backend(MotorBackend):
         # One step under the lock: a fault latched by the notifier thread (which takes the
         # lock to latch and to send its zeros) lands either before the check (then these
         # targets are zeros) or after the sends (then its zeros follow them on the bus).
+        self._loop_seen = time.monotonic()  # the driver loop is alive (the host heartbeat)
         with self._lock:
             self._check(time.monotonic())
             if self._fault is not None:
@@ -322,6 +330,7 @@ class Cia402Backend(MotorBackend):
     # --- public -------------------------------------------------------------------------------
     def step(self, now: float) -> None:
         """Check the heartbeats (the bus is read by canopen's notifier thread)."""
+        self._loop_seen = time.monotonic()
         self._check(time.monotonic())
 
     def status(self) -> BackendStatus:
@@ -345,6 +354,7 @@ class Cia402Backend(MotorBackend):
                 return False
             self._armed = False
             reason = self._fault
+        self._busy += 1  # the host heartbeat goes on while the drives are brought up again
         try:
             for wheel in self._wheels:
                 self._send_target(wheel, 0)
@@ -359,6 +369,9 @@ class Cia402Backend(MotorBackend):
             with self._lock:
                 self._armed = True
             return False
+        finally:
+            self._busy -= 1
+            self._loop_seen = time.monotonic()
         with self._lock:
             self._fault = None
             self._armed = True
@@ -749,19 +762,48 @@ class Cia402Backend(MotorBackend):
 
     # --- host heartbeat ------------------------------------------------------------------------
     def _start_host_heartbeat(self) -> None:
+        """Produce the host's heartbeat from a thread that follows the driver loop's life.
+
+        The frame goes out every ``can.host_heartbeat_ms`` only while the driver loop shows it
+        is alive (it commands the wheels every tick: :meth:`_set_internal`, or calls
+        :meth:`step`) within half of ``can.host_timeout_ms``, or while the backend itself is busy
+        bringing the drives up (start-up, a fault reset). A driver that hangs while its process
+        lives (a deadlock, a stuck call) therefore goes silent on the bus like a killed one, and
+        every drive quick-stops by itself. (A kernel periodic send would keep the heartbeat
+        alive for a hung process.)
+        """
         assert self.network is not None
         s = self.settings
-        self._host_heartbeat = self.network.send_periodic(
-            0x700 + s.host_node_id, bytes([NMT_OPERATIONAL]), s.host_heartbeat_ms / 1000.0
-        )
+        stop = threading.Event()
+        period = s.host_heartbeat_ms / 1000.0
+        grace = s.host_timeout_ms / 2000.0
+        cob_id, data = 0x700 + s.host_node_id, bytes([NMT_OPERATIONAL])
+        self._loop_seen = time.monotonic()
+
+        def beat() -> None:
+            while not stop.wait(period):
+                net = self.network
+                if net is None:
+                    return
+                if self._busy == 0 and time.monotonic() - self._loop_seen > grace:
+                    continue  # the driver loop is not alive: stay silent
+                try:
+                    net.send_message(cob_id, data)
+                except Exception as exc:  # the bus is gone (closed, or kill -9 in tests)
+                    log.debug("can backend: host heartbeat: %s", exc)
+                    return
+
+        thread = threading.Thread(target=beat, name="can-host-heartbeat", daemon=True)
+        self._host_heartbeat = (stop, thread)
+        thread.start()
 
     def _stop_host_heartbeat(self) -> None:
-        task, self._host_heartbeat = self._host_heartbeat, None
-        if task is not None:
-            try:
-                task.stop()
-            except Exception as exc:
-                log.debug("can backend: host heartbeat stop: %s", exc)
+        hb, self._host_heartbeat = self._host_heartbeat, None
+        if hb is not None:
+            stop, thread = hb
+            stop.set()
+            if thread is not threading.current_thread():
+                thread.join(1.0)
 
     def _add_wheels(self, net: canopen.Network) -> None:
         s = self.settings
