@@ -234,8 +234,12 @@ class Cia402Backend(MotorBackend):
             "can_errors": 0,
         }
 
-    # --- hooks --------------------------------------------------------------------------------
-    def _open_internal(self) -> None:
+    def _connect(self) -> canopen.Network:
+        """Start the simulated drives (``simulate``) and connect to the bus (``self.network``).
+
+        Raises:
+            DriverError: the bus cannot be opened (the simulated drives are stopped again).
+        """
         s = self.settings
         if self.simulate:
             self.sim_drives = [
@@ -254,6 +258,12 @@ class Cia402Backend(MotorBackend):
                 f"cannot open CAN bus {s.interface}:{s.channel} at {s.bitrate} bit/s: {exc}"
             ) from None
         self.network = net
+        return net
+
+    # --- hooks --------------------------------------------------------------------------------
+    def _open_internal(self) -> None:
+        s = self.settings
+        net = self._connect()
         self._busy += 1
         try:
             self._add_wheels(net)
@@ -393,24 +403,7 @@ class Cia402Backend(MotorBackend):
                 other drive was still stopped).
 
         """
-        s = self.settings
-        if self.simulate:
-            self.sim_drives = [
-                Cia402Drive(
-                    s.channel, node_id, velocity_units_per_count=s.velocity_units_per_count
-                ).start()
-                for node_id in (s.node_left, s.node_right)
-            ]
-        net = canopen.Network()
-        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
-        try:
-            net.connect(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
-            self._stop_sims()
-            raise DriverError(
-                f"cannot open CAN bus {s.interface}:{s.channel} at {s.bitrate} bit/s: {exc}"
-            ) from None
-        self.network = net
+        net = self._connect()
         done: list[str] = []
         failed: list[str] = []
         try:
