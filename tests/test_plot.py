@@ -73,6 +73,7 @@ def has_colour(img: np.ndarray, hex_colour: str, alpha: float = 0.45, tol: float
     return bool(np.any(np.all(np.abs(img - blended) < tol, axis=2)))
 
 
+@pytest.mark.slow  # 14 s of rendering; test_cli_plot_writes_the_files draws the four files
 def test_one_record_gives_four_readable_figures(tmp_path):
     """One record -> the four PNGs, each sized, inked and colourful; stage bands are drawn."""
     rec = synthetic_record(tmp_path / "run.jsonl")

@@ -492,9 +492,12 @@ def test_garbage_estop_stops_at_once_and_never_moves(
     """Garbage on estop while moving -> wheels at zero at once, STOPPED, still until resume."""
     fleet = module_fleet
     keys, ids = fleet.keys, fleet.cfg.robot_ids()
-    back_to_idle(fleet)
+    st0 = back_to_idle(fleet)
     t_goal = time.time()
-    fleet.put(keys.goal, K.encode(LONG_GOAL))
+    # the earlier tests of the module may have left the fleet at LONG_GOAL: go elsewhere then
+    cx, cy = st0["centroid"]
+    far = math.hypot(cx - LONG_GOAL["x"], cy - LONG_GOAL["y"]) > 3.0
+    fleet.put(keys.goal, K.encode(LONG_GOAL if far else {"x": 4.0, "y": -2.0, "theta_deg": 0.0}))
     wait_moving(fleet, t_goal)
     ignored0 = {rid: watch.counters(rid).get("cmd_ignored", 0) for rid in ids}
     sent: list[float] = []
