@@ -578,10 +578,13 @@ def test_a_driver_loop_that_hangs_while_its_process_lives_stops_the_drives(
             assert d.last_host_heartbeat_t is not None and d.stopped_t is not None
             assert d.last_host_heartbeat_t - t_hang <= 0.15 + 0.1  # silent within the grace
             assert d.stopped_t - d.last_host_heartbeat_t <= 0.3 + 0.1
-            # the drive stopped by itself: its target was still non-zero when it stopped (the
-            # backend, alive, zeroes the targets only after the drive's EMCY that follows)
-            before = [v for when, v in d.targets if when <= d.stopped_t]
-            assert "QUICK_STOP_ACTIVE" in d.states() and before and before[-1] != 0
+            assert d.trips and "QUICK_STOP_ACTIVE" in d.states()
+        # The first drive to trip stopped by itself: its target was still non-zero then (the
+        # backend, alive, zeroes both targets only on that drive's EMCY, which may reach the
+        # other drive just before its own watchdog trips).
+        first = min(independent, key=lambda d: d.trips[0])
+        before = [v for when, v in first.targets if when <= first.trips[0]]
+        assert before and before[-1] != 0
         assert b.network is not None  # the bus was open all along: not a kill
     finally:
         b.close()

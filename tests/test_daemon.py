@@ -256,7 +256,8 @@ def test_a_fleet_that_stops_progressing_in_s2_is_reported_stalled(
     The robots stop moving while their poses stay fresh (blocked); once they move again the
     stall is over. The daemon counts it once and never zeroes the commands for it.
     """
-    h = harness(config(stages={**BASE.stages.model_dump(), "stall_s": 1.0}))
+    # planner none: with the planner the daemon replans at the first stall (test_planning)
+    h = harness(config(stages={**BASE.stages.model_dump(), "stall_s": 1.0}, planner="none"))
     h.wait_stage("IDLE")
     h.put(h.keys.goal, json.dumps({"x": 9.0, "y": -2.0, "theta_deg": 0.0}))
     h.wait_stage("S2", 30.0)
