@@ -15,7 +15,8 @@ import numpy as np
 
 from fleetd.geometry import clearance
 from fleetd.kinematics import offset_points
-from tests.faults.conftest import RUN_S, Fleet, assert_arrived
+from tests.conftest import wait_for
+from tests.faults.conftest import RUN_S, Fleet, assert_arrived, is_zero
 
 GOAL = {"x": 11.0, "y": -2.0, "theta_deg": 0.0}
 OBSTACLES = [
@@ -38,6 +39,11 @@ def test_configured_obstacles_bind_when_drivers_sense_nothing(
     fleet.put(fleet.keys.goal, '{"x": 11, "y": -2, "theta_deg": 0}')
     st = fleet.wait_stage("ARRIVED", RUN_S)
     assert st["obstacle_points"] is None or st["obstacle_points"]["sensed"] == 0
+    # ARRIVED is in the status a tick before every driver has applied its zero command
+    wait_for(
+        lambda: all(is_zero(tr.applied[-1]) for tr in fleet.tracks().values()), 10.0,
+        what="every robot's wheels at zero after ARRIVED",
+    )
     assert_arrived(fleet, GOAL)
     cfg = fleet.cfg
     shapes = cfg.obstacle_shapes()
