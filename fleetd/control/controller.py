@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fleetd.control import linalg
 from fleetd.control import stages as st
 from fleetd.control.hqp import HQPSolver, Level, build_problem
 from fleetd.control.progress import ProgressMonitor
@@ -257,7 +258,7 @@ class Controller:
             raise ControlError(
                 f"poses must have shape ({self.n}, 3) [x m, y m, theta rad], got {p.shape}"
             )
-        if not np.isfinite(p).all():
+        if not linalg.all_finite(p):
             bad = sorted({int(i) for i in np.nonzero(~np.isfinite(p))[0]})
             raise ControlError(f"poses of robots {bad} are not finite (NaN or infinity)")
         return p
@@ -274,7 +275,7 @@ class Controller:
             return np.zeros((0, 2))
         if o.ndim != 2 or o.shape[1] != 2:
             raise ControlError(f"obstacles must have shape (k, 2) [m], got {o.shape}")
-        if not np.isfinite(o).all():
+        if not linalg.all_finite(o):
             raise ControlError("obstacle points must be finite (NaN or infinity found)")
         return o
 
@@ -323,7 +324,7 @@ class Controller:
 
         state = FleetState.from_poses(p, self.offset, obs)
         ferr = self.formation.compute_error(state)
-        fnorm = float(np.sqrt(ferr @ ferr))
+        fnorm = math.sqrt(float(ferr.dot(ferr)))
         if self.formation_task == "frame":
             ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
         centroid = state.centroid

@@ -42,6 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 from proxsuite import proxqp
 
+from fleetd.control import linalg
 from fleetd.control.tasks.base import (
     Array,
     FleetState,
@@ -103,7 +104,7 @@ class WheelMap:
         self._cs = cs
         self._offset = offset
         self._limits = limits
-        sc = cs @ self._SWAP  # (s, -c)
+        sc = cs.dot(self._SWAP)  # (s, -c)
         self._sc = sc
         alpha = limits.inv_radius[:, None]  # 1/r
         beta = (limits.half_track_over_radius / offset)[:, None]  # b / (2 r l)
@@ -237,7 +238,7 @@ def _compose_rows(rows: Array, blocks: Array) -> Array:
 
 
 def _in_box(w: Array, wm: WheelMap, tol: float) -> bool:
-    return bool((np.abs(w - wm.mid) <= wm.half + tol).all())
+    return linalg.vmax(np.abs(w - wm.mid) - wm.half) <= tol
 
 
 @dataclass
@@ -261,8 +262,8 @@ class _Frame:
 
     def rows_z(self, C: Array, d: Array, wm: WheelMap) -> tuple[Array, Array]:
         """Rows ``C v <= d`` as ``Cz z <= dz``."""
-        cz = _compose_rows(C, wm.G) if self.Nv is None else C @ self.Nv
-        return cz, d - C @ self.xv
+        cz = _compose_rows(C, wm.G) if self.Nv is None else C.dot(self.Nv)
+        return cz, d - C.dot(self.xv)
 
     def point(self, z: Array, wm: WheelMap) -> tuple[Array, Array]:
         """``(w, v)`` of ``z``."""
@@ -270,13 +271,13 @@ class _Frame:
             w = self.xw + z
             return w, wm.to_v(w)
         assert self.Nv is not None
-        return self.xw + self.Nw @ z, self.xv + self.Nv @ z
+        return self.xw + self.Nw.dot(z), self.xv + self.Nv.dot(z)
 
     def feasible(self, w: Array, v: Array, wm: WheelMap, tol: float) -> bool:
         """Whether ``(w, v)`` meets the box and the rows kept so far, within ``tol``."""
         if not _in_box(w, wm, tol):
             return False
-        return not len(self.d) or bool((self.C @ v <= self.d + tol).all())
+        return not len(self.d) or linalg.vmax(self.C.dot(v) - self.d) <= tol
 
 
 class _Rows(NamedTuple):
@@ -379,7 +380,7 @@ class _Pool:
             if vertex is None:
                 return None
             x = vertex
-            mu = _solve3(a.T, -(H @ x + g))
+            mu = _solve3(a.T, -(H.dot(x) + g))
             if mu is None:
                 return None
             s0, s1, s2 = sign.tolist()
@@ -392,17 +393,17 @@ class _Pool:
             kkt[:n, n:] = a.T
             kkt[n:, :n] = a
             try:
-                sol = np.linalg.solve(kkt, np.concatenate((-g, bound)))
+                sol = linalg.solve(kkt, np.concatenate((-g, bound)))
             except np.linalg.LinAlgError:
                 return None
-            if na and not (sol[n:] * sign).min() >= -1e-10:
+            if na and not linalg.vmin(sol[n:] * sign) >= -1e-10:
                 return None
             x = sol[:n]
-            if not np.isfinite(x).all():
+            if not linalg.all_finite(x):
                 return None
         if len(lo):
-            cx = C @ x
-            if not (((cx - lo).min() >= -FEAS_TOL) & ((hi - cx).min() >= -FEAS_TOL)):
+            cx = C.dot(x)
+            if not (linalg.vmin(cx - lo) >= -FEAS_TOL and linalg.vmin(hi - cx) >= -FEAS_TOL):
                 return None
         return x
 
@@ -587,12 +588,14 @@ class HQPSolver:
                     "returned the last level's command"
                 )
         w = np.minimum(np.maximum(fr.xw, wm.lower), wm.upper)
-        v = fr.xv if (w == fr.xw).all() else wm.to_v(w)
+        # Clipping only removes rounding at the box's faces (<= FEAS_TOL): the residuals of
+        # the unclipped v are then those of w to ~1e-9 [m/s], and the G map is not needed.
+        v = fr.xv if linalg.vmax(np.abs(w - fr.xw)) <= FEAS_TOL else wm.to_v(w)
         res: list[float] = []
         for lvl in problem.levels:
             if lvl.objective is not None:
-                r = lvl.objective.A @ v - lvl.objective.b
-                res.append(math.sqrt(float(r @ r)))
+                r = lvl.objective.A.dot(v) - lvl.objective.b
+                res.append(math.sqrt(float(r.dot(r))))
         residuals = tuple(res)
         return HQPSolution(
             w=w,
@@ -638,7 +641,9 @@ class HQPSolver:
         self, k: int, role: str, fr: _Frame, z: Array, C: Array, d: Array, wm: WheelMap
     ) -> tuple[Array, Array]:
         w, v = fr.point(z, wm)
-        if not _in_box(w, wm, QP_FEAS_TOL) or (len(d) and not (C @ v <= d + QP_FEAS_TOL).all()):
+        if not _in_box(w, wm, QP_FEAS_TOL) or (
+            len(d) and not linalg.vmax(C.dot(v) - d) <= QP_FEAS_TOL
+        ):
             raise NoSolutionFound(k, f"{role} QP answer violates its constraints")
         return w, v
 
@@ -650,11 +655,11 @@ class HQPSolver:
         if lvl.inequality is not None:
             ci, di = lvl.inequality.C, lvl.inequality.d
             if fr.Nv is None:
-                margin = di - ci @ fr.xv  # >= 0: met at the current point
+                margin = di - ci.dot(fr.xv)  # >= 0: met at the current point
             else:
                 cz_new, margin = fr.rows_z(ci, di, wm)
                 dz_new = margin
-            if (margin < -FEAS_TOL).any():
+            if not linalg.vmin(margin) >= -FEAS_TOL:
                 relax = self._slack(k, fr, ci, di, wm)
                 slack = float(relax.max(initial=0.0))
                 grow = np.where(relax > 0.0, relax + RELAX_MARGIN, 0.0)
@@ -680,32 +685,32 @@ class HQPSolver:
                 if nxt.feasible(cand[0], cand[1], wm, FEAS_TOL):
                     return _Frame(cand[0], cand[1], nw, nv, C, d), slack
                 az = _compose_rows(obj.A, wm.G)
-                bz = obj.b - obj.A @ fr.xv
+                bz = obj.b - obj.A.dot(fr.xv)
             else:
                 az = _compose_rows(obj.A, wm.G)
-                bz = obj.b - obj.A @ fr.xv
+                bz = obj.b - obj.A.dot(fr.xv)
                 z_ls, nw = _least_squares(az, bz)
                 nv = _blockwise(wm.G, nw)
                 cand = fr.point(z_ls, wm)
                 if nxt.feasible(cand[0], cand[1], wm, FEAS_TOL):
                     return _Frame(cand[0], cand[1], nw, nv, C, d), slack
             at = az.T
-            H = at @ az
+            H = at.dot(az)
             if nw.shape[1]:
                 # H is singular along the level's null space (the formation's rigid motions):
                 # a tiny term there makes the optimum unique, so that its active set can be
                 # verified exactly (KKT polish), at a cost of ~1e-10 relative in the objective.
-                H = H + (NULL_REG * max(float(H.diagonal().max()), 1e-12)) * (nw @ nw.T)
-            z = self._qp(k, "objective", fr, H, -(at @ bz), C, d, wm)
+                H = H + (NULL_REG * max(float(H.diagonal().max()), 1e-12)) * nw.dot(nw.T)
+            z = self._qp(k, "objective", fr, H, -at.dot(bz), C, d, wm)
             w, v = self._check(k, "objective", fr, z, C, d, wm)
             return _Frame(w, v, nw, nv, C, d), slack
         # General frame: a small problem in z.
         assert fr.Nv is not None
-        az = obj.A @ fr.Nv
-        bz = obj.b - obj.A @ fr.xv
+        az = obj.A.dot(fr.Nv)
+        bz = obj.b - obj.A.dot(fr.xv)
         z_ls, null_z = _least_squares(az, bz)
         if null_z.shape[1]:
-            nw, nv = fr.Nw @ null_z, fr.Nv @ null_z
+            nw, nv = fr.Nw.dot(null_z), fr.Nv.dot(null_z)
         else:
             nw = nv = _empty(len(fr.xw))
         if cz_new is None or dz_new is None:
@@ -717,7 +722,7 @@ class HQPSolver:
             # The previous tick's active set first: exact when its KKT conditions hold.
             rows = self._general_rows(fr, cz_new, dz_new, wm)
             at = az.T
-            H, g = at @ az, -(at @ bz)
+            H, g = at.dot(az), -at.dot(bz)
             guess = pool.guess(key, H, g, _Rows(*rows))
             if guess is not None:
                 w, v = fr.point(guess, wm)
@@ -728,7 +733,7 @@ class HQPSolver:
         if rows is None:
             rows = self._general_rows(fr, cz_new, dz_new, wm)
             at = az.T
-            H, g = at @ az, -(at @ bz)
+            H, g = at.dot(az), -at.dot(bz)
         z = pool.solve(k, "objective", H, g, *rows, try_kkt=False)
         w, v = self._check(k, "objective", fr, z, C, d, wm)
         return _Frame(w, v, nw, nv, C, d), slack
@@ -772,7 +777,7 @@ class HQPSolver:
         w, v = fr.point(z, wm)
         if not fr.feasible(w, v, wm, QP_FEAS_TOL):
             raise NoSolutionFound(k, "slack QP answer violates its constraints")
-        return np.maximum(ci @ v - di, 0.0)
+        return np.maximum(ci.dot(v) - di, 0.0)
 
     def _final(self, k: int, fr: _Frame, wm: WheelMap) -> _Frame:
         """Minimal ``||u||^2 = ||M w||^2`` over the remaining null space, under every row."""
@@ -785,10 +790,10 @@ class HQPSolver:
         else:
             mn = _blockwise(wm.M, fr.Nw)
         mt = mn.T
-        H = mt @ mn
-        g = mt @ mx
+        H = mt.dot(mn)
+        g = mt.dot(mx)
         try:
-            z: Array = np.asarray(np.linalg.solve(H, -g), dtype=np.float64)
+            z: Array = linalg.solve(H, -g)
         except np.linalg.LinAlgError:
             z = np.asarray(np.linalg.lstsq(H, -g, rcond=None)[0], dtype=np.float64)
         w, v = fr.point(z, wm)
@@ -847,7 +852,7 @@ def _least_squares(az: Array, bz: Array) -> tuple[Array, Array]:
         det = abs(float(np.linalg.det(az)))
         fro = math.sqrt(float(np.vdot(az, az)))
         if fro > 0.0 and det >= RANK_TOL * fro**q:
-            return np.asarray(np.linalg.solve(az, bz), dtype=np.float64), np.zeros((q, 0))
+            return linalg.solve(az, bz), np.zeros((q, 0))
     if r == 0:
         return np.zeros(q), np.eye(q)
     u_, s_, vt = np.linalg.svd(az, full_matrices=True)

@@ -33,6 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="time budget of all the baselines over all cases [s] (default 120); "
                    "what a case leaves unused goes to the next ones")
     p.add_argument("--no-baselines", action="store_true", help="time the Controller only")
+    p.add_argument("--reps", type=int, default=5, metavar="K",
+                   help="interleaved fleetd / naive repetitions per case of --ratio-sizes (5)")
+    p.add_argument("--ratio-sizes", type=int, nargs="+", default=[4, 6, 10], metavar="N",
+                   help="fleet sizes of the interleaved ratio (4 6 10: issue 15's targets)")
     p.add_argument("--no-e2e", action="store_true", help="skip the end-to-end measurement")
     p.add_argument("--e2e-sizes", type=int, nargs="+", default=[4, 20], metavar="N",
                    help="fleet sizes of the end-to-end runs (default 4 20)")
@@ -52,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the bench; returns the exit code (0, or 1 when an end-to-end run failed)."""
     args = build_parser().parse_args(argv)
-    if args.steps < 1 or any(n < 3 for n in args.sizes):
-        print("python -m tools.bench: --steps must be >= 1 and sizes >= 3", file=sys.stderr)
+    if args.steps < 1 or args.reps < 0 or any(n < 3 for n in args.sizes):
+        print("python -m tools.bench: --steps must be >= 1, --reps >= 0 and sizes >= 3",
+              file=sys.stderr)
         return 2
 
     from tools.bench import report
@@ -84,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     for i, case in enumerate(cases):
         share = max(bank, 0.0) / (len(cases) - i)
         say(f"step bench {case.name} (baselines: {share:.0f} s at most)")
-        r = run_case(case, methods, budget_s=share, progress=None)
+        reps = args.reps if case.n in args.ratio_sizes and not args.no_baselines else 0
+        r = run_case(case, methods, budget_s=share, progress=None, reps=reps)
         bank -= r.baseline_s
         results.append(r)
     e2e = []

@@ -139,6 +139,48 @@ def step_tables(results: Sequence[CaseResult]) -> str:
     return t1 + "\n\n" + _md_table(head2, rows2)
 
 
+def interleaved_table(results: Sequence[CaseResult]) -> str:
+    """Per case with an interleaved comparison: the repetitions' medians and ratios, Markdown."""
+    rows = []
+    for r in results:
+        il = r.interleaved
+        if il is None:
+            continue
+        rows.append([
+            r.case.name,
+            " / ".join(_us(v) for v in il.fleetd_us),
+            " / ".join(_us(v) for v in il.naive_us),
+            " / ".join(f"{v:.2f}" for v in il.ratios),
+            _ratio(il.median_ratio),
+        ])
+    if not rows:
+        return "Not measured in this run (`--reps 0`)."
+    return _md_table(["case", "fleetd median per repetition [us]",
+                      "naive median per repetition [us]", "naive / fleetd per repetition",
+                      "median ratio"], rows)
+
+
+STEP_RATIO_TARGETS = {4: 3.0, 6: 3.0, 10: 5.0}
+"""Issue 15: ``Controller.step`` at least this many times faster than the naive HQP, by n."""
+
+
+def ratio_targets(results: Sequence[CaseResult]) -> list[Target]:
+    """The interleaved step ratios against their issue-15 targets."""
+    out = []
+    by_n = {r.case.n: r for r in results if r.case.edges == "all"}
+    for n, want in STEP_RATIO_TARGETS.items():
+        fig = f"step vs naive proxsuite HQP, n = {n}"
+        tgt = f">= {want:g}x, median of the ratio over interleaved repetitions"
+        r = by_n.get(n)
+        if r is None or r.interleaved is None:
+            out.append(Target(fig, tgt, "not measured", None))
+            continue
+        got = r.interleaved.median_ratio
+        out.append(Target(fig, tgt, f"{_ratio(got)} ({len(r.interleaved.ratios)} repetitions)",
+                          got >= want, "" if got >= want else f"{got:.2f}x < {want:g}x"))
+    return out
+
+
 def _side(r: CaseResult) -> str:
     s = r.stats.get("naive_default")
     if s is None or not s.steps:
@@ -282,7 +324,7 @@ def targets(
                          ("loop period jitter, 4 robots, 50 Hz", "p99 <= 2 ms"),
                          ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core")):
             out.append(Target(fig, tgt, "not measured (--no-e2e)", None))
-    return out + site_targets(site)
+    return out + ratio_targets(results) + site_targets(site)
 
 
 def targets_table(ts: Sequence[Target]) -> str:
@@ -300,7 +342,8 @@ def console(
     site: SiteResult | None = None,
 ) -> str:
     """What ``make bench`` prints."""
-    parts = ["Controller.step in S2, closed loop (BLAS pinned to 1 thread):", step_tables(results)]
+    parts = ["Controller.step in S2, closed loop (BLAS pinned to 1 thread):", step_tables(results),
+             "Against the naive HQP, interleaved repetitions:", interleaved_table(results)]
     if e2e:
         parts += ["End-to-end (processes over loopback Zenoh):", e2e_table(e2e)]
     if site is not None:
@@ -385,6 +428,17 @@ def markdown(
         "better level-2 answer than fleetd).",
         "",
         step_tables(results),
+        "",
+        "### Against the naive HQP, interleaved",
+        "",
+        "The ratio the targets use: per case, the run's states are replayed through a fresh "
+        "Controller and then through a fresh naive proxsuite HQP (same build, same solver "
+        "settings as above), one after the other, five times in the same process "
+        "(`tools.bench.step_bench.interleaved`); each repetition's ratio is the naive median "
+        "over the fleetd median, and the figure is the median of those ratios, so that load "
+        "that comes and goes on the machine hits both methods.",
+        "",
+        interleaved_table(results),
         "",
         "## End-to-end",
         "",

@@ -29,7 +29,14 @@ from fleetd.control import Controller
 from fleetd.control.hqp import HQPProblem, HQPSolver, build_problem
 from fleetd.control.tasks.base import Array, FleetState
 from tools.bench.baselines import BaselineResult, CvxpyHQP, NaiveProxsuiteHQP, WheelProblem
-from tools.bench.scenario import OBSTACLES, Case, closed_loop, fleet_config, start_poses
+from tools.bench.scenario import (
+    GOAL,
+    OBSTACLES,
+    Case,
+    closed_loop,
+    fleet_config,
+    start_poses,
+)
 
 METHODS = ("fleetd", "cvxpy", "naive", "naive_default")
 """Method keys: the Controller, cvxpy (Clarabel) per level, naive proxsuite (infeasibility
@@ -127,6 +134,55 @@ class MethodStats:
         return float(np.max(vals)) if vals else float("nan")
 
 
+@dataclass(frozen=True)
+class Interleaved:
+    """``Controller.step`` against the naive proxsuite HQP, repetition by repetition.
+
+    Each repetition times a fresh Controller over every state of the run (its steps in order,
+    so its warm starts are those of the closed loop), then a fresh naive solver over the same
+    states, one after the other in the same process: load that comes and goes hits both.
+
+    Attributes:
+        fleetd_us: per repetition, the Controller's median step time [us].
+        naive_us: per repetition, the naive HQP's median step time [us].
+    """
+
+    fleetd_us: tuple[float, ...]
+    naive_us: tuple[float, ...]
+
+    @property
+    def ratios(self) -> tuple[float, ...]:
+        """Per repetition, naive median over fleetd median [-]."""
+        return tuple(b / f for f, b in zip(self.fleetd_us, self.naive_us, strict=True))
+
+    @property
+    def median_ratio(self) -> float:
+        """Median over the repetitions of :attr:`ratios` [-]."""
+        return float(np.median(self.ratios)) if self.ratios else float("nan")
+
+
+def interleaved(case: Case, states: list[Array], reps: int = 5) -> Interleaved:
+    """Time fleetd and the naive HQP on ``states`` ``reps`` times, alternating (see above)."""
+    config = fleet_config(case)
+    fl: list[float] = []
+    nv: list[float] = []
+    clock = time.perf_counter
+    with threadpool_limits(limits=1):
+        for _ in range(reps):
+            ctrl = Controller(config)
+            times = []
+            for poses in states:
+                t0 = clock()
+                ctrl.step(poses, goal=GOAL, obstacles=OBSTACLES, stage="S2")
+                times.append(clock() - t0)
+            fl.append(float(np.median(times)) * 1e6)
+            naive = NaiveProxsuiteHQP()
+            ctrl.navigation.set_target(GOAL)
+            times = [_baseline_step(naive.solve, ctrl, p, OBSTACLES)[2] for p in states]
+            nv.append(float(np.median(times)) * 1e6)
+    return Interleaved(tuple(fl), tuple(nv))
+
+
 @dataclass
 class CaseResult:
     """One case: the per-method statistics and facts about the run.
@@ -143,6 +199,7 @@ class CaseResult:
         travelled: centroid displacement over the run [m].
         compile_s: cvxpy problem construction and first solve [s] (not in the step times).
         baseline_s: time spent in the timed baseline steps [s].
+        interleaved: the repeated fleetd / naive comparison (:func:`interleaved`), or None.
     """
 
     case: Case
@@ -156,6 +213,7 @@ class CaseResult:
     travelled: float = float("nan")
     compile_s: float = float("nan")
     baseline_s: float = 0.0
+    interleaved: Interleaved | None = None
 
     def ratio(self, method: str) -> float:
         """Median step time of ``method`` over fleetd's [-]."""
@@ -215,6 +273,7 @@ def run_case(
     obstacles: Array = OBSTACLES,
     budget_s: float = 40.0,
     progress: Callable[[str], None] | None = None,
+    reps: int = 0,
 ) -> CaseResult:
     """Run ``case`` in closed loop and time every method on the states it visits.
 
@@ -224,7 +283,8 @@ def run_case(
     them while its share (:data:`SHARES`) of
     ``budget_s`` [s] allows, else on an even subset (see :class:`_Stride`;
     :attr:`MethodStats.steps` says how many). The time the baselines took is in
-    :attr:`CaseResult.baseline_s`. BLAS is pinned to one thread for the whole run.
+    :attr:`CaseResult.baseline_s`. BLAS is pinned to one thread for the whole run. With
+    ``reps`` > 0 and the default obstacles, :func:`interleaved` runs on the same states too.
     """
     config = fleet_config(case)
     ctrl = Controller(config)
@@ -285,6 +345,8 @@ def run_case(
             first, last = run[0][1], run[-1][1]
             out.final_error = float(last.formation_error_norm)
             out.travelled = float(np.linalg.norm(np.asarray(last.centroid) - first.centroid))
+    if reps > 0 and obstacles is OBSTACLES:
+        out.interleaved = interleaved(case, [poses for poses, _r, _dt in run], reps)
     out.solver_stats = dict(ctrl.solver.stats)
     out.baseline_s = sum(st.spent for st in strides.values())
     return out

@@ -7,6 +7,7 @@ import math
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd.control import linalg
 from fleetd.control.tasks.base import Array, FleetState, Objective, Task
 from fleetd.errors import ControlError
 
@@ -83,9 +84,9 @@ class FormationTask(Task):
         if g is None:
             if state.n != self.n:
                 raise ControlError(f"formation: built for {self.n} robots, got {state.n}")
-            diff = self._inc @ state.points  # (m, 2): p_j - p_i
+            diff = self._inc.dot(state.points)  # (m, 2): p_j - p_i
             dist = np.hypot(diff[:, 0], diff[:, 1])
-            if dist.min() < 1e-12:
+            if linalg.vmin(dist) < 1e-12:
                 unit = diff / np.maximum(dist, 1e-12)[:, None]
             else:
                 unit = diff / dist[:, None]
@@ -121,7 +122,7 @@ class FormationTask(Task):
         n = self.n
         basis = np.empty((n, 2, 3))
         basis[:, :, :2] = _TRANSLATIONS / math.sqrt(n)
-        rot = (state.points - state.centroid) @ _PERP  # (-(y - y_c), x - x_c)
+        rot = (state.points - state.centroid).dot(_PERP)  # (-(y - y_c), x - x_c)
         norm = math.sqrt(float(np.vdot(rot, rot)))
         basis[:, :, 2] = rot * (1.0 / max(norm, 1e-300))
         return basis.reshape(2 * n, 3)
@@ -132,19 +133,19 @@ class FormationTask(Task):
         b = -self.gain * self.compute_error(state)
         if self.n <= EIGH_MAX_ROBOTS:
             jt = jac.T
-            return self._objective_eigh(jac, b, jt @ jac, jt @ b)
+            return self._objective_eigh(jac, b, jt.dot(jac), jt.dot(b))
         k, rhs = self._normal_equations(state, b)
         basis = self.rigid_motions(state)
-        kr = k + self._kscale * (basis @ basis.T)
+        kr = k + self._kscale * basis.dot(basis.T)
         try:
-            piv = np.linalg.cholesky(kr).diagonal()
+            piv = linalg.cholesky(kr).diagonal()
             rigid = bool(piv.min() ** 2 >= RANK_TOL * piv.max() ** 2)
         except np.linalg.LinAlgError:
             rigid = False
         if rigid:
             # K + s R R^T is K on range(R)^perp and s I on range(R); J^T b is in range(R)^perp,
             # so this is K^+ J^T b = J_f^+ b, the min-norm least-squares solution.
-            sol = np.asarray(np.linalg.solve(kr, rhs), dtype=np.float64)
+            sol = linalg.solve(kr, rhs)
             return Objective(jac, b, basis, sol)
         return self._objective_eigh(jac, b, k, rhs)
 
@@ -173,9 +174,9 @@ class FormationTask(Task):
         One LAPACK call; used for small fleets (cheaper than the rigid-motion basis, a Cholesky
         check and a solve) and as the fallback for rank-deficient frameworks.
         """
-        lam, vec = np.linalg.eigh(k)  # ascending
+        lam, vec = linalg.eigh(k)  # ascending
         q = int(lam.searchsorted(RANK_TOL * max(float(lam[-1]), 1e-300), side="right"))
         vr = vec[:, q:]
-        sol: Array = vr @ ((rhs @ vr) / lam[q:])
+        sol: Array = vr.dot(rhs.dot(vr) / lam[q:])
         null: Array = vec[:, :q]
         return Objective(jac, b, null, sol)

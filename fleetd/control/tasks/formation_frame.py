@@ -76,11 +76,11 @@ class FrameFormationTask(Task):
             if state.n != self.n:
                 raise ControlError(f"formation_frame: built for {self.n} robots, got {state.n}")
             r = state.points - state.centroid  # (n, 2)
-            x, y = (self._c @ state.points).tolist()  # (X, Y) of eq. 13
+            x, y = self._c.dot(state.points).tolist()  # (X, Y) of eq. 13
             th = math.atan2(y, x) - self.heading_offset
             c, s = math.cos(th), math.sin(th)
             rot = np.array([[c, -s], [s, c]])
-            q = r @ rot  # rows R^T r_i
+            q = r.dot(rot)  # rows R^T r_i
             den = max(x * x + y * y, 1e-24)
             h = self._c[:, None] * np.array([-y / den, x / den])  # (n, 2) [rad/m]
             g = (rot, q, h, r)
@@ -110,7 +110,7 @@ class FrameFormationTask(Task):
         rot, q, h, _ = self._geometry(state)
         n = self.n
         jac = np.einsum("ij,ab->iajb", self._center, rot.T).reshape(2 * n, 2 * n)
-        jac -= np.outer((q @ _PERP).reshape(2 * n), h.reshape(2 * n))
+        jac -= np.outer(q.dot(_PERP).reshape(2 * n), h.reshape(2 * n))
         return jac
 
     def rigid_motions(self, state: FleetState) -> Array:
@@ -124,7 +124,7 @@ class FrameFormationTask(Task):
         inv = 1.0 / math.sqrt(n)
         basis[:, 0, 0] = inv
         basis[:, 1, 1] = inv
-        rot = r @ _PERP
+        rot = r.dot(_PERP)
         norm = math.sqrt(float(np.vdot(rot, rot)))
         basis[:, :, 2] = rot * (1.0 / max(norm, 1e-300))
         return basis.reshape(2 * n, 3)
@@ -139,9 +139,9 @@ class FrameFormationTask(Task):
         jac = self.compute_jacobian(state)
         b = -self.gain * self.compute_error(state)
         rot = self._geometry(state)[0]
-        v0 = (b.reshape(self.n, 2) @ rot.T).reshape(2 * self.n)
+        v0 = b.reshape(self.n, 2).dot(rot.T).reshape(2 * self.n)
         null = self.rigid_motions(state)
-        sol: Array = v0 - null @ (null.T @ v0)
+        sol: Array = v0 - null.dot(null.T.dot(v0))
         return Objective(jac, b, null, sol)
 
 

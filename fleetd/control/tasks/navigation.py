@@ -100,7 +100,7 @@ class NavigationTask(Task):
         if g is None:
             if state.n != self.n:
                 raise ControlError(f"navigation: built for {self.n} robots, got {state.n}")
-            both = self._rows @ state.points  # [[x_c, y_c], [X, Y]] of eq. 11 and 13
+            both = self._rows.dot(state.points)  # [[x_c, y_c], [X, Y]] of eq. 11 and 13
             state.cache.setdefault("centroid", both[0])
             x, y = both[1].tolist()
             g = (x, y)

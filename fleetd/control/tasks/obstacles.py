@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd.control import linalg
 from fleetd.control.tasks.base import Array, FleetState, InequalityTask, check_distance
 from fleetd.errors import ControlError
 
@@ -112,10 +113,10 @@ class TeamObstacles(InequalityTask):
         if g is None:
             diff = state.centroid - state.obstacles  # (k, 2)
             d = np.hypot(diff[:, 0], diff[:, 1])
-            if len(d) and d.max() > self.sensing_range:
+            if len(d) and linalg.vmax(d) > self.sensing_range:
                 keep = d <= self.sensing_range
                 d, diff = d[keep], diff[keep]
-            if len(d) and d.min() < _TINY:
+            if len(d) and linalg.vmin(d) < _TINY:
                 small = d < _TINY
                 unit = diff / np.where(small, 1.0, d)[:, None]
                 unit[small] = (1.0, 0.0)
@@ -143,4 +144,4 @@ class TeamObstacles(InequalityTask):
         if tile is None:
             tile = np.tile(np.eye(2) / n, (1, n))  # (2, 2n): (1/n) (I_2 ... I_2) of eq. 19
             self._tiles[n] = tile
-        return unit @ tile
+        return unit.dot(tile)
