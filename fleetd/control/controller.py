@@ -327,8 +327,8 @@ class Controller:
         fnorm = math.sqrt(float(ferr.dot(ferr)))
         if self.formation_task == "frame":
             ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
+        heading = self.navigation.team_heading(state)  # first: it leaves the centroid cached
         centroid = state.centroid
-        heading = self.navigation.team_heading(state)
 
         if stage is None:
             if not m.set_goal(waypoints):

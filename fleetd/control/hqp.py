@@ -106,8 +106,7 @@ class WheelMap:
         self._limits = limits
         sc = cs.dot(self._SWAP)  # (s, -c)
         self._sc = sc
-        alpha = limits.inv_radius[:, None]  # 1/r
-        beta = (limits.half_track_over_radius / offset)[:, None]  # b / (2 r l)
+        alpha, beta = limits.ginv_coefficients(offset)  # (n, 1): 1/r and b / (2 r l)
         # Ginv rows: alpha (c, s) +- beta (s, -c).
         self.Ginv: Array = (alpha * cs)[:, None, :] + (beta * sc)[:, None, :] * self._SIGN
         self.M: Array = limits.inverse
@@ -140,8 +139,7 @@ class WheelMap:
 
     def to_u(self, w: Array) -> Array:
         """Commands ``(n, 2)`` [m/s, rad/s] of wheel speeds ``w`` ``(2n,)`` [rad/s]."""
-        n = len(self.M)
-        return (self.M @ w.reshape(n, 2, 1)).reshape(n, 2)
+        return self._limits.inverse_dense.dot(w).reshape(len(self.M), 2)
 
 
 class LevelData(NamedTuple):
@@ -672,9 +670,9 @@ class HQPSolver:
             else:
                 C, d = ci, di
         obj = lvl.objective
+        nxt = _Frame(fr.xw, fr.xv, fr.Nw, fr.Nv, C, d)  # the frame with this level's rows
         if obj is None or fr.q == 0:
-            return _Frame(fr.xw, fr.xv, fr.Nw, fr.Nv, C, d), slack
-        nxt = _Frame(fr.xw, fr.xv, fr.Nw, fr.Nv, C, d)
+            return nxt, slack
         if fr.Nw is None:
             if obj.nullspace is not None and obj.solution is not None:
                 # Hinted (the formation): least-squares solution and null space in v space.

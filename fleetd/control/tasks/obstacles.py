@@ -13,7 +13,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fleetd.control import linalg
-from fleetd.control.tasks.base import Array, FleetState, InequalityTask, check_distance
+from fleetd.control.tasks.base import (
+    Array,
+    FleetState,
+    Inequality,
+    InequalityTask,
+    check_distance,
+)
 from fleetd.errors import ControlError
 
 IndexArray = NDArray[Any]
@@ -106,6 +112,7 @@ class TeamObstacles(InequalityTask):
         self.safety = check_distance("team safety", safety)
         self.sensing_range = check_distance("sensing_range", sensing_range, strict=True)
         self._tiles: dict[int, Array] = {}
+        self._neg_tiles: dict[int, Array] = {}
 
     def _geometry(self, state: FleetState) -> tuple[Array, Array]:
         key = (id(self), "geom")
@@ -145,3 +152,15 @@ class TeamObstacles(InequalityTask):
             tile = np.tile(np.eye(2) / n, (1, n))  # (2, 2n): (1/n) (I_2 ... I_2) of eq. 19
             self._tiles[n] = tile
         return unit.dot(tile)
+
+    def compute_inequality(self, state: FleetState) -> Inequality:
+        """Rows ``C v <= d`` with ``C = -J``, ``d = gain h`` [m/s] (as the base class, fused)."""
+        d, unit = self._geometry(state)
+        n = state.n
+        neg = self._neg_tiles.get(n)
+        if neg is None:
+            if n < 1:
+                raise ControlError("team obstacles: the fleet is empty")
+            neg = -np.tile(np.eye(2) / n, (1, n))
+            self._neg_tiles[n] = neg
+        return Inequality(unit.dot(neg), self.gain * (d - self.safety), self.name)

@@ -58,6 +58,9 @@ class WheelSpeedLimit:
         inv[:, 1, 0] = -r / b
         inv[:, 1, 1] = r / b
         self.inverse = inv
+        dense = np.zeros((self.n, 2, self.n, 2))  # blockdiag(inverse): (2n, 2n), w -> u
+        dense[np.arange(self.n), :, np.arange(self.n), :] = inv
+        self.inverse_dense = dense.reshape(2 * self.n, 2 * self.n)
         self._lower = np.repeat(lo, 2)
         self._upper = np.repeat(hi, 2)
         self.mid = 0.5 * (self._lower + self._upper)  # (2n,) [rad/s]
@@ -67,8 +70,25 @@ class WheelSpeedLimit:
         self.half_radius = 0.5 * r  # [m]
         self.half_track_over_radius = 0.5 * b / r  # [-]
         self.radius_over_track = r / b  # [-]
-        for a in (self.wheel_matrix, self.inverse, self._lower, self._upper, self.mid, self.half):
+        for a in (self.wheel_matrix, self.inverse, self.inverse_dense, self._lower, self._upper,
+                  self.mid, self.half):
             a.setflags(write=False)
+        self._coeff_key: Array | None = None
+        self._coeff: tuple[Array, Array] = (self.inv_radius[:, None], self.inv_radius[:, None])
+
+    def ginv_coefficients(self, offset: Array) -> tuple[Array, Array]:
+        """``(1/r, b / (2 r l))`` as ``(n, 1)`` columns for offsets ``l`` ``(n,)`` [1/m, -].
+
+        The coefficients of the per-robot wheel maps (:class:`fleetd.control.hqp.WheelMap`);
+        kept for the last read-only ``offset`` array that owns its data (the Controller passes
+        the same one every tick).
+        """
+        if offset is self._coeff_key:
+            return self._coeff
+        coeff = (self.inv_radius[:, None], (self.half_track_over_radius / offset)[:, None])
+        if not offset.flags.writeable and offset.base is None:  # owned and read-only
+            self._coeff_key, self._coeff = offset, coeff
+        return coeff
 
     @classmethod
     def from_config(cls, config: FleetConfig) -> WheelSpeedLimit:
