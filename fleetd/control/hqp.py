@@ -188,9 +188,18 @@ def build_problem(
     """Evaluate every task of ``hierarchy`` at ``state`` (building is separate from solving)."""
     levels = []
     for lvl in hierarchy:
-        objectives = [t.compute_objective(state) for t in lvl.tasks]
-        rows = [c.compute_inequality(state) for c in lvl.constraints]
-        levels.append(LevelData(stack_objectives(objectives), stack_inequalities(rows), lvl.name))
+        tasks, cons = lvl.tasks, lvl.constraints
+        if len(tasks) == 1:  # the usual case: no stacking
+            obj: Objective | None = tasks[0].compute_objective(state)
+        else:
+            obj = stack_objectives([t.compute_objective(state) for t in tasks])
+        if len(cons) == 1:
+            rows: Inequality | None = cons[0].compute_inequality(state)
+            if rows is not None and not len(rows.d):
+                rows = None
+        else:
+            rows = stack_inequalities([c.compute_inequality(state) for c in cons])
+        levels.append(LevelData(obj, rows, lvl.name))
     return HQPProblem(tuple(levels), WheelMap(state.cs, state.offset, limits))
 
 
@@ -239,7 +248,6 @@ def _in_box(w: Array, wm: WheelMap, tol: float) -> bool:
     return linalg.vmax(np.abs(w - wm.mid) - wm.half) <= tol
 
 
-@dataclass
 class _Frame:
     """The current optimal set ``w = xw + N z`` (``N`` None = identity, i.e. ``z = w - xw``).
 
@@ -247,16 +255,18 @@ class _Frame:
     are the inequality rows kept so far (v space).
     """
 
-    xw: Array  # (2n,) [rad/s]
-    xv: Array  # (2n,) [m/s]
-    Nw: Array | None  # (2n, q)
-    Nv: Array | None  # (2n, q)
-    C: Array  # (k, 2n)
-    d: Array  # (k,)
+    __slots__ = ("C", "Nv", "Nw", "d", "q", "xv", "xw")
 
-    @property
-    def q(self) -> int:
-        return len(self.xw) if self.Nw is None else self.Nw.shape[1]
+    def __init__(
+        self, xw: Array, xv: Array, Nw: Array | None, Nv: Array | None, C: Array, d: Array
+    ) -> None:
+        self.xw = xw  # (2n,) [rad/s]
+        self.xv = xv  # (2n,) [m/s]
+        self.Nw = Nw  # (2n, q)
+        self.Nv = Nv  # (2n, q)
+        self.C = C  # (k, 2n)
+        self.d = d  # (k,)
+        self.q: int = len(xw) if Nw is None else Nw.shape[1]  # dimension of the free set
 
     def rows_z(self, C: Array, d: Array, wm: WheelMap) -> tuple[Array, Array]:
         """Rows ``C v <= d`` as ``Cz z <= dz``."""
@@ -560,7 +570,7 @@ class HQPSolver:
         wm = problem.wheel_map
         n2 = len(wm.lower)
         zero = _zeros(n2)
-        fr = _Frame(zero, zero, None, None, _no_rows(n2), _zeros(0))
+        fr = _Frame(zero, zero, None, None, _no_rows(n2), _NO_D)
         start = self._pool.solves
         slack = 0.0
         status = "solved"
@@ -820,6 +830,9 @@ def _constant(kind: str, n: int) -> Array:
         a.setflags(write=False)
         _CONSTANTS[(kind, n)] = a
     return a
+
+
+_NO_D = _constant("zeros", 0)
 
 
 def _zeros(n: int) -> Array:

@@ -36,7 +36,7 @@ except (ImportError, AttributeError):  # pragma: no cover - another numpy
 
 def _finite(a: Array) -> bool:
     # sum of a few numbers: NaN or inf anywhere makes it non-finite (inf - inf is NaN)
-    s = float(a.sum()) if a.size > 64 else sum(a.ravel().tolist())
+    s = float(a.sum()) if a.size > 64 else sum(a.tolist() if a.ndim == 1 else a.ravel().tolist())
     return s - s == 0.0
 
 
@@ -98,7 +98,7 @@ def vmax(a: Array) -> float:
     """Largest element of the non-empty array ``a``; NaN when it holds a NaN (or +inf and -inf)."""
     if a.size > _SMALL:
         return float(a.max())
-    vals = a.ravel().tolist()
+    vals = a.tolist() if a.ndim == 1 else a.ravel().tolist()
     total = sum(vals)
     return total if total != total else max(vals)
 
@@ -107,7 +107,7 @@ def vmin(a: Array) -> float:
     """Smallest element of the non-empty array ``a``; NaN when it holds a NaN (or +inf and -inf)."""
     if a.size > _SMALL:
         return float(a.min())
-    vals = a.ravel().tolist()
+    vals = a.tolist() if a.ndim == 1 else a.ravel().tolist()
     total = sum(vals)
     return total if total != total else min(vals)
 

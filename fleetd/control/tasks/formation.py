@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 
 import numpy as np
@@ -175,7 +176,8 @@ class FormationTask(Task):
         check and a solve) and as the fallback for rank-deficient frameworks.
         """
         lam, vec = linalg.eigh(k)  # ascending
-        q = int(lam.searchsorted(RANK_TOL * max(float(lam[-1]), 1e-300), side="right"))
+        values = lam.tolist()
+        q = bisect.bisect_right(values, RANK_TOL * max(values[-1], 1e-300))
         vr = vec[:, q:]
         sol: Array = vr.dot(rhs.dot(vr) / lam[q:])
         null: Array = vec[:, :q]
