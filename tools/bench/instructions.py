@@ -2,13 +2,13 @@
 
 ``python -m tools.bench.instructions [--sizes 4 6 10]``. Wall times on a shared 2-core machine
 move with the load (the same step measured 150 us quiet and 500 us under a test run); the
-number of instructions executed does not. Each figure is the difference between two runs under
-``valgrind --tool=callgrind`` that replay the bench's closed-loop states (:mod:`tools.bench.scenario`)
-once and three times, divided by twice the number of states, so that the interpreter's start
-and the imports cancel out. Slow (a minute or two per figure) and needs ``valgrind``; not part of
-``make bench``. Instructions are not time: proxsuite's compiled loops retire more instructions
-per cycle than the interpreter, so the naive HQP's time ratio is higher than its instruction
-ratio (see ``docs/performance.md``).
+number of instructions executed does not. Each figure is the difference between two runs
+under ``valgrind --tool=callgrind`` that replay the bench's closed-loop states
+(:mod:`tools.bench.scenario`) once and three times, divided by twice the number of states,
+so that the interpreter's start and the imports cancel out. Slow (a minute or two per figure)
+and needs ``valgrind``; not part of ``make bench``. Instructions are not time: proxsuite's
+compiled loops retire more instructions per cycle than the interpreter, so the naive HQP's
+time ratio is higher than its instruction ratio (see ``docs/performance.md``).
 """
 
 from __future__ import annotations

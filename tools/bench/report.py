@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import metadata
+from pathlib import Path
 
 from threadpoolctl import threadpool_info, threadpool_limits
 
@@ -490,6 +491,12 @@ def markdown(
                 "```",
                 "",
             ]
+    before = Path(__file__).with_name("profile_before.md")
+    if profiles and before.exists():
+        text = before.read_text().splitlines()
+        head = " ".join(ln.lstrip("# ").strip() for ln in text if ln.startswith("#"))
+        body = [ln for ln in text if not ln.startswith("#")]
+        lines += ["### Before the step work of issue 15", "", head, "", *body, ""]
     if dprof is not None:
         lines += [
             f"The daemon's tick, {dprof.ticks} ticks of {dprof.n} robots in this process on a "
