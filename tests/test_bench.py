@@ -15,6 +15,7 @@ from fleetd.control import Controller
 from fleetd.control.hqp import build_problem
 from fleetd.control.tasks.base import FleetState
 from tests.conftest import PYTHON, ROOT, child_env
+from tools.bench import report
 from tools.bench.baselines import CvxpyHQP, NaiveProxsuiteHQP, WheelProblem
 from tools.bench.scenario import GOAL, OBSTACLES, Case, closed_loop, fleet_config, start_poses
 from tools.bench.step_bench import run_case
@@ -118,6 +119,19 @@ def test_budget_spreads_a_baseline_over_the_run() -> None:
     out = run_case(Case(4, steps=30), methods=("fleetd", "naive"), budget_s=1e-6)
     assert out.stats["fleetd"].steps == 30
     assert 1 <= out.stats["naive"].steps < 30
+
+
+def test_interleaved_repetitions_time_both_methods_on_the_same_states() -> None:
+    """With reps, run_case alternates fleetd and the naive HQP; the target reads their ratio."""
+    out = run_case(Case(4, steps=20), methods=("fleetd", "naive"), budget_s=30.0, reps=3)
+    il = out.interleaved
+    assert il is not None
+    assert len(il.fleetd_us) == len(il.naive_us) == 3
+    assert all(t > 0 for t in (*il.fleetd_us, *il.naive_us))
+    assert il.median_ratio == sorted(il.ratios)[1]
+    (row,) = [t for t in report.ratio_targets([out]) if t.figure.endswith("n = 4")]
+    assert row.met == (il.median_ratio >= 3.0)
+    assert run_case(Case(4, steps=5), methods=("fleetd",), reps=0).interleaved is None
 
 
 def test_cli_writes_the_report(tmp_path: Path) -> None:
