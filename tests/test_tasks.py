@@ -155,7 +155,7 @@ def test_objective_and_inequality_carry_the_gains() -> None:
     np.testing.assert_allclose(ineq.d, 3.0 * t.compute_error(s))
 
 
-@pytest.mark.parametrize("n", [3, 5, 8, 9, 12, 30])
+@pytest.mark.parametrize("n", [3, 5, 8, 12, 13, 30])
 def test_formation_hints_are_the_null_space_and_min_norm_solution(n: int) -> None:
     """Formation hints: orthonormal N, J_f N = 0, and the pseudo-inverse solution (both paths)."""
     rng = np.random.default_rng(n)
@@ -169,7 +169,7 @@ def test_formation_hints_are_the_null_space_and_min_norm_solution(n: int) -> Non
     np.testing.assert_allclose(obj.nullspace.T @ obj.nullspace, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(obj.A @ obj.nullspace, 0.0, atol=1e-12)
     np.testing.assert_allclose(obj.solution, np.linalg.pinv(obj.A) @ obj.b, atol=1e-10)
-    assert (n <= EIGH_MAX_ROBOTS) == (n in (3, 5, 8))
+    assert (n <= EIGH_MAX_ROBOTS) == (n in (3, 5, 8, 12))  # both paths are covered
 
 
 @pytest.mark.parametrize("n", [4, 12])

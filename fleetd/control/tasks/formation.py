@@ -15,9 +15,10 @@ from fleetd.errors import ControlError
 RANK_TOL = 1e-10
 """Relative pivot / eigenvalue below which the rigidity matrix counts as rank-deficient [-]."""
 
-EIGH_MAX_ROBOTS = 8
+EIGH_MAX_ROBOTS = 12
 """Up to this many robots the null space comes from one eigendecomposition of ``J_f^T J_f``
-(cheapest there); above, from the analytic rigid motions with a Cholesky rigidity check."""
+(cheapest there: 115 us against 139 us measured at 10 robots under load, about even at 14); above,
+from the analytic rigid motions with a Cholesky rigidity check."""
 
 _TRANSLATIONS = np.array([[1.0, 0.0], [0.0, 1.0]])  # per robot: x and y translation columns
 _PERP = np.array([[0.0, 1.0], [-1.0, 0.0]])  # (x, y) @ _PERP = (-y, x)
