@@ -220,3 +220,30 @@ def nearest_per_sector(
     best = np.full(len(qs) * sectors, np.inf)
     np.minimum.at(best, key, d)
     return np.unique(cand[ci[d <= best[key]]]).astype(np.int64)
+
+
+def convex_hull(points: NDArray[np.float64]) -> list[int]:
+    """Indices of the convex hull of ``points`` ``(k, 2)`` [m], counter-clockwise.
+
+    Andrew's monotone chain; collinear points on an edge are dropped. Fewer than two indices
+    for fewer than two distinct points (callers that draw an outline fall back to the points).
+    """
+    pts = np.asarray(points, dtype=float).tolist()
+    idx = sorted(range(len(pts)), key=lambda i: (pts[i][0], pts[i][1]))
+
+    def cross(o: int, a: int, b: int) -> float:
+        return (pts[a][0] - pts[o][0]) * (pts[b][1] - pts[o][1]) - (
+            pts[a][1] - pts[o][1]
+        ) * (pts[b][0] - pts[o][0])
+
+    lower: list[int] = []
+    for i in idx:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], i) <= 1e-12:
+            lower.pop()
+        lower.append(i)
+    upper: list[int] = []
+    for i in reversed(idx):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], i) <= 1e-12:
+            upper.pop()
+        upper.append(i)
+    return lower[:-1] + upper[:-1]

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from fleetd import kinematics as kin
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import FleetError
-from fleetd.geometry import Circle, Obstacle, closest_many
+from fleetd.geometry import Circle, Obstacle, closest_many, convex_hull
 from fleetd.runtime.record import Record, read_record
 from fleetd.team import FleetGeometry
 
@@ -253,29 +253,6 @@ def load_series(path: str | Path, label: str | None = None) -> Series:
 # --------------------------------------------------------------------------------------------
 
 
-def _hull_order(shape: Array) -> list[int]:
-    """Return the indices of the shape's convex hull, counter-clockwise (monotone chain)."""
-    idx = sorted(range(len(shape)), key=lambda i: (shape[i][0], shape[i][1]))
-
-    def cross(o: int, a: int, b: int) -> float:
-        return float(
-            (shape[a][0] - shape[o][0]) * (shape[b][1] - shape[o][1])
-            - (shape[a][1] - shape[o][1]) * (shape[b][0] - shape[o][0])
-        )
-
-    lower: list[int] = []
-    for i in idx:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], i) <= 1e-12:
-            lower.pop()
-        lower.append(i)
-    upper: list[int] = []
-    for i in reversed(idx):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], i) <= 1e-12:
-            upper.pop()
-        upper.append(i)
-    return lower[:-1] + upper[:-1]
-
-
 def _distance_field(obstacle: Obstacle, xx: Array, yy: Array) -> Array:
     """Distance of every grid point to the obstacle, 0 inside [m] (vectorised)."""
     pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
@@ -329,7 +306,7 @@ def draw_trajectories(ax: Axes, s: Series, snapshots: int = 8) -> None:
     geo = FleetGeometry(cfg)
     bounds = _bounds(s)
     _draw_obstacles(ax, cfg, bounds)
-    hull = _hull_order(geo.shape)
+    hull = convex_hull(geo.shape)
     inner = [i for i in range(geo.n) if i not in hull]
     # Snapshots of the formation at regular intervals (and the first and last tick).
     ks = np.unique(np.linspace(0, len(s.t) - 1, max(2, snapshots)).round().astype(int))

@@ -13,7 +13,8 @@ import pytest
 
 from fleetd.config import load_config
 from fleetd.errors import FleetError
-from fleetd.plot import STAGE_COLOURS, _distance_field, _hull_order, load_series, plot_records
+from fleetd.geometry import convex_hull
+from fleetd.plot import STAGE_COLOURS, _distance_field, load_series, plot_records
 from fleetd.runtime.record import RecordWriter, open_record
 from fleetd.sim import FleetGeometry
 from tests.conftest import child_env
@@ -182,7 +183,7 @@ def test_distance_field_matches_the_geometry():
 def test_hull_leaves_the_centre_robot_inside():
     """The formation polygon of the pentagon is its five vertices; the centre robot is inside."""
     shape = np.asarray(load_config(PENTAGON6).formation.shape)
-    hull = _hull_order(shape)
+    hull = convex_hull(shape)
     assert sorted(hull) == [0, 1, 2, 3, 4]
 
 

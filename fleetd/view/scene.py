@@ -45,7 +45,7 @@ from foxglove.messages import (
 )
 
 from fleetd.config import FleetConfig
-from fleetd.geometry import Circle, Obstacle, closest_many
+from fleetd.geometry import Circle, Obstacle, closest_many, convex_hull
 from fleetd.runtime.channels import MAP_FRAME, entity_id, robot_frame
 from fleetd.team import FleetGeometry
 
@@ -388,22 +388,6 @@ def _is_pose(p: Any) -> bool:
 
 
 def _hull(shape: np.ndarray) -> list[int]:
-    """Indices of the shape's convex hull, counter-clockwise (monotone chain)."""
-    idx = sorted(range(len(shape)), key=lambda i: (shape[i][0], shape[i][1]))
-
-    def cross(o: int, a: int, b: int) -> float:
-        return float((shape[a][0] - shape[o][0]) * (shape[b][1] - shape[o][1])
-                     - (shape[a][1] - shape[o][1]) * (shape[b][0] - shape[o][0]))
-
-    lower: list[int] = []
-    for i in idx:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], i) <= 1e-12:
-            lower.pop()
-        lower.append(i)
-    upper: list[int] = []
-    for i in reversed(idx):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], i) <= 1e-12:
-            upper.pop()
-        upper.append(i)
-    hull = lower[:-1] + upper[:-1]
+    """Indices of the shape's convex hull, counter-clockwise (all points when degenerate)."""
+    hull = convex_hull(shape)
     return hull if len(hull) >= 2 else list(range(len(shape)))
