@@ -17,7 +17,7 @@ from fleetd.control.tasks import (
     TeamObstacles,
     WheelSpeedLimit,
 )
-from fleetd.control.tasks.formation import EIGH_MAX_ROBOTS
+from fleetd.control.tasks.formation import DENSE_MAX_ROBOTS, EIGH_MAX_ROBOTS
 from fleetd.errors import ControlError
 from fleetd.graph import all_pairs, minimally_rigid
 from fleetd.kinematics import b_matrices, integrate_unicycle, jx, wrap_angle
@@ -169,7 +169,9 @@ def test_formation_hints_are_the_null_space_and_min_norm_solution(n: int) -> Non
     np.testing.assert_allclose(obj.nullspace.T @ obj.nullspace, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(obj.A @ obj.nullspace, 0.0, atol=1e-12)
     np.testing.assert_allclose(obj.solution, np.linalg.pinv(obj.A) @ obj.b, atol=1e-10)
-    assert (n <= EIGH_MAX_ROBOTS) == (n in (3, 5, 8, 12))  # both paths are covered
+    # every path is covered: eigh (<= 8), dense rigid motions (<= 16), O(m) rigid motions
+    assert (n <= EIGH_MAX_ROBOTS) == (n in (3, 5, 8))
+    assert (n <= DENSE_MAX_ROBOTS) == (n in (3, 5, 8, 12, 13))
 
 
 @pytest.mark.parametrize("n", [4, 12])

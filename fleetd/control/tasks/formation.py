@@ -15,10 +15,14 @@ from fleetd.errors import ControlError
 RANK_TOL = 1e-10
 """Relative pivot / eigenvalue below which the rigidity matrix counts as rank-deficient [-]."""
 
-EIGH_MAX_ROBOTS = 12
+EIGH_MAX_ROBOTS = 8
 """Up to this many robots the null space comes from one eigendecomposition of ``J_f^T J_f``
-(cheapest there: 115 us against 139 us measured at 10 robots under load, about even at 14); above,
-from the analytic rigid motions with a Cholesky rigidity check."""
+(cheapest there); above, from the analytic rigid motions with a Cholesky rigidity check
+(measured: 47 us against 67 us for the eigendecomposition at 10 robots, 92 against 220 at 20)."""
+
+DENSE_MAX_ROBOTS = 16
+"""Up to this many robots ``J_f`` is built dense and ``J_f^T J_f`` by one product; above, from
+the edges' unit vectors in O(m) (measured: about even at 18 robots, O(m) 2.8x cheaper at 40)."""
 
 _TRANSLATIONS = np.array([[1.0, 0.0], [0.0, 1.0]])  # per robot: x and y translation columns
 _PERP = np.array([[0.0, 1.0], [-1.0, 0.0]])  # (x, y) @ _PERP = (-y, x)
@@ -108,7 +112,7 @@ class FormationTask(Task):
         """``J_f`` ``(m, 2n)``: row ``ij`` is ``-n_ij`` at robot ``i``, ``n_ij`` at ``j`` (eq 9)."""
         unit = self._geometry(state)[1]
         m = len(unit)
-        if self.n <= EIGH_MAX_ROBOTS:
+        if self.n <= DENSE_MAX_ROBOTS:
             return (self._inc3 * unit[:, None, :]).reshape(m, 2 * self.n)
         # Large fleets: write the 4 non-zeros of each row into zeros (O(m), not O(m n)).
         jac = np.zeros(m * 2 * self.n)
@@ -133,15 +137,18 @@ class FormationTask(Task):
         """Objective of eq. 10 with its null space and min-norm least-squares solution."""
         jac = self.compute_jacobian(state)
         b = -self.gain * self.compute_error(state)
-        if self.n <= EIGH_MAX_ROBOTS:
+        if self.n <= DENSE_MAX_ROBOTS:
             jt = jac.T
-            return self._objective_eigh(jac, b, jt.dot(jac), jt.dot(b))
-        k, rhs = self._normal_equations(state, b)
+            k, rhs = jt.dot(jac), jt.dot(b)
+            if self.n <= EIGH_MAX_ROBOTS:
+                return self._objective_eigh(jac, b, k, rhs)
+        else:
+            k, rhs = self._normal_equations(state, b)
         basis = self.rigid_motions(state)
         kr = k + self._kscale * basis.dot(basis.T)
         try:
             piv = linalg.cholesky(kr).diagonal()
-            rigid = bool(piv.min() ** 2 >= RANK_TOL * piv.max() ** 2)
+            rigid = bool(linalg.vmin(piv) ** 2 >= RANK_TOL * linalg.vmax(piv) ** 2)
         except np.linalg.LinAlgError:
             rigid = False
         if rigid:
