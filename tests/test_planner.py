@@ -339,3 +339,41 @@ def test_start_and_goal_both_in_the_margin_still_go_around() -> None:
     plan = TeamPlanner(obs, 2.0, 1.0).plan((2.2, 0.0, 0.0), [(7.8, 0.0, 0.0)])
     assert not plan.direct
     assert float(distance(obs, samples(plan.path)).min()) >= 2.3 * math.cos(math.pi / 16) - 1e-6
+
+
+def reference_length(planner: TeamPlanner, s: np.ndarray, g: np.ndarray) -> float:
+    """Straightforward: Dijkstra on the full visibility graph (every pair checked) [m].
+
+    For a start and goal outside every inflated polygon; inf when there is no path.
+    """
+    pts = np.vstack([planner.nodes, s, g])
+    k = len(pts)
+    i, j = np.triu_indices(k, 1)
+    free = ~planner.blocked(pts[i], pts[j])
+    w = np.linalg.norm(pts[j] - pts[i], axis=1)
+    graph = sp.csr_matrix((w[free], (i[free], j[free])), shape=(k, k))
+    return float(dijkstra(graph, directed=False, indices=k - 2)[k - 1])
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(maps(), st.booleans())
+def test_the_search_finds_the_reference_shortest_path(case: tuple, sensed: bool) -> None:
+    """The reduced graph's A* finds the full visibility graph's shortest length (1e-9).
+
+    Eagerly built (the configured map) and lazily expanded (a replan's map, with sensed
+    points) alike.
+    """
+    obstacles, s, g = case
+    planner = TeamPlanner(obstacles, *GROW, sides=12)
+    if sensed:
+        rng = np.random.default_rng(int(1e3 * s[0]))
+        planner = planner.with_points(rng.uniform(2.0, 18.0, (6, 2)), 0.2)
+    outside = sum(GROW) / math.cos(math.pi / 12) + 0.2 + 1e-3  # beyond every polygon
+    assume(bool(np.all(distance(planner.obstacles, np.vstack([s, g])) > outside)))
+    ref = reference_length(planner, s, g)
+    try:
+        plan = planner.plan((s[0], s[1], 0.0), [(g[0], g[1], 0.0)])
+    except PlanningError as exc:
+        assert "no path" in str(exc) and not math.isfinite(ref)
+        return
+    assert plan.length == pytest.approx(ref, rel=1e-9, abs=1e-9)

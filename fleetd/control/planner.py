@@ -11,8 +11,12 @@ Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``):
 2. **Search.** The shortest path among polygons bends only at their vertices, so it is the
    shortest path on the visibility graph of the start, the goal and the free polygon vertices
    (those inside no other polygon). Only the edges tangent to their polygons at both ends can
-   be on it (the reduced visibility graph); they are checked for visibility lazily, as A* with
-   the straight-line distance to the goal expands the nodes.
+   be on it (the reduced visibility graph). For the configured map that graph is built once,
+   with the planner (tangency of all node pairs in one array operation, then the visibility
+   of the tangent pairs against every polygon in one vectorised test); a query then only
+   connects its start and goal to the nodes (one vectorised test) and runs A* (heap, the
+   straight-line distance to the goal) over the graph's adjacency lists. A replan's map (with
+   sensed points, planned once) checks a node's edges when A* first expands it instead.
 3. **Headings.** The path's vertices become waypoints ``(x, y, theta)``: the heading goes from
    the start heading to the goal heading the short way round, in proportion to the distance
    travelled along the path (no waypoint asks the team to turn more than the goal does, and
@@ -150,18 +154,30 @@ class _Pieces:
             self.valid[k, :q] = True
             self.lo[k], self.hi[k] = p.min(axis=0), p.max(axis=0)
         self.tol = TOL * np.hypot(self.d[..., 0], self.d[..., 1])  # (m, e)
+        self.changed: frozenset[int] = frozenset()  # pieces replaced (an end's own)
         self._circles()
 
-    def _circles(self) -> None:
-        """Bounding circles of the pieces (the fast rejection of far segments), edge normals."""
-        self.nrm = np.stack([-self.d[..., 1], self.d[..., 0]], axis=-1)  # (m, e, 2)
-        self.off = np.einsum("mej,mej->me", self.nrm, self.a) + self.tol  # (m, e)
-        finite = np.isfinite(self.lo[:, :1])
-        self.center = np.where(finite, 0.5 * (np.where(finite, self.lo, 0.0)
-                                              + np.where(finite, self.hi, 0.0)), 0.0)  # (m, 2)
-        rel = self.a - self.center[:, None, :]
-        r = np.where(self.valid, np.hypot(rel[..., 0], rel[..., 1]), 0.0).max(axis=1, initial=0.0)
-        self.radius = np.where(np.isfinite(self.lo[:, 0]), r + 1e-9, -np.inf)
+    def _circles(self, rows: int | None = None) -> None:
+        """Bounding circles of the pieces (the fast rejection of far segments), edge normals.
+
+        ``rows``: recompute only that piece's (the others are copies, already right).
+        """
+        if rows is None:
+            m, e = self.valid.shape
+            self.nrm, self.off = np.zeros((m, e, 2)), np.zeros((m, e))
+            self.center, self.radius = np.zeros((m, 2)), np.zeros(m)
+        sl = slice(None) if rows is None else slice(rows, rows + 1)
+        a, d, valid, lo, hi = self.a[sl], self.d[sl], self.valid[sl], self.lo[sl], self.hi[sl]
+        nrm = np.stack([-d[..., 1], d[..., 0]], axis=-1)  # (m, e, 2)
+        self.nrm[sl] = nrm
+        self.off[sl] = np.einsum("mej,mej->me", nrm, a) + self.tol[sl]  # (m, e)
+        finite = np.isfinite(lo[:, :1])
+        center = np.where(finite, 0.5 * (np.where(finite, lo, 0.0)
+                                         + np.where(finite, hi, 0.0)), 0.0)  # (m, 2)
+        rel = a - center[:, None, :]
+        r = np.where(valid, np.hypot(rel[..., 0], rel[..., 1]), 0.0).max(axis=1, initial=0.0)
+        self.center[sl] = center
+        self.radius[sl] = np.where(np.isfinite(lo[:, 0]), r + 1e-9, -np.inf)
 
     def __len__(self) -> int:
         return len(self.a)
@@ -171,11 +187,14 @@ class _Pieces:
         out = object.__new__(_Pieces)
         out.a, out.d, out.valid = self.a.copy(), self.d.copy(), self.valid.copy()
         out.lo, out.hi, out.tol = self.lo.copy(), self.hi.copy(), self.tol.copy()
+        out.nrm, out.off = self.nrm.copy(), self.off.copy()
+        out.center, out.radius = self.center.copy(), self.radius.copy()
+        out.changed = self.changed | {index}
         e = self.a.shape[1]
         if poly is None or len(poly) > e or len(poly) < 3:
             out.valid[index] = True  # an empty intersection: lo > hi below
             out.lo[index], out.hi[index] = (np.inf, np.inf), (-np.inf, -np.inf)
-            out._circles()
+            out._circles(index)
             return out
         q = len(poly)
         out.a[index], out.d[index] = 0.0, 0.0
@@ -185,7 +204,7 @@ class _Pieces:
         out.valid[index, :q] = True
         out.lo[index], out.hi[index] = poly.min(axis=0), poly.max(axis=0)
         out.tol[index] = TOL * np.hypot(out.d[index, :, 0], out.d[index, :, 1])
-        out._circles()
+        out._circles(index)
         return out
 
     def inside(self, pts: Array) -> NDArray[np.bool_]:
@@ -207,22 +226,29 @@ class _Pieces:
         if k == 0 or len(self) == 0:
             return out
         p0 = np.broadcast_to(p0, p1.shape)
-        # Far pieces first: the segment misses the piece's bounding circle.
-        seg0 = p1 - p0  # (k, 2)
-        rel_c = self.center[None] - p0[:, None, :]  # (k, m, 2)
-        ll = np.maximum((seg0 * seg0).sum(axis=1), 1e-300)[:, None]
-        t_c = np.clip((rel_c * seg0[:, None, :]).sum(axis=2) / ll, 0.0, 1.0)
-        gap = rel_c - t_c[..., None] * seg0[:, None, :]
-        near = np.hypot(gap[..., 0], gap[..., 1]) < self.radius[None]
+        # Far pieces first: the segment's bounding box misses the piece's (strictly: a piece
+        # lies within its box, so a segment outside the open box cannot enter its interior),
+        # then the segment misses the piece's bounding circle.
+        lo, hi = np.minimum(p0, p1), np.maximum(p0, p1)
+        near = (lo[:, None, 0] < self.hi[None, :, 0]) & (hi[:, None, 0] > self.lo[None, :, 0])
+        near &= (lo[:, None, 1] < self.hi[None, :, 1]) & (hi[:, None, 1] > self.lo[None, :, 1])
         si, pi = np.nonzero(near)
+        if not len(si):
+            return out
+        s0 = p0[si]
+        seg = p1[si] - s0  # (q, 2)
+        rel_c = self.center[pi] - s0
+        ll = np.maximum(seg[:, 0] ** 2 + seg[:, 1] ** 2, 1e-300)
+        t_c = np.clip((rel_c[:, 0] * seg[:, 0] + rel_c[:, 1] * seg[:, 1]) / ll, 0.0, 1.0)
+        gx, gy = rel_c[:, 0] - t_c * seg[:, 0], rel_c[:, 1] - t_c * seg[:, 1]
+        close = gx * gx + gy * gy < self.radius[pi] ** 2
+        si, pi, s0, seg = si[close], pi[close], s0[close], seg[close]
         if not len(si):
             return out
         # cross(d, x - a) = nrm . x - off with nrm = (-d_y, d_x), off = nrm . a (+ tol)
         nrm, valid = self.nrm[pi], self.valid[pi]  # (q, e, 2), (q, e)
-        s0 = p0[si]
-        seg = p1[si] - s0
-        alpha = np.einsum("qej,qj->qe", nrm, s0) - self.off[pi]  # > 0 inside at t = 0
-        beta = np.einsum("qej,qj->qe", nrm, seg)
+        alpha = nrm[..., 0] * s0[:, None, 0] + nrm[..., 1] * s0[:, None, 1] - self.off[pi]
+        beta = nrm[..., 0] * seg[:, None, 0] + nrm[..., 1] * seg[:, None, 1]  # alpha > 0: in
         with np.errstate(divide="ignore", invalid="ignore"):
             t = -alpha / beta
         pos, neg = (beta > 1e-15) & valid, (beta < -1e-15) & valid
@@ -278,7 +304,8 @@ class TeamPlanner:
         margin: added to ``clearance`` for planning (``planning.margin``) [m].
         sides: sides of the polygon circumscribing each inflated circle (``circle_sides``).
         coarse: the obstacles from index ``coarse`` on (when > 0) are circles drawn with
-            :data:`COARSE_SIDES` sides (sensed points at a replan: many small circles).
+            :data:`COARSE_SIDES` sides (sensed points at a replan: many small circles); such a
+            planner checks the graph's edges lazily, as the search reaches them (module doc).
 
     Raises:
         PlanningError: a bad argument.
@@ -317,11 +344,12 @@ class TeamPlanner:
                 for i in range(len(v)):
                     parts.append(_Part(k, np.vstack([v[i], v[(i + 1) % len(v)]]), 0.0))
         self._parts = parts
-        self._boxes = {  # bounding boxes of the polygons, for the inside-an-obstacle check
-            k: (o, np.min(o.vertices, axis=0), np.max(o.vertices, axis=0))
-            for k, o in enumerate(self.obstacles)
-            if isinstance(o, Polygon)
-        }
+        # bounding boxes of the polygons, for the inside-an-obstacle check
+        polygons = [(k, o) for k, o in enumerate(self.obstacles) if isinstance(o, Polygon)]
+        self._box_ids = [k for k, _ in polygons]
+        verts = [np.asarray(o.vertices, dtype=float) for _, o in polygons]
+        self._box_lo = np.array([v.min(axis=0) for v in verts]).reshape(-1, 2)
+        self._box_hi = np.array([v.max(axis=0) for v in verts]).reshape(-1, 2)
         polys = [p.polygon(self.grow, self.sides) for p in parts]
         self._pieces = _Pieces(polys)
         nodes, piece, prev, nxt = [], [], [], []
@@ -338,8 +366,71 @@ class TeamPlanner:
                 free &= np.array([not solid.contains(p) for p in pts])
             self._nodes = pts[free]
             self._to_prev, self._to_next = prv[free] - pts[free], nx[free] - pts[free]
+            self._node_piece = np.asarray(piece)[free]
         else:
             self._nodes = self._to_prev = self._to_next = np.zeros((0, 2))
+            self._node_piece = np.zeros(0, dtype=int)
+        self._graph(eager=self.coarse == 0)
+
+    def _graph(self, eager: bool) -> None:
+        """The reduced visibility graph of the nodes: tangent pairs, then their visibility.
+
+        ``tangent[i, j]``: the line through nodes ``i`` and ``j`` leaves both their polygons on
+        one side (cross products as one matrix product each; the shortest path uses no other
+        node-to-node edge). ``eager``: every tangent pair is checked for visibility now (the
+        configured map, planned for many goals); otherwise a node's edges are checked when the
+        search first expands it (a replan's map, planned for once).
+        """
+        n = len(self._nodes)
+        self._adj: list[list[tuple[int, float]] | None] = [None] * n
+        if not n:
+            self._tangent = np.zeros((0, 0), dtype=bool)
+            return
+        x, tp, tn = self._nodes, self._to_prev, self._to_next
+        self._lin_prev = np.column_stack([tp[:, 1], -tp[:, 0], -_cross(x, tp)])  # (n, 3)
+        self._lin_next = np.column_stack([tn[:, 1], -tn[:, 0], -_cross(x, tn)])
+        self._tangent = self._tangent_from(self._nodes)
+        np.fill_diagonal(self._tangent, False)
+        self._tangent &= self._tangent.T
+        if not eager:
+            return
+        i, j = np.nonzero(self._tangent)
+        i, j = i[i < j], j[i < j]
+        ok = np.zeros(len(i), dtype=bool)
+        for c in range(0, len(i), 4096):  # bounded temporaries: (chunk, pieces, 2)
+            sl = slice(c, c + 4096)
+            ok[sl] = ~self._pieces.blocked(self._nodes[i[sl]], self._nodes[j[sl]])
+        i, j = i[ok], j[ok]
+        w = np.hypot(*(self._nodes[j] - self._nodes[i]).T)
+        adj: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+        for a, b, c in zip(i.tolist(), j.tolist(), w.tolist(), strict=True):
+            adj[a].append((b, c))
+            adj[b].append((a, c))
+        self._adj = list(adj)
+
+    def _tangent_from(self, pts: Array) -> NDArray[np.bool_]:
+        """``(n, k)``: the line from node ``i`` to point ``pts[k]`` is tangent at node ``i``.
+
+        ``cross(p - x_i, t_i) = p_x t_iy - p_y t_ix - (x_ix t_iy - x_iy t_ix)`` for ``t_i`` the
+        node's edges to its polygon's previous and next vertices; tangent when both have the
+        same sign (or one is zero).
+        """
+        x, y = pts[None, :, 0], pts[None, :, 1]  # elementwise (no BLAS threads)
+        lp, ln = self._lin_prev, self._lin_next
+        cp = lp[:, :1] * x + lp[:, 1:2] * y + lp[:, 2:]  # (n, k)
+        cn = ln[:, :1] * x + ln[:, 1:2] * y + ln[:, 2:]
+        return np.asarray(cp * cn >= -1e-9)
+
+    def _neighbours(self, u: int) -> list[tuple[int, float]]:
+        """The visible tangent neighbours of node ``u`` and their distances [m]."""
+        adj = self._adj[u]
+        if adj is None:
+            idx = np.flatnonzero(self._tangent[u])
+            idx = idx[~self._pieces.blocked(self._nodes[u], self._nodes[idx])]
+            w = np.hypot(*(self._nodes[idx] - self._nodes[u]).T)
+            adj = list(zip(idx.tolist(), w.tolist(), strict=True))
+            self._adj[u] = adj
+        return adj
 
     @classmethod
     def from_config(cls, config: FleetConfig) -> TeamPlanner:
@@ -382,8 +473,11 @@ class TeamPlanner:
         A piece of ``base`` that contains ``p`` is replaced by the same part grown only to
         ``p``'s own distance (so ``p`` lies outside it), or dropped when that is nothing.
         """
-        for k, (solid, lo, hi) in self._boxes.items():
-            if np.all(p >= lo) and np.all(p <= hi) and solid.contains(p):
+        in_box = np.all((p >= self._box_lo) & (p <= self._box_hi), axis=1)
+        for k in (self._box_ids[b] for b in np.flatnonzero(in_box).tolist()):
+            solid = self.obstacles[k]
+            assert isinstance(solid, Polygon)
+            if solid.contains(p):
                 raise PlanningError(f"the {what} ({p[0]:g}, {p[1]:g}) lies inside obstacle {k}")
         pieces = base
         if not len(pieces):
@@ -429,64 +523,96 @@ class TeamPlanner:
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(g))):
             raise PlanningError("planner: start and goal must be finite [m]")
         from_s, from_g, direct = self._ends(s, g, self._pieces)
-        if not direct.blocked(s, g[None, :])[0]:
-            return np.vstack([s, g])
-        nodes = np.vstack([self._nodes, s, g])
         n = len(self._nodes)
         si, gi = n, n + 1
-        # Edges into the goal are checked from the goal's side (its pieces).
-        to_goal = ~from_g.blocked(g, self._nodes) if n else np.zeros(0, dtype=bool)
-        dist_g = np.hypot(*(nodes - g).T)
-        cost = np.full(n + 2, np.inf)
-        parent = np.full(n + 2, -1)
-        closed = np.zeros(n + 2, dtype=bool)
-        cost[si] = 0.0
-        heap = [(float(dist_g[si]), si)]
+        # Edges from the start and into the goal: tangent at the node (except at the nodes of
+        # a piece replaced for that end: the end lies inside that piece's inflated polygon and
+        # leaves through it), then visible from that end's side (its pieces). Segments checked
+        # against the same pieces go in one call.
+        tangent = self._tangent_from(np.vstack([s, g])) if n else np.zeros((0, 2), dtype=bool)
+        cand = []
+        for k, pieces in enumerate((from_s, from_g)):
+            ok = tangent[:, k]
+            if pieces.changed:
+                ok = ok | np.isin(self._node_piece, list(pieces.changed))
+            cand.append(np.flatnonzero(ok))
+        groups: dict[int, list[tuple[int, Array, Array]]] = {}
+        for k, (p, pieces, idx) in enumerate(
+            ((s, from_s, cand[0]), (g, from_g, cand[1]), (s, direct, None))
+        ):
+            ends_of = g[None, :] if idx is None else self._nodes[idx]
+            groups.setdefault(id(pieces), []).append((k, np.broadcast_to(p, ends_of.shape),
+                                                      ends_of))
+        free: list[NDArray[np.bool_]] = [np.zeros(0, dtype=bool)] * 3
+        by_id = {id(x): x for x in (from_s, from_g, direct)}
+        for key, segs in groups.items():
+            p0 = np.vstack([a for _, a, _ in segs])
+            p1 = np.vstack([b for _, _, b in segs])
+            hit = by_id[key].blocked(p0, p1)
+            at = 0
+            for k, _, b in segs:
+                free[k] = ~hit[at: at + len(b)]
+                at += len(b)
+        if free[2][0]:
+            return np.vstack([s, g])
+        ends: list[list[tuple[int, float]]] = []
+        for k, p in enumerate((s, g)):
+            idx = cand[k][free[k]]
+            w = np.hypot(*(self._nodes[idx] - p).T) if len(idx) else np.zeros(0)
+            ends.append(list(zip(idx.tolist(), w.tolist(), strict=True)))
+        into_goal = dict(ends[1])
+        if not into_goal:
+            cost_g = math.inf
+        else:
+            cost_g, parent = self._search(g, ends[0], into_goal)
+        if math.isfinite(cost_g):
+            chain = [gi]
+            while chain[-1] != si:
+                chain.append(parent[chain[-1]])
+            nodes = np.vstack([self._nodes, s, g])
+            return np.asarray(nodes[chain[::-1]], dtype=float)
+        raise PlanningError(
+            f"no path from ({s[0]:g}, {s[1]:g}) to ({g[0]:g}, {g[1]:g}) that keeps the "
+            f"centroid {self.grow:g} m (safety.team + planning.margin) from every obstacle"
+        )
+
+    def _search(
+        self, g: Array, from_start: list[tuple[int, float]], into_goal: dict[int, float]
+    ) -> tuple[float, dict[int, int]]:
+        """A* from the start (node ``n``) to the goal (node ``n + 1``) over the graph.
+
+        The heuristic is the straight-line distance to the goal (consistent: once the least
+        estimate left is no less than the best path into the goal found, that path is the
+        shortest). Returns the goal's cost [m] (inf: no path) and each reached node's parent.
+        """
+        n = len(self._nodes)
+        si, gi = n, n + 1
+        h = np.hypot(*(self._nodes - g).T).tolist()
+        cost: dict[int, float] = {}
+        parent: dict[int, int] = {}
+        closed: set[int] = set()
+        heap: list[tuple[float, int]] = []
+        for v, w in from_start:
+            cost[v], parent[v] = w, si
+            heapq.heappush(heap, (w + h[v], v))
+        best = math.inf
         while heap:
-            _, u = heapq.heappop(heap)
-            if closed[u]:
+            f, u = heapq.heappop(heap)
+            if u in closed:
                 continue
-            closed[u] = True
-            if u == gi:
+            if f >= best:  # the goal's cost is settled (consistent heuristic)
                 break
-            pu = nodes[u]
-            d = self._nodes - pu
-            cand = ~closed[:n]
-            # Tangent at the far end (the node's polygon on one side of the line; not required
-            # from a start inside an inflated polygon, which may leave through it)...
-            if u != si or from_s is self._pieces:
-                cand &= _cross(d, self._to_prev) * _cross(d, self._to_next) >= -1e-12
-            if u < n:  # ... and at this end
-                cand &= _cross(d, self._to_prev[u]) * _cross(d, self._to_next[u]) >= -1e-12
-            step = np.hypot(d[:, 0], d[:, 1])
-            cand &= cost[u] + step < cost[:n]
-            cand &= cost[u] + step + dist_g[:n] < cost[gi]  # no better than a path found
-            idx = np.flatnonzero(cand)
-            if len(idx):
-                pieces = from_s if u == si else self._pieces
-                ok = idx[~pieces.blocked(pu, nodes[idx])]
-                new = cost[u] + step[ok]
-                cost[ok], parent[ok] = new, u
-                for v, c in zip(ok.tolist(), new.tolist(), strict=True):
-                    heapq.heappush(heap, (c + float(dist_g[v]), v))
-            # The goal: visible from here?
-            if u < n and to_goal[u]:
-                dg = g - pu
-                side = _cross(dg, self._to_prev[u]) * _cross(dg, self._to_next[u])
-                tangent = float(side) >= -1e-12 or from_g is not self._pieces
-                c = cost[u] + float(dist_g[u])
-                if tangent and c < cost[gi]:
-                    cost[gi], parent[gi] = c, u
-                    heapq.heappush(heap, (c, gi))
-        if not math.isfinite(cost[gi]):
-            raise PlanningError(
-                f"no path from ({s[0]:g}, {s[1]:g}) to ({g[0]:g}, {g[1]:g}) that keeps the "
-                f"centroid {self.grow:g} m (safety.team + planning.margin) from every obstacle"
-            )
-        chain = [gi]
-        while chain[-1] != si:
-            chain.append(int(parent[chain[-1]]))
-        return np.asarray(nodes[chain[::-1]], dtype=float)
+            closed.add(u)
+            cu = cost[u]
+            last = into_goal.get(u)
+            if last is not None and cu + last < best:
+                best, parent[gi] = cu + last, u
+            for v, w in self._neighbours(u):
+                c = cu + w
+                if c < cost.get(v, math.inf) and v not in closed:
+                    cost[v], parent[v] = c, u
+                    heapq.heappush(heap, (c + h[v], v))
+        return best, parent
 
     def plan(self, start: Sequence[float], goals: Sequence[Sequence[float]]) -> Plan:
         """Plan from ``start`` ``(x, y, theta)`` through every goal ``(x, y, theta)`` in turn.
@@ -535,6 +661,7 @@ def _merge(a: _Pieces, b: _Pieces, base: _Pieces) -> _Pieces:
         else:
             out.a[j], out.d[j], out.valid[j] = a.a[j], a.d[j], a.valid[j]
             out.lo[j], out.hi[j], out.tol[j] = a.lo[j], a.hi[j], a.tol[j]
+    out.changed = a.changed | b.changed
     out._circles()
     return out
 
