@@ -233,6 +233,34 @@ def test_waypoints_are_followed_in_order() -> None:
         assert np.linalg.norm(c - np.array(wps[k][:2])) < cfg.stages.waypoint_radius + 0.05
 
 
+def test_intermediate_waypoints_are_passed_at_speed() -> None:
+    """Nearing an intermediate waypoint the centroid keeps at least half the top speed.
+
+    The navigation gain does not fade towards a waypoint that is only passed (the paper's law
+    would slow to lambda_p * waypoint_radius = 0.25 m/s here); the last waypoint is the
+    paper's goal (ARRIVED within arrive_position). Simulated time: deterministic.
+    """
+    cfg = load_config(SQUARE4)
+    ctrl = Controller(cfg)
+    top = min(cfg.robot_params(i).wheel_radius * cfg.robot_params(i).wheel_speed_max
+              for i in range(4))
+    poses = poses_on_shape(cfg, (0.0, 0.0), 0.0)
+    wps = [(4.0, 0.0, 0.0), (4.0, 4.0, 1.57), (0.0, 4.0, 3.14)]
+    results, _ = run(ctrl, poses, wps, steps=6000)
+    idx = [r.waypoint_index for r in results]
+    c = np.array([r.centroid for r in results])
+    speed = np.r_[0.0, np.linalg.norm(np.diff(c, axis=0), axis=1) / DT]  # [m/s]
+    for k in (0, 1):
+        at = next(i for i, w in enumerate(idx) if w == k + 1)
+        assert float(speed[at - 5: at].min()) >= 0.5 * top, (k, speed[at - 5: at])
+    assert results[-1].stage == "ARRIVED"
+    assert np.linalg.norm(results[-1].centroid - np.array([0.0, 4.0])) < 0.05
+    # With the goal alone (no intermediate waypoint) nothing changes: the paper's eq. 16.
+    ctrl.reset()
+    res = ctrl.step(poses_on_shape(cfg, (3.5, 0.0), 0.0), goal=[(4.0, 0.0, 0.0)])
+    assert not ctrl.navigation.through and res.goal == (4.0, 0.0, 0.0)
+
+
 def test_payload_confirm_holds_the_fleet() -> None:
     """payload: confirm stops the fleet after S1 until confirm_payload(), then S2 goes on."""
     cfg = make_config([[1, 1], [1, -1], [-1, -1], [-1, 1]], stages={"payload": "confirm"})

@@ -18,7 +18,7 @@ from fleetd.control.planner import Plan, TeamPlanner
 from fleetd.errors import ControlError, PlanningError
 from fleetd.geometry import Circle, Obstacle, Polygon, closest_many
 from fleetd.plot import load_series, plot_series
-from fleetd.sim import override_config, simulate
+from fleetd.sim import SimResult, override_config, simulate
 from tests.fleets import make_config, poses_on_shape
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -301,15 +301,23 @@ def test_fifty_obstacles_plan_on_every_random_map() -> None:
             assert float(distance(obs, samples(plan.path, 0.05)).min()) >= 1.3 - 1e-6
 
 
-def test_a_team_sent_behind_a_wall_arrives_safely(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def wall_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[SimResult, Path]:
+    """The wall run of docs/results.md (once for the module's tests) and its record."""
+    rec = tmp_path_factory.mktemp("wall") / "wall.jsonl"
+    return simulate(load_config(WALL), (14.0, -2.0, 0.0), duration=90, record=rec), rec
+
+
+def test_a_team_sent_behind_a_wall_arrives_safely(
+    tmp_path: Path, wall_run: tuple[SimResult, Path]
+) -> None:
     """End to end in the simulator: around the wall to the goal, safely.
 
     The centroid never within safety.team of the wall, no robot within safety.individual;
     with ``planner: none`` the same run stalls.
     """
     cfg = load_config(WALL)
-    rec = tmp_path / "wall.jsonl"
-    r = simulate(cfg, (14.0, -2.0, 0.0), duration=90, record=rec)
+    r, rec = wall_run
     assert r.arrived, r.detail
     assert r.min_team_clearance >= cfg.safety.team
     assert min(r.min_clearance, r.min_clearance_centre) >= cfg.safety.individual
@@ -319,6 +327,31 @@ def test_a_team_sent_behind_a_wall_arrives_safely(tmp_path: Path) -> None:
     assert (plot_series(series, tmp_path)[0]).stat().st_size > 20_000
     off = simulate(override_config(cfg, ["planner=none"]), (14.0, -2.0, 0.0), duration=30)
     assert not off.arrived and off.stalled_s is not None and off.plans == []
+
+
+def test_the_planned_run_passes_its_waypoints_at_speed(
+    wall_run: tuple[SimResult, Path],
+) -> None:
+    """Around the wall without slowing at each waypoint (simulated time: deterministic).
+
+    At its closest to each intermediate waypoint the centroid moves at >= 0.7 x the top speed
+    (all wheels at full speed), and it arrives within t_S2 + length / top speed + the final
+    approach of eq. 16 (from the distance where lambda_p * d is the top speed down to
+    arrive_position) + 2 s. Slowing to each waypoint (the paper's law) took 36.2 s here.
+    """
+    cfg = load_config(WALL)
+    r, _ = wall_run
+    assert r.arrived and r.t_s2 is not None and r.t_arrive is not None
+    top = cfg.robot.wheel_radius * cfg.robot.wheel_speed_max  # [m/s]
+    wps = np.array([w[:2] for w in r.plans[0]["waypoints"]])
+    assert len(wps) >= 3
+    speed = np.linalg.norm(np.diff(r.centroid, axis=0), axis=1) / np.diff(r.t)
+    for w in wps[:-1]:
+        i = int(np.argmin(np.linalg.norm(r.centroid[1:] - w, axis=1)))
+        assert speed[i] >= 0.7 * top, (w, speed[i])
+    lam = cfg.gains.position
+    approach = math.log(top / (lam * cfg.stages.arrive_position)) / lam
+    assert r.t_arrive <= r.t_s2 + r.plans[0]["length_m"] / top + approach + 2.0
 
 
 def test_the_simulator_refuses_a_goal_without_a_path() -> None:

@@ -213,6 +213,29 @@ def test_heading_error_is_wrapped() -> None:
     assert obj.b[2] == pytest.approx(-0.5 * math.radians(2.0))
 
 
+def test_an_intermediate_waypoint_keeps_the_speed_asked_for() -> None:
+    """``through``: the position part of b is lengthened to through_speed, same direction.
+
+    Far from the waypoint (already faster) and for the final waypoint, b is eq. 16 unchanged.
+    """
+    shape = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+    cfg = make_config(shape)
+    task = NavigationTask.from_shape(shape, cfg.heading_weights(), 0.5, 0.5)
+    task.through_speed = 1.0
+    state = FleetState.from_poses(poses_on_shape(cfg, (0.0, 0.0), 0.1), 0.3)
+    task.set_target((0.6, 0.8, 0.0))  # 1 m away: eq. 16 asks 0.5 m/s
+    final = task.compute_objective(state).b
+    task.set_target((0.6, 0.8, 0.0), through=True)
+    b = task.compute_objective(state).b
+    assert math.hypot(b[0], b[1]) == pytest.approx(1.0)
+    np.testing.assert_allclose(b[:2], 2.0 * final[:2], atol=1e-12)  # same direction
+    assert b[2] == pytest.approx(final[2])  # the heading part is eq. 16's
+    task.set_target((6.0, 8.0, 0.0), through=True)  # 10 m away: 5 m/s already
+    far = task.compute_objective(state).b
+    task.set_target((6.0, 8.0, 0.0))
+    np.testing.assert_allclose(far, task.compute_objective(state).b)
+
+
 def test_navigation_needs_a_target() -> None:
     """compute_error without a target is a ControlError."""
     shape = np.array([[1.0, 0.0], [-1.0, 1.0], [-1.0, -1.0]])

@@ -226,6 +226,7 @@ class Controller:
         top = min(p.wheel_radius * min(p.wheel_speed_max, -p.wheel_speed_min) for p in params)
         radius = float(np.max(np.linalg.norm(shape - shape.mean(axis=0), axis=1)))
         self._top_speed, self._top_rate = top, top / max(radius, 1e-6)
+        self.navigation.through_speed = top  # intermediate waypoints: at speed (issue 14)
 
     # -- state machine controls ------------------------------------------------------------------
 
@@ -340,7 +341,10 @@ class Controller:
         solved, slack, qps = True, 0.0, 0
         residuals: tuple[float, ...] = ()
         if active in (st.S1, st.S2):
-            self.navigation.set_target(target)
+            # An intermediate waypoint is passed through at speed (issue 14), the last one is
+            # the paper's goal.
+            through = waypoints is not None and index < len(waypoints) - 1
+            self.navigation.set_target(target, through)
             self._soft_start(active if stage is None else None)
             problem = build_problem(self.hierarchies[active], state, self.limits)
             sol = self.solver.solve(problem)

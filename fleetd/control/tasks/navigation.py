@@ -75,6 +75,11 @@ class NavigationTask(Task):
         """Largest centroid speed the task asks for [m/s] (the Controller's soft start)."""
         self.rate_cap = math.inf
         """Largest team heading rate the task asks for [rad/s] (the Controller's soft start)."""
+        self.through_speed = 0.0
+        """Least centroid speed the task asks for towards an intermediate waypoint [m/s]
+        (:meth:`set_target` with ``through=True``; the Controller sets the fleet's top speed,
+        0 = off)."""
+        self.through = False
 
     @classmethod
     def from_shape(
@@ -83,8 +88,16 @@ class NavigationTask(Task):
         """The task with the heading offset of ``shape`` ``(n, 2)`` [m]."""
         return cls(weights, position_gain, heading_gain, heading_offset(shape, weights))
 
-    def set_target(self, target: tuple[float, float, float] | None) -> None:
-        """Set the goal pose ``(x_d [m], y_d [m], theta_d [rad])`` of the centroid, or None."""
+    def set_target(
+        self, target: tuple[float, float, float] | None, through: bool = False
+    ) -> None:
+        """Set the goal pose ``(x_d [m], y_d [m], theta_d [rad])`` of the centroid, or None.
+
+        ``through``: an intermediate waypoint, passed through rather than stopped at: the
+        position part of the objective asks for at least :attr:`through_speed` towards it
+        (:meth:`compute_objective`); False (the final waypoint): eq. 16 as in the paper.
+        """
+        self.through = bool(through) and target is not None
         if target is None:
             self.target = None
             return
@@ -129,11 +142,18 @@ class NavigationTask(Task):
     def compute_objective(self, state: FleetState) -> Objective:
         """``A = J_n``, ``b = -gain e`` (eq. 2), ``b`` within :attr:`speed_cap` / :attr:`rate_cap`.
 
-        The caps scale the whole of ``b`` down by one factor, so the centroid velocity and the
-        heading rate keep their direction and their ratio; with both infinite (the default)
-        this is eq. 16 as in the paper.
+        Towards an intermediate waypoint (``through``) the position part of ``b`` is first
+        lengthened, same direction, to at least :attr:`through_speed` [m/s]: the gain does not
+        fade as the centroid nears a waypoint it only passes (the wheel limits bound the speed
+        as they do far from a goal). The caps scale the whole of ``b`` down by one factor, so
+        the centroid velocity and the heading rate keep their direction and their ratio; with
+        both infinite (the default) and the final waypoint this is eq. 16 as in the paper.
         """
         b = -self.gain * self.compute_error(state)
+        if self.through and self.through_speed > 0.0:
+            speed = math.hypot(float(b[0]), float(b[1]))
+            if 0.0 < speed < self.through_speed:
+                b[:2] *= self.through_speed / speed
         if self.speed_cap < math.inf or self.rate_cap < math.inf:
             # One factor for the whole of b: the fleet moves and turns in the proportion eq. 16
             # asks for, only slower.
