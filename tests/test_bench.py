@@ -125,7 +125,8 @@ def test_cli_writes_the_report(tmp_path: Path) -> None:
     out = tmp_path / "BENCH.md"
     proc = subprocess.run(
         [PYTHON, "-m", "tools.bench", "--sizes", "3",
-         "--steps", "5", "--no-e2e", "--no-site", "--no-profile", "--out", str(out)],
+         "--steps", "5", "--no-e2e", "--no-site", "--no-profile", "--planner-maps", "1",
+         "--out", str(out)],
         capture_output=True, text=True, timeout=240, cwd=str(ROOT), env=child_env(),
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -133,6 +134,7 @@ def test_cli_writes_the_report(tmp_path: Path) -> None:
     text = out.read_text()
     assert "## Targets (issues 6 and 15)" in text
     assert "site CPU, all processes" in text and "not measured (--no-site)" in text
+    assert "## Team planner" in text and "team planner, one goal, 50 obstacles" in text
     assert "| n=3 all | 3 |" in text
     assert "threadpool_limits(limits=1)" in text
 

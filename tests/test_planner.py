@@ -393,8 +393,7 @@ def reference_length(planner: TeamPlanner, s: np.ndarray, g: np.ndarray) -> floa
 def test_the_search_finds_the_reference_shortest_path(case: tuple, sensed: bool) -> None:
     """The reduced graph's A* finds the full visibility graph's shortest length (1e-9).
 
-    Eagerly built (the configured map) and lazily expanded (a replan's map, with sensed
-    points) alike.
+    On configured maps and on a replan's (with sensed points, 8-sided circles) alike.
     """
     obstacles, s, g = case
     planner = TeamPlanner(obstacles, *GROW, sides=12)

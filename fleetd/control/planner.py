@@ -15,8 +15,7 @@ Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``):
    with the planner (tangency of all node pairs in one array operation, then the visibility
    of the tangent pairs against every polygon in one vectorised test); a query then only
    connects its start and goal to the nodes (one vectorised test) and runs A* (heap, the
-   straight-line distance to the goal) over the graph's adjacency lists. A replan's map (with
-   sensed points, planned once) checks a node's edges when A* first expands it instead.
+   straight-line distance to the goal) over the graph's adjacency lists.
 3. **Headings.** The path's vertices become waypoints ``(x, y, theta)``: the heading goes from
    the start heading to the goal heading the short way round, in proportion to the distance
    travelled along the path (no waypoint asks the team to turn more than the goal does, and
@@ -304,8 +303,7 @@ class TeamPlanner:
         margin: added to ``clearance`` for planning (``planning.margin``) [m].
         sides: sides of the polygon circumscribing each inflated circle (``circle_sides``).
         coarse: the obstacles from index ``coarse`` on (when > 0) are circles drawn with
-            :data:`COARSE_SIDES` sides (sensed points at a replan: many small circles); such a
-            planner checks the graph's edges lazily, as the search reaches them (module doc).
+            :data:`COARSE_SIDES` sides (sensed points at a replan: many small circles).
 
     Raises:
         PlanningError: a bad argument.
@@ -370,31 +368,25 @@ class TeamPlanner:
         else:
             self._nodes = self._to_prev = self._to_next = np.zeros((0, 2))
             self._node_piece = np.zeros(0, dtype=int)
-        self._graph(eager=self.coarse == 0)
+        self._adj = self._graph()
 
-    def _graph(self, eager: bool) -> None:
-        """The reduced visibility graph of the nodes: tangent pairs, then their visibility.
+    def _graph(self) -> list[list[tuple[int, float]]]:
+        """The reduced visibility graph: each node's visible tangent neighbours and distances.
 
         ``tangent[i, j]``: the line through nodes ``i`` and ``j`` leaves both their polygons on
-        one side (cross products as one matrix product each; the shortest path uses no other
-        node-to-node edge). ``eager``: every tangent pair is checked for visibility now (the
-        configured map, planned for many goals); otherwise a node's edges are checked when the
-        search first expands it (a replan's map, planned for once).
+        one side (the shortest path uses no other node-to-node edge); every tangent pair is then
+        checked for visibility, in one vectorised test.
         """
         n = len(self._nodes)
-        self._adj: list[list[tuple[int, float]] | None] = [None] * n
+        self._lin_prev = self._lin_next = np.zeros((0, 3))
         if not n:
-            self._tangent = np.zeros((0, 0), dtype=bool)
-            return
+            return []
         x, tp, tn = self._nodes, self._to_prev, self._to_next
         self._lin_prev = np.column_stack([tp[:, 1], -tp[:, 0], -_cross(x, tp)])  # (n, 3)
         self._lin_next = np.column_stack([tn[:, 1], -tn[:, 0], -_cross(x, tn)])
-        self._tangent = self._tangent_from(self._nodes)
-        np.fill_diagonal(self._tangent, False)
-        self._tangent &= self._tangent.T
-        if not eager:
-            return
-        i, j = np.nonzero(self._tangent)
+        tangent = self._tangent_from(self._nodes)
+        tangent &= tangent.T
+        i, j = np.nonzero(tangent)
         i, j = i[i < j], j[i < j]
         ok = np.zeros(len(i), dtype=bool)
         for c in range(0, len(i), 4096):  # bounded temporaries: (chunk, pieces, 2)
@@ -406,7 +398,7 @@ class TeamPlanner:
         for a, b, c in zip(i.tolist(), j.tolist(), w.tolist(), strict=True):
             adj[a].append((b, c))
             adj[b].append((a, c))
-        self._adj = list(adj)
+        return adj
 
     def _tangent_from(self, pts: Array) -> NDArray[np.bool_]:
         """``(n, k)``: the line from node ``i`` to point ``pts[k]`` is tangent at node ``i``.
@@ -420,17 +412,6 @@ class TeamPlanner:
         cp = lp[:, :1] * x + lp[:, 1:2] * y + lp[:, 2:]  # (n, k)
         cn = ln[:, :1] * x + ln[:, 1:2] * y + ln[:, 2:]
         return np.asarray(cp * cn >= -1e-9)
-
-    def _neighbours(self, u: int) -> list[tuple[int, float]]:
-        """The visible tangent neighbours of node ``u`` and their distances [m]."""
-        adj = self._adj[u]
-        if adj is None:
-            idx = np.flatnonzero(self._tangent[u])
-            idx = idx[~self._pieces.blocked(self._nodes[u], self._nodes[idx])]
-            w = np.hypot(*(self._nodes[idx] - self._nodes[u]).T)
-            adj = list(zip(idx.tolist(), w.tolist(), strict=True))
-            self._adj[u] = adj
-        return adj
 
     @classmethod
     def from_config(cls, config: FleetConfig) -> TeamPlanner:
@@ -607,7 +588,7 @@ class TeamPlanner:
             last = into_goal.get(u)
             if last is not None and cu + last < best:
                 best, parent[gi] = cu + last, u
-            for v, w in self._neighbours(u):
+            for v, w in self._adj[u]:
                 c = cu + w
                 if c < cost.get(v, math.inf) and v not in closed:
                     cost[v], parent[v] = c, u

@@ -43,6 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="teams of 4 fake robots in the site run (default 3)")
     p.add_argument("--site-seconds", type=float, default=20.0, metavar="S",
                    help="measurement window of the site run [s] (default 20)")
+    p.add_argument("--no-planner", action="store_true",
+                   help="skip the team planner's timing (tools/plan_bench.py)")
+    p.add_argument("--planner-maps", type=int, default=20, metavar="K",
+                   help="random maps of 50 obstacles in the planner's timing (default 20)")
     p.add_argument("--no-profile", action="store_true", help="skip the pyinstrument profile")
     p.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"),
                    help="where to write the report (default BENCHMARKS.md); '-' = do not write")
@@ -96,6 +100,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_site:
         say(f"site run, {args.site_teams} teams of 4 robots")
         site = run_site(args.site_teams, args.site_seconds, progress=say)
+    planner = None
+    if not args.no_planner:
+        from tools.plan_bench import run as run_plan_bench
+
+        say(f"team planner, {args.planner_maps} maps of 50 obstacles")
+        planner = run_plan_bench(maps=max(1, args.planner_maps))
     profiles = []
     if not args.no_profile:
         for case in cases:
@@ -106,14 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_profile:
         say("profile of the daemon's tick, 4 robots")
         dprof = profile_daemon(4, ticks=min(args.steps, 300))
-    targets = report.targets(results, e2e, site)
-    print(report.console(results, e2e, targets, site))
+    targets = report.targets(results, e2e, site, planner)
+    print(report.console(results, e2e, targets, site, planner))
     mach.load_end = os.getloadavg()
     mach.wall_s = time.monotonic() - t_start
     if args.out != "-":
         notes = analysis(results, e2e, targets, profiles, dprof)
         text = report.markdown(
-            mach, results, e2e, targets, profiles, notes, args.steps, dprof, site
+            mach, results, e2e, targets, profiles, notes, args.steps, dprof, site, planner
         )
         Path(args.out).write_text(text)
         say(f"wrote {args.out}")

@@ -18,6 +18,7 @@ from tools.bench.e2e import E2EResult, case_label
 from tools.bench.profiling import DaemonProfile, Profile
 from tools.bench.site import SiteResult, site_table
 from tools.bench.step_bench import LABELS, CaseResult
+from tools.plan_bench import TARGET_MEDIAN_MS, TARGET_WORST_MS, PlanBench
 
 PACKAGES = ("numpy", "proxsuite", "cvxpy", "clarabel", "eclipse-zenoh", "pyinstrument")
 
@@ -210,8 +211,40 @@ def site_targets(site: SiteResult | None) -> list[Target]:
     ]
 
 
+def planner_targets(pb: PlanBench | None) -> list[Target]:
+    """The team planner's target (issue 14): one goal on 50-obstacle maps in a few ms."""
+    name = f"team planner, one goal, {pb.obstacles if pb else 50} obstacles (issue 14)"
+    target = f"median <= {TARGET_MEDIAN_MS:g} ms, worst <= {TARGET_WORST_MS:g} ms"
+    if pb is None or not pb.plan_ms:
+        return [Target(name, target, "not measured (--no-planner)", None)]
+    med, worst = pb.plan
+    miss = []
+    if med > TARGET_MEDIAN_MS:
+        miss.append(_by(med, TARGET_MEDIAN_MS, "ms"))
+    if worst > TARGET_WORST_MS:
+        miss.append("worst " + _by(worst, TARGET_WORST_MS, "ms"))
+    return [Target(name, target, f"median {med:.2f} ms, worst {worst:.2f} ms", pb.met,
+                   "; ".join(miss))]
+
+
+def planner_section(pb: PlanBench | None) -> str:
+    """The team planner's section of ``BENCHMARKS.md``."""
+    if pb is None:
+        return "Not measured in this run (`--no-planner`)."
+    return (
+        f"`tools/plan_bench.py` (`python -m tools.plan_bench`): {pb.maps} seeded random maps of "
+        f"{pb.obstacles} circles and boxes in a 60 m square, random starts and goals farther "
+        "than `safety.team + planning.margin` (1.5 m) from every obstacle, 16-sided circles. "
+        "Build = `TeamPlanner(...)` (inflate, free nodes, the visibility graph; once per "
+        f"config); plan = `TeamPlanner.plan` of one goal, each goal timed by the fastest of "
+        f"{pb.repeat} runs (the slowest single run beside it).\n\n```\n"
+        + "\n".join(pb.lines()) + "\n```"
+    )
+
+
 def targets(
-    results: Sequence[CaseResult], e2e: Sequence[E2EResult], site: SiteResult | None = None
+    results: Sequence[CaseResult], e2e: Sequence[E2EResult], site: SiteResult | None = None,
+    planner: PlanBench | None = None,
 ) -> list[Target]:
     """Evaluate every target of issues 6 and 15 on this run."""
     out: list[Target] = []
@@ -282,7 +315,7 @@ def targets(
                          ("loop period jitter, 4 robots, 50 Hz", "p99 <= 2 ms"),
                          ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core")):
             out.append(Target(fig, tgt, "not measured (--no-e2e)", None))
-    return out + site_targets(site)
+    return out + site_targets(site) + planner_targets(planner)
 
 
 def targets_table(ts: Sequence[Target]) -> str:
@@ -298,6 +331,7 @@ def console(
     e2e: Sequence[E2EResult],
     ts: Sequence[Target],
     site: SiteResult | None = None,
+    planner: PlanBench | None = None,
 ) -> str:
     """What ``make bench`` prints."""
     parts = ["Controller.step in S2, closed loop (BLAS pinned to 1 thread):", step_tables(results)]
@@ -305,6 +339,8 @@ def console(
         parts += ["End-to-end (processes over loopback Zenoh):", e2e_table(e2e)]
     if site is not None:
         parts += [f"Site ({site.teams} teams of 4 robots, one router):", site_table(site)]
+    if planner is not None:
+        parts += ["Team planner (issue 14):", "\n".join(planner.lines())]
     parts += ["Targets (issues 6 and 15):", targets_table(ts)]
     return "\n\n".join(parts)
 
@@ -319,6 +355,7 @@ def markdown(
     steps: int,
     dprof: DaemonProfile | None = None,
     site: SiteResult | None = None,
+    planner: PlanBench | None = None,
 ) -> str:
     """The whole ``BENCHMARKS.md``."""
     v = mach.versions
@@ -412,6 +449,10 @@ def markdown(
         )
         if site is not None
         else "Not measured in this run (`--no-site`).",
+        "",
+        "## Team planner",
+        "",
+        planner_section(planner),
         "",
         "## Targets (issues 6 and 15)",
         "",
