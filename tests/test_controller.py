@@ -236,9 +236,10 @@ def test_waypoints_are_followed_in_order() -> None:
 def test_intermediate_waypoints_are_passed_at_speed() -> None:
     """Nearing an intermediate waypoint the centroid keeps at least half the top speed.
 
-    The navigation gain does not fade towards a waypoint that is only passed (the paper's law
-    would slow to lambda_p * waypoint_radius = 0.25 m/s here); the last waypoint is the
-    paper's goal (ARRIVED within arrive_position). Simulated time: deterministic.
+    The navigation task asks for the top speed towards a waypoint that is only passed (the
+    paper's law alone would slow to lambda_p * waypoint_radius = 0.25 m/s here); the last
+    waypoint is the paper's goal (ARRIVED within arrive_position). Simulated time:
+    deterministic.
     """
     cfg = load_config(SQUARE4)
     ctrl = Controller(cfg)
@@ -258,7 +259,7 @@ def test_intermediate_waypoints_are_passed_at_speed() -> None:
     # With the goal alone (no intermediate waypoint) nothing changes: the paper's eq. 16.
     ctrl.reset()
     res = ctrl.step(poses_on_shape(cfg, (3.5, 0.0), 0.0), goal=[(4.0, 0.0, 0.0)])
-    assert not ctrl.navigation.through and res.goal == (4.0, 0.0, 0.0)
+    assert ctrl.navigation.rest == 0.0 and res.goal == (4.0, 0.0, 0.0)
 
 
 def test_payload_confirm_holds_the_fleet() -> None:

@@ -214,9 +214,10 @@ def test_heading_error_is_wrapped() -> None:
 
 
 def test_an_intermediate_waypoint_keeps_the_speed_asked_for() -> None:
-    """``through``: the position part of b is lengthened to through_speed, same direction.
+    """``rest`` > 0: the position part of b is min(through_speed, lambda_p (d + rest)) or more.
 
-    Far from the waypoint (already faster) and for the final waypoint, b is eq. 16 unchanged.
+    Same direction as eq. 16's, the heading part unchanged; far from the waypoint (already
+    faster) and with rest 0 (the final waypoint) b is eq. 16; a bad rest is refused.
     """
     shape = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
     cfg = make_config(shape)
@@ -225,15 +226,24 @@ def test_an_intermediate_waypoint_keeps_the_speed_asked_for() -> None:
     state = FleetState.from_poses(poses_on_shape(cfg, (0.0, 0.0), 0.1), 0.3)
     task.set_target((0.6, 0.8, 0.0))  # 1 m away: eq. 16 asks 0.5 m/s
     final = task.compute_objective(state).b
-    task.set_target((0.6, 0.8, 0.0), through=True)
+    assert math.hypot(final[0], final[1]) == pytest.approx(0.5)
+    task.set_target((0.6, 0.8, 0.0), rest=3.0)  # 4 m left: lambda_p * 4 > 1 m/s
     b = task.compute_objective(state).b
     assert math.hypot(b[0], b[1]) == pytest.approx(1.0)
     np.testing.assert_allclose(b[:2], 2.0 * final[:2], atol=1e-12)  # same direction
     assert b[2] == pytest.approx(final[2])  # the heading part is eq. 16's
-    task.set_target((6.0, 8.0, 0.0), through=True)  # 10 m away: 5 m/s already
+    task.set_target((0.6, 0.8, 0.0), rest=0.4)  # 1.4 m left: eq. 16 at that distance
+    b = task.compute_objective(state).b
+    assert math.hypot(b[0], b[1]) == pytest.approx(0.5 * 1.4)
+    task.set_target((0.6, 0.8, 0.0), rest=0.0)
+    np.testing.assert_allclose(task.compute_objective(state).b, final)
+    task.set_target((6.0, 8.0, 0.0), rest=3.0)  # 10 m away: 5 m/s already
     far = task.compute_objective(state).b
     task.set_target((6.0, 8.0, 0.0))
     np.testing.assert_allclose(far, task.compute_objective(state).b)
+    for bad in (-1.0, math.inf, math.nan):
+        with pytest.raises(ControlError, match="rest"):
+            task.set_target((0.6, 0.8, 0.0), rest=bad)
 
 
 def test_navigation_needs_a_target() -> None:

@@ -14,6 +14,8 @@ Example::
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -168,6 +170,13 @@ def parse_goal(goal: GoalLike) -> tuple[Waypoint, ...] | None:
     headings = wrap_angle(a[:, 2])
     rows = zip(a[:, 0], a[:, 1], headings, strict=True)
     return tuple((float(x), float(y), float(t)) for x, y, t in rows)
+
+
+@functools.lru_cache(maxsize=64)
+def _rest_length(waypoints: tuple[Waypoint, ...], index: int) -> float:
+    """Length of the polyline from waypoint ``index`` through the later ones to the last [m]."""
+    pts = waypoints[index:]
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(pts)))
 
 
 class Controller:
@@ -341,10 +350,10 @@ class Controller:
         solved, slack, qps = True, 0.0, 0
         residuals: tuple[float, ...] = ()
         if active in (st.S1, st.S2):
-            # An intermediate waypoint is passed through at speed (issue 14), the last one is
-            # the paper's goal.
-            through = waypoints is not None and index < len(waypoints) - 1
-            self.navigation.set_target(target, through)
+            # An intermediate waypoint is passed at speed, not stopped at (issue 14): the
+            # navigation task knows the path beyond it; the last one is the paper's goal.
+            rest = _rest_length(waypoints, index) if waypoints is not None else 0.0
+            self.navigation.set_target(target, rest)
             self._soft_start(active if stage is None else None)
             problem = build_problem(self.hierarchies[active], state, self.limits)
             sol = self.solver.solve(problem)

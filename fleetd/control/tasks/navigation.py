@@ -75,11 +75,13 @@ class NavigationTask(Task):
         """Largest centroid speed the task asks for [m/s] (the Controller's soft start)."""
         self.rate_cap = math.inf
         """Largest team heading rate the task asks for [rad/s] (the Controller's soft start)."""
+        self.rest = 0.0
+        """Length of the path beyond the target, through the later waypoints to the last [m]
+        (:meth:`set_target`; 0 for the final waypoint: eq. 16 as in the paper)."""
         self.through_speed = 0.0
-        """Least centroid speed the task asks for towards an intermediate waypoint [m/s]
-        (:meth:`set_target` with ``through=True``; the Controller sets the fleet's top speed,
-        0 = off)."""
-        self.through = False
+        """Centroid speed asked for at least towards an intermediate waypoint while the path
+        left allows it [m/s] (:meth:`compute_objective`; the Controller sets the fleet's top
+        speed; 0: off)."""
 
     @classmethod
     def from_shape(
@@ -88,16 +90,17 @@ class NavigationTask(Task):
         """The task with the heading offset of ``shape`` ``(n, 2)`` [m]."""
         return cls(weights, position_gain, heading_gain, heading_offset(shape, weights))
 
-    def set_target(
-        self, target: tuple[float, float, float] | None, through: bool = False
-    ) -> None:
+    def set_target(self, target: tuple[float, float, float] | None, rest: float = 0.0) -> None:
         """Set the goal pose ``(x_d [m], y_d [m], theta_d [rad])`` of the centroid, or None.
 
-        ``through``: an intermediate waypoint, passed through rather than stopped at: the
-        position part of the objective asks for at least :attr:`through_speed` towards it
-        (:meth:`compute_objective`); False (the final waypoint): eq. 16 as in the paper.
+        ``rest``: for an intermediate waypoint, the path's length beyond it through the later
+        waypoints to the last [m] (:attr:`rest`, :meth:`compute_objective`); 0 for the final
+        waypoint (eq. 16 as in the paper).
         """
-        self.through = bool(through) and target is not None
+        r = float(rest)
+        if not (math.isfinite(r) and r >= 0.0):
+            raise ControlError(f"navigation: rest must be finite and >= 0 [m], got {rest!r}")
+        self.rest = r if target is not None else 0.0
         if target is None:
             self.target = None
             return
@@ -142,18 +145,24 @@ class NavigationTask(Task):
     def compute_objective(self, state: FleetState) -> Objective:
         """``A = J_n``, ``b = -gain e`` (eq. 2), ``b`` within :attr:`speed_cap` / :attr:`rate_cap`.
 
-        Towards an intermediate waypoint (``through``) the position part of ``b`` is first
-        lengthened, same direction, to at least :attr:`through_speed` [m/s]: the gain does not
-        fade as the centroid nears a waypoint it only passes (the wheel limits bound the speed
-        as they do far from a goal). The caps scale the whole of ``b`` down by one factor, so
-        the centroid velocity and the heading rate keep their direction and their ratio; with
-        both infinite (the default) and the final waypoint this is eq. 16 as in the paper.
+        Towards an intermediate waypoint (:attr:`rest` > 0) the position part of ``b`` is first
+        lengthened, same direction, from ``lambda_p d`` to at least
+        ``min(through_speed, lambda_p (d + rest))``, ``d`` the distance to the waypoint: the
+        fleet's top speed while the path left to the last waypoint is long, else what eq. 16
+        asks for at that distance left. So the speed does not fade as the centroid nears a
+        waypoint it only passes, and what is asked for stays continuous when it passes the last
+        one (the wheel limits bound the speed as they do far from a goal). The caps scale the
+        whole of ``b`` down by one factor, so the centroid velocity and the heading rate keep
+        their direction and their ratio; with both infinite (the default) and the final
+        waypoint this is eq. 16 as in the paper.
         """
         b = -self.gain * self.compute_error(state)
-        if self.through and self.through_speed > 0.0:
-            speed = math.hypot(float(b[0]), float(b[1]))
-            if 0.0 < speed < self.through_speed:
-                b[:2] *= self.through_speed / speed
+        if self.rest > 0.0 and self.through_speed > 0.0:
+            speed = math.hypot(float(b[0]), float(b[1]))  # lambda_p d
+            lam = float(np.asarray(self.gain).reshape(-1)[0])  # lambda_p [1/s]
+            want = min(self.through_speed, speed + lam * self.rest)
+            if 0.0 < speed < want:
+                b[:2] *= want / speed
         if self.speed_cap < math.inf or self.rate_cap < math.inf:
             # One factor for the whole of b: the fleet moves and turns in the proportion eq. 16
             # asks for, only slower.
