@@ -407,11 +407,16 @@ class TeamPlanner:
         node's edges to its polygon's previous and next vertices; tangent when both have the
         same sign (or one is zero).
         """
-        x, y = pts[None, :, 0], pts[None, :, 1]  # elementwise (no BLAS threads)
+        x, y = pts[:, 0], pts[:, 1]  # elementwise, in place (no BLAS threads)
         lp, ln = self._lin_prev, self._lin_next
-        cp = lp[:, :1] * x + lp[:, 1:2] * y + lp[:, 2:]  # (n, k)
-        cn = ln[:, :1] * x + ln[:, 1:2] * y + ln[:, 2:]
-        return np.asarray(cp * cn >= -1e-9)
+        cp = np.multiply.outer(lp[:, 0], x)  # (n, k)
+        cp += np.multiply.outer(lp[:, 1], y)
+        cp += lp[:, 2:]
+        cn = np.multiply.outer(ln[:, 0], x)
+        cn += np.multiply.outer(ln[:, 1], y)
+        cn += ln[:, 2:]
+        cp *= cn
+        return np.asarray(cp >= -1e-9)
 
     @classmethod
     def from_config(cls, config: FleetConfig) -> TeamPlanner:
