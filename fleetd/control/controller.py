@@ -14,6 +14,8 @@ Example::
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 import time
 from dataclasses import dataclass
@@ -171,6 +173,13 @@ def parse_goal(goal: GoalLike) -> tuple[Waypoint, ...] | None:
     return tuple((float(x), float(y), float(t)) for x, y, t in rows)
 
 
+@functools.lru_cache(maxsize=64)
+def _rest_length(waypoints: tuple[Waypoint, ...], index: int) -> float:
+    """Length of the polyline from waypoint ``index`` through the later ones to the last [m]."""
+    pts = waypoints[index:]
+    return float(sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(pts)))
+
+
 class Controller:
     """The fleet controller: tasks, the S1/S2 hierarchies (Table I), the solver, the stages.
 
@@ -227,6 +236,7 @@ class Controller:
         top = min(p.wheel_radius * min(p.wheel_speed_max, -p.wheel_speed_min) for p in params)
         radius = float(np.max(np.linalg.norm(shape - shape.mean(axis=0), axis=1)))
         self._top_speed, self._top_rate = top, top / max(radius, 1e-6)
+        self.navigation.through_speed = top  # intermediate waypoints: at speed (issue 14)
 
     # -- state machine controls ------------------------------------------------------------------
 
@@ -341,7 +351,10 @@ class Controller:
         solved, slack, qps = True, 0.0, 0
         residuals: tuple[float, ...] = ()
         if active in (st.S1, st.S2):
-            self.navigation.set_target(target)
+            # An intermediate waypoint is passed at speed, not stopped at (issue 14): the
+            # navigation task knows the path beyond it; the last one is the paper's goal.
+            rest = _rest_length(waypoints, index) if waypoints is not None else 0.0
+            self.navigation.set_target(target, rest)
             self._soft_start(active if stage is None else None)
             problem = build_problem(self.hierarchies[active], state, self.limits)
             sol = self.solver.solve(problem)
