@@ -70,6 +70,13 @@ log = logging.getLogger(__name__)
 STATE_PERIOD_S = 0.2
 """``state`` is published at least this often (5 Hz) [s]."""
 
+_PLAIN_FIELDS: dict[type[Any], tuple[str, ...]] = {
+    PoseMsg: ("t", "seq", "x", "y", "theta"),
+    WheelsMsg: ("t", "seq", "left", "right"),
+}
+"""Messages of finite floats and ``seq``, in the model's field order: encoded without building
+the model (the same JSON; anything else goes through the model)."""
+
 COUNTERS = (
     "ticks",
     "late_ticks",
@@ -454,6 +461,16 @@ class Driver:
             return s
 
     def _encode(self, model: type[Any], **fields: Any) -> bytes | None:
+        names = _PLAIN_FIELDS.get(model)
+        if names is not None:  # pose, wheels: every tick per robot; the model's checks, inline
+            vals = [fields[k] for k in names if k != "seq"]
+            seq = fields["seq"]
+            if type(seq) is int and seq >= 0 and all(isinstance(v, float) for v in vals):
+                if all(math.isfinite(v) for v in vals):
+                    return encode({k: seq if k == "seq" else float(fields[k]) for k in names})
+                log.debug("not publishing %s: a non-finite value", model.__name__)
+                self._count("publish_errors")
+                return None
         try:
             return encode(model(**fields))
         except Exception as exc:  # non-finite values from a backend
@@ -495,7 +512,25 @@ class Driver:
             warnings=warnings,
         )
 
+    def _state_key(self) -> tuple[Any, ...]:
+        """What makes ``state`` due at once when it changes (cheaper than :meth:`state`)."""
+        with self._lock:
+            estopped, fault, deadman = self.latch.estopped, self.latch.fault, self._deadman
+        hw_estop: str | None = None
+        warnings: tuple[str, ...] = ()
+        try:
+            bstatus = self.backend.status()
+            hw_estop, warnings = bstatus.estop, tuple(bstatus.warnings)
+        except Exception:
+            pass
+        return (fault, deadman, estopped, self.pose_source.stale, hw_estop, warnings)
+
     def _publish_state(self, mono: float, force: bool = False) -> None:
+        if not force:  # most ticks: nothing changed and the period is not over
+            with self._lock:
+                recent = mono - self._last_state_mono < STATE_PERIOD_S
+            if recent and self._state_key() == self._last_state:
+                return
         st = self.state()
         key = (
             st.fault,

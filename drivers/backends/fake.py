@@ -25,6 +25,7 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -37,7 +38,25 @@ from drivers.backends.base import BackendStatus, MotorBackend, WheelFeedback, re
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError
 from fleetd.geometry import sense
-from fleetd.kinematics import from_wheels, integrate_unicycle
+
+
+def _arc(
+    x: float, y: float, th: float, v: float, om: float, dt: float
+) -> tuple[float, float, float]:
+    """:func:`fleetd.kinematics.integrate_unicycle` for one pose ``[m, m, rad]``, in scalars.
+
+    ``v`` [m/s], ``om`` [rad/s] constant over ``dt`` [s]; the heading wrapped to ``(-pi, pi]``.
+    """
+    dth = om * dt
+    if abs(dth) < 1e-6:  # sin(dth)/dth and (1 - cos(dth))/dth by their series near 0
+        s1, c1 = 1.0 - dth**2 / 6.0, dth / 2.0 - dth**3 / 24.0
+    else:
+        s1, c1 = math.sin(dth) / dth, (1.0 - math.cos(dth)) / dth
+    ds = v * dt
+    cx, sx = math.cos(th), math.sin(th)
+    w = (th + dth + math.pi) % (2.0 * math.pi) - math.pi
+    nx, ny = x + ds * (cx * s1 - sx * c1), y + ds * (sx * s1 + cx * c1)
+    return nx, ny, math.pi if w == -math.pi else w
 
 
 @register_backend("fake")
@@ -142,9 +161,12 @@ class FakeBackend(MotorBackend):
         self._now = t
         if self._wheels == (0.0, 0.0):
             return  # at rest: the pose is exactly unchanged
-        w = np.array([self._wheels], dtype=float)  # (1, 2) [rad/s]
-        u = from_wheels(w, self.params.wheel_radius, self.params.track)  # (1, 2)
-        self._pose = integrate_unicycle(self._pose[None, :], u, dt)[0]
+        left, right = self._wheels  # [rad/s]
+        r, b = self.params.wheel_radius, self.params.track
+        # from_wheels and integrate_unicycle (fleetd/kinematics.py) on one robot, in scalars:
+        # the same formulas, without a dozen numpy calls on (1, n) arrays per tick
+        v, om = 0.5 * r * (left + right), r * (right - left) / b  # [m/s, rad/s]
+        self._pose = np.array(_arc(*self._pose.tolist(), v, om, dt))
         self._wheel_pos[0] += self._wheels[0] * dt
         self._wheel_pos[1] += self._wheels[1] * dt
 

@@ -53,7 +53,7 @@ from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.planning import GoalPlanning
-from fleetd.runtime.rate import RateTimer, percentile
+from fleetd.runtime.rate import RateTimer, percentiles
 from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
 from fleetd.runtime.site import POSE_WILDCARD, OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
@@ -781,8 +781,7 @@ class Daemon:
         self.counters["record_errors"] = self.sinks.errors
         self.counters["obstacle_points_thinned"] = self.inputs.thinned
         loop = self.timer.stats()
-        loop["step_us_p50"] = percentile(self._step_us, 50)
-        loop["step_us_p99"] = percentile(self._step_us, 99)
+        loop["step_us_p50"], loop["step_us_p99"] = percentiles(self._step_us, (50, 99))
         loop["blas_threads"] = 1
         self._status_seq += 1
         return jsonable(

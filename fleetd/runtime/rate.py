@@ -21,19 +21,37 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-import numpy as np
-
 WINDOW = 1000
 """Ticks kept for the period and work-time statistics."""
 REALIGN_TICKS = 50
 """With a phase, the wall-clock alignment is re-checked this often [ticks]."""
 
 
+def percentiles(values: deque[float] | list[float], qs: tuple[float, ...]) -> list[float | None]:
+    """The ``q``-th percentiles of ``values`` for each ``q`` of ``qs`` (None when empty).
+
+    numpy's default (linear) method, computed as numpy does it, on one sorted copy: for the
+    1000-tick windows of the status, 5 times a second, this costs a third of np.percentile.
+    """
+    if not values:
+        return [None] * len(qs)
+    s = sorted(values)
+    n = len(s)
+    out: list[float | None] = []
+    for q in qs:
+        pos = (n - 1) * (q / 100.0)
+        lo = min(max(math.floor(pos), 0), n - 1)
+        hi = min(lo + 1, n - 1)
+        t = pos - lo
+        a, b = float(s[lo]), float(s[hi])
+        d = b - a
+        out.append(b - d * (1.0 - t) if t >= 0.5 else a + d * t)  # numpy's _lerp
+    return out
+
+
 def percentile(values: deque[float] | list[float], q: float) -> float | None:
     """Return the ``q``-th percentile of ``values`` (None when empty)."""
-    if not values:
-        return None
-    return float(np.percentile(np.fromiter(values, dtype=float), q))
+    return percentiles(values, (q,))[0]
 
 
 class RateTimer:
@@ -155,8 +173,7 @@ class RateTimer:
         jit = [abs(p - self.period) for p in self.periods]
         p50 = percentile(self.periods, 50)
         j99 = percentile(jit, 99)
-        w50 = percentile(self.works, 50)
-        w99 = percentile(self.works, 99)
+        w50, w99 = percentiles(self.works, (50, 99))
         return {
             "rate_hz": self.rate_hz,
             "ticks": self.ticks,

@@ -42,6 +42,13 @@ from fleetd.errors import FleetError
 
 log = logging.getLogger("fleetd.record")
 
+try:
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - orjson is a dependency; the stdlib path still works
+    _orjson = None  # type: ignore[assignment]
+_NUMPY = 0 if _orjson is None else _orjson.OPT_SERIALIZE_NUMPY
+"""orjson writes numpy arrays and scalars itself (see :func:`encode_line`)."""
+
 HEADER_META = ("version", "started", "source")
 """Header keys that are not config fields."""
 
@@ -76,8 +83,28 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def _orjson_default(value: Any) -> Any:
+    """The hook of orjson for what it does not encode itself (numpy it does not know)."""
+    if isinstance(value, np.ndarray | np.generic):
+        return jsonable(value)
+    raise TypeError(type(value).__name__)
+
+
 def encode_line(obj: dict[str, Any]) -> str:
-    """Encode one record line as compact JSON (no newline), via :func:`jsonable`."""
+    """Encode one record line as compact JSON (no newline), as :func:`jsonable` makes it.
+
+    orjson writes the same values (NaN and infinity as null, numpy arrays and scalars as lists
+    and numbers; a float may be spelled otherwise: ``0.00001`` for ``1e-05``) in a fraction of
+    the time, and the daemon writes this line
+    every tick; what it refuses (a non-string key, an integer over 64 bits, an unknown type, a
+    non-contiguous array) goes the standard library's way, as before. (One difference: a
+    float32 array's numbers get float32's shortest digits; fleetd's arrays are float64.)
+    """
+    if _orjson is not None:
+        try:
+            return str(_orjson.dumps(obj, default=_orjson_default, option=_NUMPY).decode())
+        except (TypeError, _orjson.JSONEncodeError):
+            pass
     return json.dumps(jsonable(obj), separators=(",", ":"), allow_nan=False)
 
 
