@@ -223,6 +223,21 @@ class Children:
         self.children.append(c)
         return c
 
+    def close(self, session: Any, keep_logs: bool) -> None:
+        """End a run (the e2e and site benches): close, stop, clean up.
+
+        Closes the bench's ``session`` (if any), stops every child (:func:`_stop`), and removes
+        the folder of logs unless ``keep_logs`` (a failed run keeps them).
+        """
+        if session is not None:
+            try:
+                session.close()
+            except Exception:
+                pass
+        _stop(self.children)
+        if not keep_logs:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
     def router(self, port: int, timeout: float = 30.0) -> Child:
         """Start ``fleetd router`` on ``tcp/127.0.0.1:<port>`` and wait until it listens.
 
@@ -320,14 +335,7 @@ def run_e2e(
     except Exception as exc:
         out.error = f"{exc} (logs in {folder})"
     finally:
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                pass
-        _stop(children)
-        if out.error is None:
-            shutil.rmtree(folder, ignore_errors=True)
+        group.close(session, keep_logs=out.error is not None)
     return out
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import tempfile
 import time
@@ -34,7 +33,7 @@ from fleetd.config import ZenohConfig, parse_config
 from fleetd.runtime import keys as K
 from fleetd.runtime.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime.session import open_session, zenoh_config
-from tools.bench.e2e import SQUARE4, Children, E2EResult, _analyse, _cpu_s, _Observer, _stop
+from tools.bench.e2e import SQUARE4, Children, E2EResult, _analyse, _cpu_s, _Observer
 
 ROOT = Path(__file__).resolve().parents[2]
 TEAM_SPACING = 25.0
@@ -167,14 +166,7 @@ def run_site(
     except Exception as exc:
         out.error = f"{exc} (logs in {folder})"
     finally:
-        if session is not None:
-            try:
-                session.close()
-            except Exception:
-                pass
-        _stop(children)
-        if out.error is None:
-            shutil.rmtree(folder, ignore_errors=True)
+        group.close(session, keep_logs=out.error is not None)
     return out
 
 
