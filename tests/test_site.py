@@ -62,7 +62,11 @@ def test_other_teams_become_footprint_points_and_own_team_is_ignored() -> None:
     now[0] += 1.0  # older than site.max_age_ms
     assert ot.points().shape == (0, 2) and ot.seen() == {}
     off = OtherTeams(team("alpha", (0, 0), 0, site={"avoid_teams": []}))
-    assert not off.enabled
+    assert not off.enabled and off.keys() == []
+    # the subscriptions: every team's poses for "all", else only the listed teams' (not ours)
+    assert OtherTeams(team("alpha", (0, 0), 0)).keys() == ["fleet/*/robot/*/pose"]
+    listed = team("alpha", (0, 0), 0, site={"avoid_teams": ["gamma", "alpha", "beta"]})
+    assert OtherTeams(listed).keys() == ["fleet/beta/robot/*/pose", "fleet/gamma/robot/*/pose"]
 
 
 class Recorder:

@@ -48,6 +48,7 @@ from drivers.localization import localization_key
 from fleetd.config import RESERVED_ID, FleetConfig, load_config
 from fleetd.errors import ConfigError, FleetError
 from fleetd.runtime.keys import Keys
+from fleetd.runtime.site import POSE_WILDCARD
 
 Auth = Literal["usrpwd", "mtls", "both"]
 AUTH_MODES: tuple[Auth, ...] = ("usrpwd", "mtls", "both")
@@ -90,17 +91,13 @@ class Roles:
     operators: tuple[str, ...] = ("operator",)
     viewers: tuple[str, ...] = ("viewer",)
     localizers: tuple[str, ...] = ("localizer",)
+    all_drivers: tuple[str, ...] = ()
+    """Drivers of every robot of the fleet in one process (``fleet-driver --all`` or
+    ``--robots``: one Zenoh session, so one identity): each may put, read and hold what every
+    ``driver-<id>`` may. None by default."""
 
 
-def identities(cfg: FleetConfig, roles: Roles = Roles()) -> list[str]:
-    """Every identity of the fleet: the daemon, one driver per robot, then ``roles``.
-
-    Raises:
-        ConfigError: a name is empty, repeated or holds characters other than letters, digits,
-            ``_``, ``.`` and ``-``.
-    """
-    names = [DAEMON, *(driver_identity(r) for r in cfg.robot_ids())]
-    names += [*roles.operators, *roles.viewers, *roles.localizers]
+def _check_names(names: list[str]) -> list[str]:
     bad = [n for n in names if not _NAME.match(n)]
     if bad:
         raise ConfigError(f"identity names must match {_NAME.pattern}, got {bad}")
@@ -108,6 +105,20 @@ def identities(cfg: FleetConfig, roles: Roles = Roles()) -> list[str]:
     if dup:
         raise ConfigError(f"identity names must be unique, repeated: {dup}")
     return names
+
+
+def identities(cfg: FleetConfig, roles: Roles = Roles(), prefix: str = "") -> list[str]:
+    """Every identity of the fleet: the daemon, one driver per robot, then ``roles``.
+
+    ``prefix`` goes before every name (``<team>.`` on a site, :func:`site_identities`).
+
+    Raises:
+        ConfigError: a name is empty, repeated or holds characters other than letters, digits,
+            ``_``, ``.`` and ``-``.
+    """
+    names = [DAEMON, *(driver_identity(r) for r in cfg.robot_ids())]
+    names += [*roles.operators, *roles.viewers, *roles.localizers, *roles.all_drivers]
+    return _check_names([prefix + n for n in names])
 
 
 def _rule(rid: str, flow: str, messages: list[str], keys: list[str]) -> dict[str, Any]:
@@ -143,9 +154,35 @@ def access_control(
     Raises:
         ConfigError: bad identity names, or an unknown ``auth``.
     """
+    _check_auth(auth)
+    names = identities(cfg, roles)
+    rules, policies = _team_rules(cfg, roles, "")
+    return _block(rules, policies, names, auth)
+
+
+def _check_auth(auth: str) -> None:
     if auth not in AUTH_MODES:
         raise ConfigError(f"auth must be one of {list(AUTH_MODES)}, got {auth!r}")
-    names = identities(cfg, roles)
+
+
+def _block(
+    rules: list[dict[str, Any]], policies: list[dict[str, Any]], names: list[str], auth: Auth
+) -> dict[str, Any]:
+    used = {r for pol in policies for r in pol["rules"]}
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": [r for r in rules if r["id"] in used],
+        "subjects": [_subject(n, auth) for n in names],
+        "policies": policies,
+    }
+
+
+def _team_rules(
+    cfg: FleetConfig, roles: Roles, pre: str
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The rules and policies of one fleet; ``pre`` prefixes every rule, policy and identity."""
+    names = identities(cfg, roles, pre)
     k = Keys(cfg.fleet)
     p = k.prefix
     ids = cfg.robot_ids()
@@ -153,6 +190,7 @@ def access_control(
     # custom localization.key values need their own rules (outside the prefix: egress too)
     custom = sorted({key for rid, key in fixes.items() if key != k.localization(rid)})
     outside = [key for key in custom if not key.startswith(f"{p}/")]
+    drivers_all = [pre + n for n in roles.all_drivers]
     rules = [
         _rule("everyone-puts-estop", "ingress", ["put"], [k.estop]),
         _rule(
@@ -185,6 +223,31 @@ def access_control(
             [k.robot_wildcard("localization"), *custom],
         ),
     ]
+    if drivers_all:
+        rules += [
+            _rule(
+                "all-drivers-put-robots",
+                "ingress",
+                ["put"],
+                [
+                    key
+                    for rid in ids
+                    for key in (k.pose(rid), k.wheels(rid), k.obstacles(rid), k.state(rid))
+                ],
+            ),
+            _rule(
+                "all-drivers-read-robots",
+                "ingress",
+                ["declare_subscriber", "query"],
+                [key for rid in ids for key in (k.cmd(rid), fixes[rid])],
+            ),
+            _rule(
+                "all-drivers-are-alive",
+                "ingress",
+                ["liveliness_token"],
+                [k.alive(rid) for rid in ids],
+            ),
+        ]
     for rid in ids:
         d = driver_identity(rid)
         rules += [
@@ -202,7 +265,7 @@ def access_control(
             ),
             _rule(f"{d}-is-alive", "ingress", ["liveliness_token"], [k.alive(rid)]),
         ]
-    observers = [DAEMON, *roles.operators, *roles.viewers]
+    observers = [pre + n for n in (DAEMON, *roles.operators, *roles.viewers)]
     policies: list[dict[str, Any]] = [
         {
             "id": "everyone",
@@ -218,19 +281,35 @@ def access_control(
         {
             "id": "daemon",
             "rules": ["daemon-puts-commands", "daemon-serves-status", "daemon-is-alive"],
-            "subjects": [DAEMON],
+            "subjects": [pre + DAEMON],
         },
     ]
     if roles.operators:
         policies.append(
-            {"id": "operators", "rules": ["operators-put-goals"], "subjects": list(roles.operators)}
+            {
+                "id": "operators",
+                "rules": ["operators-put-goals"],
+                "subjects": [pre + n for n in roles.operators],
+            }
         )
     if roles.localizers:
         policies.append(
             {
                 "id": "localizers",
                 "rules": ["localizers-put-fixes"],
-                "subjects": list(roles.localizers),
+                "subjects": [pre + n for n in roles.localizers],
+            }
+        )
+    if drivers_all:
+        policies.append(
+            {
+                "id": "all-drivers",
+                "rules": [
+                    "all-drivers-put-robots",
+                    "all-drivers-read-robots",
+                    "all-drivers-are-alive",
+                ],
+                "subjects": drivers_all,
             }
         )
     for rid in ids:
@@ -239,18 +318,16 @@ def access_control(
             {
                 "id": d,
                 "rules": [f"{d}-puts-own", f"{d}-reads-own", f"{d}-is-alive"],
-                "subjects": [d],
+                "subjects": [pre + d],
             }
         )
-    used = {r for pol in policies for r in pol["rules"]}
-    rules = [r for r in rules if r["id"] in used]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": [_subject(n, auth) for n in names],
-        "policies": policies,
-    }
+    if pre:
+        for r in rules:
+            r["id"] = pre + r["id"]
+        for pol in policies:
+            pol["id"] = pre + pol["id"]
+            pol["rules"] = [pre + r for r in pol["rules"]]
+    return rules, policies
 
 
 def _tls_block(certs: str, name: str, server: bool) -> dict[str, Any]:
@@ -290,7 +367,16 @@ def router_config(
     Raises:
         ConfigError: bad identity names, an unknown ``auth``, or a TCP endpoint with TLS auth.
     """
-    acl = access_control(cfg, auth, roles)
+    return _router(access_control(cfg, auth, roles), auth, listen, credentials, certs)
+
+
+def _router(
+    acl: dict[str, Any],
+    auth: Auth,
+    listen: Sequence[str] | None,
+    credentials: str,
+    certs: str,
+) -> dict[str, Any]:
     tls = auth in ("mtls", "both")
     eps = list(listen) if listen else [DEFAULT_LISTEN["mtls" if tls else "usrpwd"]]
     if tls and any(not e.startswith("tls/") for e in eps):
@@ -308,6 +394,209 @@ def router_config(
         "transport": transport,
         "access_control": acl,
     }
+
+
+# ----------------------------------------------------------------------------------- a site
+SITE_OPERATOR = "site-operator"
+"""Default identity of the site's operator (``--site-operator``)."""
+
+
+@dataclass(frozen=True)
+class SiteRoles:
+    """The identities of a site that belong to no team.
+
+    Args:
+        operators: may put ``goal``, ``confirm``, ``resume`` and ``estop`` of every team, and
+            read every team's keys (status, telemetry, poses, liveliness).
+    """
+
+    operators: tuple[str, ...] = (SITE_OPERATOR,)
+
+
+def team_roles(roles: Roles, team: str, teams: Sequence[str]) -> Roles:
+    """The roles of ``team`` on a site of ``teams``, without the team prefix.
+
+    A name ``<team>.<name>`` (``--operator alpha.alice``) is that team's only; a plain name
+    (``--operator alice``) is given to every team, as ``<team>.alice``.
+    """
+
+    def pick(names: tuple[str, ...]) -> tuple[str, ...]:
+        out: list[str] = []
+        for n in names:
+            head, dot, tail = n.partition(".")
+            if dot and head in teams:
+                if head == team:
+                    out.append(tail)
+            else:
+                out.append(n)
+        return tuple(out)
+
+    return Roles(
+        operators=pick(roles.operators),
+        viewers=pick(roles.viewers),
+        localizers=pick(roles.localizers),
+        all_drivers=pick(roles.all_drivers),
+    )
+
+
+def _teams(cfgs: Sequence[FleetConfig]) -> list[str]:
+    teams = [c.fleet for c in cfgs]
+    if not teams:
+        raise ConfigError("a site needs at least one fleet config")
+    dup = sorted({t for t in teams if teams.count(t) > 1})
+    if dup:
+        raise ConfigError(f"the teams of a site need distinct fleet names, repeated: {dup}")
+    return teams
+
+
+def site_identities(
+    cfgs: Sequence[FleetConfig], roles: Roles = Roles(), site: SiteRoles = SiteRoles()
+) -> list[str]:
+    """Every identity of a site: each team's as ``<fleet>.<name>``, then the site operators.
+
+    A team's identities are those of :func:`identities` with its roles (:func:`team_roles`).
+
+    Raises:
+        ConfigError: two teams with one fleet name, or bad or clashing identity names.
+    """
+    teams = _teams(cfgs)
+    names: list[str] = []
+    for cfg in cfgs:
+        names += identities(cfg, team_roles(roles, cfg.fleet, teams), f"{cfg.fleet}.")
+    return _check_names([*names, *site.operators])
+
+
+def watched_poses(cfg: FleetConfig, teams: Sequence[str]) -> list[str]:
+    """What the daemon of ``cfg`` subscribes to for ``site.avoid_teams`` (and nothing else).
+
+    ``all``: ``fleet/*/robot/*/pose`` (every team, this one's too); a list: each listed team's
+    ``fleet/<team>/robot/*/pose``; ``[]``: nothing.
+    """
+    watch = cfg.site.avoid_teams
+    if watch == "all":
+        return [POSE_WILDCARD]
+    return [Keys(t).robot_wildcard("pose") for t in watch if t != cfg.fleet]
+
+
+def site_access_control(
+    cfgs: Sequence[FleetConfig],
+    auth: Auth = "usrpwd",
+    roles: Roles = Roles(),
+    site: SiteRoles = SiteRoles(),
+) -> dict[str, Any]:
+    """The ``access_control`` block of a site's router: several teams, each kept to its keys.
+
+    Each team gets the rules of :func:`access_control` for its own ``fleet/<fleet>/`` keys, its
+    identities named ``<fleet>.<name>``. Across teams only two things pass:
+
+    - each daemon may subscribe to the other teams' poses that its ``site.avoid_teams`` names
+      (:func:`watched_poses`), and receive them: read only, poses only;
+    - the site operators (:class:`SiteRoles`) may put every team's ``goal``, ``confirm``,
+      ``resume`` and ``estop`` and read every team's keys.
+
+    Raises:
+        ConfigError: two teams with one fleet name, bad identity names, or an unknown ``auth``.
+    """
+    _check_auth(auth)
+    teams = _teams(cfgs)
+    names = site_identities(cfgs, roles, site)
+    rules: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    watchers: list[str] = []
+    for cfg in cfgs:
+        t = cfg.fleet
+        r, p = _team_rules(cfg, team_roles(roles, t, teams), f"{t}.")
+        rules += r
+        policies += p
+        watched = watched_poses(cfg, teams)
+        if watched:
+            watchers += watched
+            rules += [
+                _rule(f"{t}.daemon-watches-teams", "ingress", ["declare_subscriber"], watched),
+                _rule(f"{t}.daemon-receives-teams", "egress", ["put"], watched),
+            ]
+            policies.append(
+                {
+                    "id": f"{t}.daemon-avoids-teams",
+                    "rules": [f"{t}.daemon-watches-teams", f"{t}.daemon-receives-teams"],
+                    "subjects": [f"{t}.{DAEMON}"],
+                }
+            )
+    if watchers:
+        # A pose leaves a driver only once it knows someone subscribes (Zenoh 1.x write-side
+        # filtering): the drivers are told of the other teams' daemons' subscriptions too, so
+        # that a team whose own daemon is down still shows its robots to the others.
+        drivers = [
+            f"{cfg.fleet}.{n}"
+            for cfg in cfgs
+            for n in (
+                *(driver_identity(r) for r in cfg.robot_ids()),
+                *team_roles(roles, cfg.fleet, teams).all_drivers,
+            )
+        ]
+        rules.append(
+            _rule("drivers-see-watchers", "egress", ["declare_subscriber"], sorted(set(watchers)))
+        )
+        policies.append(
+            {"id": "drivers-see-watchers", "rules": ["drivers-see-watchers"], "subjects": drivers}
+        )
+    if site.operators:
+        ks = [Keys(t) for t in teams]
+        rules += [
+            _rule(
+                "site-operators-put",
+                "ingress",
+                ["put"],
+                [key for k in ks for key in (k.goal, k.confirm, k.resume, k.estop)],
+            ),
+            _rule(
+                "site-operators-read",
+                "ingress",
+                ["declare_subscriber", "query"],
+                [f"{k.prefix}/**" for k in ks],
+            ),
+            _rule(
+                "site-operators-presence",
+                "ingress",
+                ["declare_liveliness_subscriber", "liveliness_query"],
+                [f"{k.prefix}/alive/**" for k in ks],
+            ),
+            _rule("site-operators-receive", "egress", list(EGRESS), [f"{k.prefix}/**" for k in ks]),
+        ]
+        policies.append(
+            {
+                "id": "site-operators",
+                "rules": [
+                    "site-operators-put",
+                    "site-operators-read",
+                    "site-operators-presence",
+                    "site-operators-receive",
+                ],
+                "subjects": list(site.operators),
+            }
+        )
+    return _block(rules, policies, names, auth)
+
+
+def site_router_config(
+    cfgs: Sequence[FleetConfig],
+    auth: Auth = "usrpwd",
+    roles: Roles = Roles(),
+    site: SiteRoles = SiteRoles(),
+    *,
+    listen: Sequence[str] | None = None,
+    credentials: str = f"{SECRETS_DIR}/credentials.txt",
+    certs: str = f"{SECRETS_DIR}/certs",
+) -> dict[str, Any]:
+    """The router config of a site (:func:`site_access_control`), arguments as for the fleet's.
+
+    See :func:`router_config`.
+
+    Raises:
+        ConfigError: as :func:`site_access_control`, or a TCP endpoint with TLS auth.
+    """
+    acl = site_access_control(cfgs, auth, roles, site)
+    return _router(acl, auth, listen, credentials, certs)
 
 
 def client_config(
@@ -368,18 +657,24 @@ def render(conf: dict[str, Any], header: Sequence[str] = ()) -> str:
     return head + _dump(conf, 0) + "\n"
 
 
-def router_header(config_path: str, auth: Auth, argv: Sequence[str]) -> list[str]:
-    """The comment block on top of a generated router config."""
+def router_header(
+    config_path: str, auth: Auth, argv: Sequence[str], site: bool = False
+) -> list[str]:
+    """The comment block on top of a generated router config (``site``: of several teams)."""
     how = {
         "usrpwd": "user/password authentication over TCP (one user:password a line in a file)",
         "mtls": "mutual TLS: a client shows a certificate of the fleet CA, its CN is its identity",
         "both": "mutual TLS and user/password: a client needs the certificate and the password",
     }[auth]
+    what = f"the site of {config_path}" if site else f"the fleet in {config_path}"
+    team = ["Each team's identities (<fleet>.<name>) reach only its own fleet/<fleet>/ keys,"]
+    team += ["but its daemon reads the poses site.avoid_teams names; site operators reach all."]
     return [
-        f"Secure Zenoh router of the fleet in {config_path}: {how}.",
+        f"Secure Zenoh router of {what}: {how}.",
         "Access control: default deny; the daemon alone puts robot/*/cmd, operators alone put",
         "goal/confirm/resume, every identity may put estop, each driver puts only its own robot's",
         "keys. Generated by: python -m tools.secure_zenoh " + " ".join(argv),
+        *(team if site else []),
         "Do not edit by hand: regenerate (see docs/security.md). Run the router from the",
         "repository root (relative paths are read from the working directory): fleetd router",
         "--config C with zenoh.file set to this file, or any zenoh router loading it.",
@@ -434,7 +729,38 @@ def write_clients(
     Raises:
         ConfigError: bad identity names or a malformed existing credentials file.
     """
-    names = identities(cfg, roles)
+    return _write_clients(identities(cfg, roles), directory, auth, connect, certs)
+
+
+def write_site_clients(
+    cfgs: Sequence[FleetConfig],
+    directory: Path,
+    auth: Auth = "usrpwd",
+    roles: Roles = Roles(),
+    site: SiteRoles = SiteRoles(),
+    *,
+    connect: Sequence[str] | None = None,
+    certs: str | None = None,
+) -> list[Path]:
+    """:func:`write_clients` for a site: every identity of :func:`site_identities`.
+
+    One credentials file for the site's router, one ``client-<fleet>.<name>.json5`` per team
+    identity and ``client-<site operator>.json5``.
+
+    Raises:
+        ConfigError: as :func:`site_identities`, or a malformed existing credentials file.
+    """
+    names = site_identities(cfgs, roles, site)
+    return _write_clients(names, directory, auth, connect, certs)
+
+
+def _write_clients(
+    names: list[str],
+    directory: Path,
+    auth: Auth,
+    connect: Sequence[str] | None,
+    certs: str | None,
+) -> list[Path]:
     directory.mkdir(parents=True, exist_ok=True)
     certs_dir = certs if certs is not None else str(directory / "certs")
     written: list[Path] = []
@@ -459,6 +785,7 @@ def _roles(args: argparse.Namespace) -> Roles:
         operators=tuple(args.operator or Roles.operators),
         viewers=tuple(args.viewer or Roles.viewers),
         localizers=tuple(args.localizer or Roles.localizers),
+        all_drivers=tuple(args.all_drivers or ()),
     )
 
 
@@ -471,10 +798,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     for name in ("router", "clients", "names"):
         sp = sub.add_parser(name)
-        sp.add_argument("--config", required=True, help="the fleet config (YAML)")
+        sp.add_argument(
+            "--config",
+            action="append",
+            required=True,
+            help="the fleet config (YAML); repeat it for each team of a site",
+        )
         sp.add_argument("--operator", action="append", help="operator name (default: operator)")
         sp.add_argument("--viewer", action="append", help="viewer name (default: viewer)")
         sp.add_argument("--localizer", action="append", help="localizer name (default: localizer)")
+        sp.add_argument(
+            "--all-drivers",
+            action="append",
+            metavar="NAME",
+            help="identity of a driver process serving every robot (fleet-driver --all)",
+        )
+        sp.add_argument(
+            "--site",
+            action="store_true",
+            help="name identities <fleet>.<name> even with one --config (implied by several)",
+        )
+        sp.add_argument(
+            "--site-operator",
+            action="append",
+            metavar="NAME",
+            help=f"site operator: goals and e-stops of every team (default: {SITE_OPERATOR})",
+        )
         if name != "names":
             sp.add_argument("--auth", choices=AUTH_MODES, default="usrpwd")
             sp.add_argument("--certs", default=None, help="certificates directory")
@@ -487,28 +836,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub.choices["clients"].add_argument("--connect", action="append", help="router endpoint")
     args = ap.parse_args(argv)
     try:
-        cfg = load_config(args.config)
+        cfgs = [load_config(c) for c in args.config]
+        cfg = cfgs[0]
         roles = _roles(args)
+        is_site = args.site or len(cfgs) > 1
+        if args.site_operator and not is_site:
+            raise ConfigError("--site-operator needs a site: several --config, or --site")
+        site = SiteRoles(tuple(args.site_operator or SiteRoles.operators))
         if args.cmd == "names":
-            print(" ".join(identities(cfg, roles)))
+            names = site_identities(cfgs, roles, site) if is_site else identities(cfg, roles)
+            print(" ".join(names))
         elif args.cmd == "router":
-            conf = router_config(
-                cfg,
-                args.auth,
-                roles,
-                listen=args.listen,
-                credentials=args.credentials,
-                certs=args.certs or f"{SECRETS_DIR}/certs",
-            )
-            text = render(conf, router_header(args.config, args.auth, argv))
+            certs = args.certs or f"{SECRETS_DIR}/certs"
+            opts: dict[str, Any] = {
+                "listen": args.listen,
+                "credentials": args.credentials,
+                "certs": certs,
+            }
+            if is_site:
+                conf = site_router_config(cfgs, args.auth, roles, site, **opts)
+            else:
+                conf = router_config(cfg, args.auth, roles, **opts)
+            header = router_header(", ".join(args.config), args.auth, argv, site=is_site)
+            text = render(conf, header)
             if args.output:
                 Path(args.output).write_text(text)
             else:
                 sys.stdout.write(text)
         else:
-            files = write_clients(
-                cfg, Path(args.dir), args.auth, roles, connect=args.connect, certs=args.certs
-            )
+            where = Path(args.dir)
+            if is_site:
+                files = write_site_clients(
+                    cfgs, where, args.auth, roles, site, connect=args.connect, certs=args.certs
+                )
+            else:
+                files = write_clients(
+                    cfg, where, args.auth, roles, connect=args.connect, certs=args.certs
+                )
             for f in files:
                 print(f"wrote {f}")
     except FleetError as exc:

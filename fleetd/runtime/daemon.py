@@ -55,7 +55,7 @@ from fleetd.runtime.notify import Notifier
 from fleetd.runtime.planning import GoalPlanning
 from fleetd.runtime.rate import RateTimer, percentiles
 from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
-from fleetd.runtime.site import POSE_WILDCARD, OtherTeams
+from fleetd.runtime.site import OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
 from fleetd.safety import (
     ESTOP,
@@ -322,10 +322,10 @@ class Daemon:
                 s.declare_subscriber(k.estop, self._guard(self._on_estop)),
                 s.declare_subscriber(k.resume, self._guard(self._on_resume)),
             ]
-            if self.others.enabled:
-                self._subs.append(
-                    s.declare_subscriber(POSE_WILDCARD, self._guard(self._on_other_team))
-                )
+            self._subs += [  # site.avoid_teams: the other teams' poses
+                s.declare_subscriber(key, self._guard(self._on_other_team))
+                for key in self.others.keys()
+            ]
             self._alive_sub = s.liveliness().declare_subscriber(
                 k.alive_wildcard, self._guard(self._on_alive), history=True
             )

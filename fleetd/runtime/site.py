@@ -2,9 +2,10 @@
 
 Each daemon sees only its own fleet's keys, so two teams whose paths cross on one floor would
 collide. With ``site.avoid_teams`` (default ``all``) the daemon also subscribes to
-``fleet/*/robot/*/pose`` and keeps, for every robot of another fleet (every fleet, or the listed
-ones), its latest valid pose; every tick those robots become obstacle points: their centre and
-``site.footprint_points`` points on a circle of ``site.footprint_radius`` around it. Poses older
+``fleet/*/robot/*/pose`` (a list: each listed team's ``fleet/<team>/robot/*/pose``) and keeps,
+for every robot of another fleet (every fleet, or the listed ones), its latest valid pose;
+every tick those robots become obstacle points: their centre and ``site.footprint_points``
+points on a circle of ``site.footprint_radius`` around it. Poses older
 than ``site.max_age_ms`` are forgotten. Payloads are parsed as strictly as the fleet's own
 (:class:`~fleetd.runtime.keys.PoseMsg`); bad ones are counted and dropped.
 """
@@ -51,6 +52,19 @@ class OtherTeams:
         self._latest: dict[tuple[str, str], tuple[float, float, float, float]] = {}
         self.dropped = 0
         """Samples of other teams that did not parse (or went over the table's size)."""
+
+    def keys(self) -> list[str]:
+        """The keys the daemon subscribes to for the other teams' poses.
+
+        ``fleet/*/robot/*/pose`` for ``all``, else each listed team's
+        ``fleet/<team>/robot/*/pose`` (so that a site's access rules can grant a daemon exactly
+        the teams it watches, ``tools/secure_zenoh.py``); none when off.
+        """
+        if not self.enabled:
+            return []
+        if self.watch is None:
+            return [POSE_WILDCARD]
+        return [K.Keys(t).robot_wildcard("pose") for t in sorted(self.watch) if t != self.fleet]
 
     def offer(self, key: str, payload: bytes) -> bool:
         """Store one sample of ``fleet/<team>/robot/<id>/pose``; False when not kept."""
