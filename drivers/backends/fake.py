@@ -166,7 +166,8 @@ class FakeBackend(MotorBackend):
         # from_wheels and integrate_unicycle (fleetd/kinematics.py) on one robot, in scalars:
         # the same formulas, without a dozen numpy calls on (1, n) arrays per tick
         v, om = 0.5 * r * (left + right), r * (right - left) / b  # [m/s, rad/s]
-        self._pose = np.array(_arc(*self._pose.tolist(), v, om, dt))
+        x, y, th = (float(c) for c in self._pose)
+        self._pose = np.array(_arc(x, y, th, v, om, dt), dtype=float)
         self._wheel_pos[0] += self._wheels[0] * dt
         self._wheel_pos[1] += self._wheels[1] * dt
 
