@@ -9,8 +9,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
+import yaml
 
-from fleetd.config import load_config
+from fleetd.config import FleetConfig, load_config, parse_config
 from fleetd.errors import ConfigError
 from tests.conftest import ROOT, SQUARE4
 from tools import secure_zenoh as sz
@@ -162,3 +163,88 @@ def test_make_certs_names_each_certificate_after_its_identity(tmp_path: Path) ->
     assert (d / "ca.pem").read_bytes() == before, "the CA was made again"
     bad = subprocess.run(["bash", str(MAKE_CERTS), "-d", str(d), "bad/name"], capture_output=True)
     assert bad.returncode != 0 and not (d / "bad").exists()
+
+
+def _team(name: str, **over: object) -> FleetConfig:
+    data = yaml.safe_load(SQUARE4.read_text())
+    data.update({"fleet": name, **over})
+    return parse_config(data)
+
+
+def test_site_identities_are_named_per_team_and_roles_can_belong_to_one_team() -> None:
+    """On a site every team identity is ``<fleet>.<name>``; ``--operator alpha.x`` is alpha's."""
+    cfgs = [_team("alpha"), _team("beta")]
+    roles = sz.Roles(operators=("alpha.alice", "bob"), all_drivers=("drivers",))
+    names = sz.site_identities(cfgs, roles, sz.SiteRoles(("boss",)))
+    assert names[:2] == ["alpha.fleetd", "alpha.driver-r1"]
+    assert {"alpha.alice", "alpha.bob", "beta.bob", "alpha.drivers", "beta.drivers"} <= set(names)
+    assert "beta.alice" not in names and names[-1] == "boss"
+    with pytest.raises(ConfigError):  # two teams, one fleet name
+        sz.site_identities([_team("alpha"), _team("alpha")])
+    with pytest.raises(ConfigError):  # a site operator named like a team identity
+        sz.site_identities(cfgs, sz.Roles(), sz.SiteRoles(("alpha.fleetd",)))
+
+
+def test_site_rules_keep_each_team_to_its_keys_and_let_daemons_read_only_poses() -> None:
+    """Every team rule names its own prefix only; the cross-team rules are poses or the site's."""
+    cfgs = [_team("alpha"), _team("beta", site={"avoid_teams": ["alpha", "gamma"]})]
+    acl = sz.site_access_control(cfgs, "usrpwd", sz.Roles(all_drivers=("drivers",)))
+    rules = {r["id"]: r for r in acl["rules"]}
+    for rid, rule in rules.items():
+        team = rid.partition(".")[0]
+        if rid.endswith("-teams"):  # a daemon's read of the other teams' poses
+            assert rule["messages"] in (["declare_subscriber"], ["put"]), rid
+            assert all(k.endswith("/robot/*/pose") for k in rule["key_exprs"]), rid
+        elif team in ("alpha", "beta"):
+            assert all(k.startswith(f"fleet/{team}/") for k in rule["key_exprs"]), rid
+    assert rules["alpha.daemon-watches-teams"]["key_exprs"] == ["fleet/*/robot/*/pose"]
+    assert rules["beta.daemon-watches-teams"]["key_exprs"] == [
+        "fleet/alpha/robot/*/pose",
+        "fleet/gamma/robot/*/pose",
+    ]
+    assert rules["site-operators-put"]["key_exprs"] == [
+        f"fleet/{t}/{leaf}"
+        for t in ("alpha", "beta")
+        for leaf in ("goal", "confirm", "resume", "estop")
+    ]
+    assert "fleet/beta/robot/r4/state" in rules["beta.all-drivers-put-robots"]["key_exprs"]
+    pol = {p["id"]: p for p in acl["policies"]}
+    assert pol["alpha.daemon-avoids-teams"]["subjects"] == ["alpha.fleetd"]
+    assert pol["site-operators"]["subjects"] == ["site-operator"]
+    assert {r for p in acl["policies"] for r in p["rules"]} == set(rules)
+    assert [s["id"] for s in acl["subjects"]] == sz.site_identities(
+        cfgs, sz.Roles(all_drivers=("drivers",))
+    )
+    off = sz.site_access_control([_team("alpha", site={"avoid_teams": []}), _team("beta")])
+    assert "alpha.daemon-watches-teams" not in {r["id"] for r in off["rules"]}
+
+
+def test_main_makes_a_site_from_several_configs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--config`` twice: the site's router config, names and client files.
+
+    ``--site-operator`` without a site is refused.
+    """
+    paths = []
+    for t in ("alpha", "beta"):
+        p = tmp_path / f"{t}.yaml"
+        p.write_text(SQUARE4.read_text().replace("fleet: demo", f"fleet: {t}"))
+        paths.append(p)
+    two = ["--config", str(paths[0]), "--config", str(paths[1])]
+    out = tmp_path / "site.json5"
+    assert sz.main(["router", *two, "--site-operator", "boss", "-o", str(out)]) == 0
+    text = "\n".join(ln for ln in out.read_text().splitlines() if not ln.startswith("//"))
+    cfgs = [load_config(p) for p in paths]
+    assert json.loads(text) == sz.site_router_config(cfgs, site=sz.SiteRoles(("boss",)))
+    assert sz.main(["names", *two]) == 0
+    assert capsys.readouterr().out.split() == sz.site_identities(cfgs)
+    assert sz.main(["clients", *two, "--dir", str(tmp_path / "s")]) == 0
+    assert (tmp_path / "s" / "client-beta.driver-r2.json5").exists()
+    assert set(sz.read_credentials(tmp_path / "s" / "credentials.txt")) == set(
+        sz.site_identities(cfgs)
+    )
+    capsys.readouterr()
+    assert sz.main(["names", "--config", str(paths[0]), "--site"]) == 0
+    assert capsys.readouterr().out.split()[0] == "alpha.fleetd"
+    assert sz.main(["names", "--config", str(paths[0]), "--site-operator", "boss"]) == 2

@@ -21,6 +21,7 @@ import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -825,3 +826,179 @@ def test_router_admin_space_stays_closed_even_when_enabled(secrets: Path) -> Non
         assert _foreign_admin_replies(net.open("fleetd")) == []
     for net in usrpwd_net(secrets, acl=False, extra=on):  # control: without ACL it answers
         assert _foreign_admin_replies(net.open("viewer")) != []
+
+
+# ------------------------------------------------------------------ a site: teams kept apart
+ALPHA, BETA = K.Keys("alpha"), K.Keys("beta")
+
+
+def site_fleets(beta_watch: Any = "all") -> list[FleetConfig]:
+    """Two teams of the demo fleet's shape, ``alpha`` (watching ``all``) and ``beta``."""
+    alpha = parse_config(config_data(None, {"fleet": "alpha"}))
+    beta = parse_config(config_data(None, {"fleet": "beta", "site": {"avoid_teams": beta_watch}}))
+    return [alpha, beta]
+
+
+@contextmanager
+def site_net(tmp_path: Path, mode: str, beta_watch: Any = "all") -> Iterator[Net]:
+    """The tool's site router for :func:`site_fleets` and the site's client configs.
+
+    ``mode``: ``acl`` (as generated), ``open egress`` (the generated rules plus one that lets
+    every client learn of every subscriber, so that an attacker's puts do leave its process and
+    the router's ingress rules alone must stop them) or ``off`` (access control off: control).
+    """
+    cfgs = site_fleets(beta_watch)
+    d = tmp_path / "site-secrets"
+    sz.write_site_clients(cfgs, d, "usrpwd")
+    data = sz.site_router_config(cfgs, "usrpwd", credentials=str(d / "credentials.txt"))
+    acl = data["access_control"]
+    if mode == "off":
+        acl["enabled"] = False
+    elif mode == "open egress":
+        acl["rules"].append(
+            {
+                "id": "test-egress-open",
+                "permission": "allow",
+                "flows": ["egress"],
+                "messages": ["declare_subscriber", "declare_queryable"],
+                "key_exprs": ["**"],
+            }
+        )
+        names = [s["id"] for s in acl["subjects"]]
+        acl["policies"].append({"id": "test", "rules": ["test-egress-open"], "subjects": names})
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = _router(data, {"listen/endpoints": [ep]})
+    net = Net(ep, lambda name: load_json5(d / f"client-{name}.json5"))
+    try:
+        yield net
+    finally:
+        net.close()
+        router.close()
+
+
+def beta_attack(net: Net, heard: bool) -> tuple[Inbox, Inbox, Inbox]:
+    """Alpha's identities put beta's goal, confirm, resume, e-stop, commands and status.
+
+    ``heard``: each first put waits until the attacker's publisher sees a subscriber (only
+    where the attacker may learn of beta's subscribers: the ``open egress`` router and the
+    control). Returns the inboxes of beta's daemon, beta's driver of r1 and the site operator
+    (who reads all of beta's keys: the witness); every attacker's e-stop on alpha's own key is
+    the barrier at the site operator (see the module docstring).
+    """
+    bd = net.open("beta.fleetd")
+    dbox, _d = subscribe(bd, [BETA.goal, BETA.confirm, BETA.resume, BETA.estop, BETA.status])
+    rbox, _r = subscribe(net.open("beta.driver-r1"), [BETA.cmd("r1"), BETA.estop, BETA.resume])
+    wbox, _w = subscribe(net.open("site-operator"), [f"{BETA.prefix}/**", ALPHA.estop])
+    attempts = {
+        "alpha.operator": [BETA.goal, BETA.confirm, BETA.resume, BETA.estop],
+        "alpha.fleetd": [BETA.cmd("r1"), BETA.robot_wildcard("cmd"), BETA.status, BETA.estop],
+        "alpha.viewer": [BETA.estop, BETA.goal],
+        "alpha.driver-r1": [BETA.pose("r1"), BETA.estop, BETA.cmd("r1")],
+    }
+    for who, keys in attempts.items():
+        s = net.open(who)
+        for key in keys:
+            payload = goal_payload() if key == BETA.goal else cmd_payload()
+            if heard and "*" not in key:
+                send_when_heard(s, key, payload, who)
+            else:
+                s.put(key, payload, congestion_control=BLOCK)
+        s.put(f"{BETA.prefix}/**", goal_payload(), congestion_control=BLOCK)
+        m = marker(who)
+        s.put(ALPHA.estop, m, congestion_control=BLOCK)
+        wbox.wait(ALPHA.estop, m, f"the e-stop barrier of {who} at the site operator")
+    return dbox, rbox, wbox
+
+
+@pytest.mark.parametrize("mode", ["acl", "open egress"])
+def test_a_team_cannot_reach_another_teams_goal_estop_or_commands(
+    tmp_path: Path, mode: str
+) -> None:
+    """Alpha's operator, daemon, viewer and driver put beta's keys: nothing arrives.
+
+    With the egress opened the attackers' puts do reach the router (their publishers see beta's
+    subscribers), so the router's ingress rules are what stops them. Beta's own identities and
+    the site operator do reach beta.
+    """
+    with site_net(tmp_path, mode) as net:
+        dbox, rbox, wbox = beta_attack(net, heard=mode == "open egress")
+        assert dbox.other_than(set()) == [], "alpha reached beta's daemon"
+        assert rbox.other_than(set()) == [], "alpha reached beta's driver"
+        assert [i for i in wbox.other_than(set()) if i[0] != ALPHA.estop] == []
+        # positive controls: beta's operator, beta's daemon and the site operator reach beta
+        goal, cmd, site_goal = goal_payload(10.0), cmd_payload(0.3), goal_payload(9.0)
+        net.open("beta.operator").put(BETA.goal, goal, congestion_control=BLOCK)
+        net.open("beta.fleetd").put(BETA.cmd("r1"), cmd, congestion_control=BLOCK)
+        site_op = net.open("site-operator")
+        site_op.put(BETA.goal, site_goal, congestion_control=BLOCK)
+        site_op.put(BETA.estop, b"site stop", congestion_control=BLOCK)
+        dbox.wait(BETA.goal, goal, "beta's operator's goal at beta's daemon")
+        dbox.wait(BETA.goal, site_goal, "the site operator's goal at beta's daemon")
+        dbox.wait(BETA.estop, b"site stop", "the site operator's e-stop at beta's daemon")
+        rbox.wait(BETA.cmd("r1"), cmd, "beta's daemon's command at beta's driver")
+        rbox.wait(BETA.estop, b"site stop", "the site operator's e-stop at beta's driver")
+
+
+def test_the_same_cross_team_attack_arrives_without_access_control(tmp_path: Path) -> None:
+    """Control: with access control off, the site operator's inbox does see alpha's puts."""
+    with site_net(tmp_path, "off") as net:
+        dbox, rbox, wbox = beta_attack(net, heard=True)
+        assert dbox.got(BETA.goal, goal_payload()) and rbox.got(BETA.cmd("r1"), cmd_payload())
+        got = {k for k, _, _ in wbox.other_than(set())}
+        assert {BETA.goal, BETA.confirm, BETA.resume, BETA.status, BETA.cmd("r1")} <= got
+
+
+def test_a_daemon_reads_only_the_poses_of_the_teams_it_avoids(tmp_path: Path) -> None:
+    """Alpha's daemon reads beta's poses (even before beta's daemon runs) and nothing else.
+
+    Alpha watches ``all``: no status, command or telemetry of beta's, no answer to a query on
+    beta's status reach alpha's daemon. Beta's daemon watches only ``[gamma]``: it may not read
+    alpha's poses. Alpha's viewer may read none of beta's keys; beta's viewer reads its status.
+    """
+    with site_net(tmp_path, "acl", beta_watch=["gamma"]) as net:
+        ad = net.open("alpha.fleetd")
+        poses, _p = subscribe(ad, ["fleet/*/robot/*/pose"])  # what the daemon declares
+        rest, _q = subscribe(
+            ad, [BETA.status, BETA.telemetry, BETA.cmd("r1"), "fleet/*/robot/*/cmd", ALPHA.estop]
+        )
+        viewer = net.open("alpha.viewer")
+        spy, _v = subscribe(viewer, [BETA.status, BETA.pose("r1"), ALPHA.estop])
+        bpose, _b = subscribe(net.open("beta.fleetd"), ["fleet/*/robot/*/pose", BETA.estop])
+        # beta's driver publishes before beta's daemon declares anything: alpha gets its poses
+        pub = net.open("beta.driver-r1").declare_publisher(BETA.pose("r1"))  # as the driver
+        first = pose_payload(1.0)
+
+        def sent_and_got() -> bool:
+            pub.put(first)
+            return poses.got(BETA.pose("r1"), first)
+
+        wait_for(sent_and_got, TIMEOUT, interval=0.1, what="beta's pose at alpha's daemon")
+        alpha_pose = pose_payload(2.0)
+        net.open("alpha.driver-r1").put(ALPHA.pose("r1"), alpha_pose, congestion_control=BLOCK)
+        poses.wait(ALPHA.pose("r1"), alpha_pose, "alpha's own pose at alpha's daemon")
+        bd = net.open("beta.fleetd")
+        q = bd.declare_queryable(BETA.status, lambda q: q.reply(BETA.status, b'{"stage": "IDLE"}'))
+        for key, payload in (
+            (BETA.status, b'{"stage": "IDLE"}'),
+            (BETA.telemetry, b"{}"),
+            (BETA.cmd("r1"), cmd_payload()),
+        ):
+            bd.put(key, payload, congestion_control=BLOCK)
+        beta_viewer = net.open("beta.viewer")
+
+        def answers(s: zenoh.Session) -> list[bytes]:
+            return [r.ok.payload.to_bytes() for r in s.get(BETA.status, timeout=2.0) if r.ok]
+
+        wait_for(lambda: answers(beta_viewer), TIMEOUT, what="beta's status at beta's viewer")
+        assert answers(ad) == [] and answers(viewer) == []
+        m = marker("alpha.operator")
+        net.open("alpha.operator").put(ALPHA.estop, m, congestion_control=BLOCK)
+        rest.wait(ALPHA.estop, m, "alpha's barrier at alpha's daemon")
+        spy.wait(ALPHA.estop, m, "alpha's barrier at alpha's viewer")
+        mb = marker("beta.fleetd")
+        bd.put(BETA.estop, mb, congestion_control=BLOCK)
+        bpose.wait(BETA.estop, mb, "beta's barrier at beta's daemon")
+        assert rest.other_than(set()) == [], "alpha's daemon read beta's keys"
+        assert spy.other_than(set()) == [], "alpha's viewer read beta's keys"
+        assert bpose.other_than({first}) == [], "beta's daemon read alpha's poses"
+        del q
