@@ -7,6 +7,14 @@ this tool writes them from the fleet config, so that a fleet of any size gets th
     python -m tools.secure_zenoh clients --config config/square4.yaml [--auth ...] [--dir DIR]
     python -m tools.secure_zenoh names   --config config/square4.yaml
 
+A site of several teams on one router: repeat ``--config`` (one per team; ``--site`` names one
+team the site's way). Every team identity is then ``<fleet>.<name>``, each team reaches only its
+own ``fleet/<fleet>/`` keys, each daemon may read the other teams' poses that its
+``site.avoid_teams`` names, and ``--site-operator NAME`` (default ``site-operator``) may send
+goals and e-stops to every team (:func:`site_access_control`, docs/security.md)::
+
+    python -m tools.secure_zenoh router --config alpha.yaml --config beta.yaml [--all-drivers NAME]
+
 ``router`` prints (or writes with ``-o``) a router config; ``config/zenoh/secure.json5`` (user and
 password over TCP) and ``config/zenoh/secure-tls.json5`` (mutual TLS) are its output for
 ``config/square4.yaml``. ``clients`` writes one client config per identity and, for user/password,
@@ -25,6 +33,8 @@ Identities (a Zenoh username and/or a certificate common name):
 - ``viewer`` (``--viewer``, repeatable): reads everything, puts only ``estop``.
 - ``localizer`` (``--localizer``, repeatable): puts ``robot/*/localization`` and every robot's
   custom ``localization.key`` (external pose fixes).
+- ``--all-drivers NAME`` (repeatable, none by default): one driver process for every robot
+  (``fleet-driver --all``): the rights of every ``driver-<id>`` at once.
 
 Every identity may put ``estop``, read ``status``, ``telemetry``, ``estop``, ``resume`` and the
 ``alive/*`` tokens. Anything else is denied (``default_permission: deny``); an unknown user, a
