@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from fleetd.config import FleetConfig, load_config, parse_config
-from fleetd.runtime.site import OtherTeams
+from fleetd.runtime.site import OTHER_TEAMS_RING, OtherTeams
 from tests.conftest import Loopback, wait_for
 from tests.test_daemon import Harness
 
@@ -67,6 +68,29 @@ def test_other_teams_become_footprint_points_and_own_team_is_ignored() -> None:
     assert OtherTeams(team("alpha", (0, 0), 0)).keys() == ["fleet/*/robot/*/pose"]
     listed = team("alpha", (0, 0), 0, site={"avoid_teams": ["gamma", "alpha", "beta"]})
     assert OtherTeams(listed).keys() == ["fleet/beta/robot/*/pose", "fleet/gamma/robot/*/pose"]
+
+
+def test_other_teams_poses_wait_in_a_ring_for_the_tick(loopback: Loopback) -> None:
+    """The daemon's ring-channel subscription: a drain offers every waiting pose, bounded."""
+    sub_s, pub_s = loopback.client(), loopback.client()
+    try:
+        ot = OtherTeams(team("alpha", (0, 0), 0))
+        rx = sub_s.declare_subscriber(ot.keys()[0], zenoh.handlers.RingChannel(OTHER_TEAMS_RING))
+        time.sleep(0.3)  # the declaration reaches the router before the puts
+        for k in range(5):
+            pose = {"t": 1.0, "seq": k, "x": float(k), "y": 0.0, "theta": 0.0}
+            pub_s.put(f"fleet/beta/robot/r{k}/pose", json.dumps(pose))
+        pub_s.put("fleet/alpha/robot/r1/pose", json.dumps(pose))  # our own: not kept
+        pub_s.put("fleet/beta/robot/r9/pose", b"not json")  # dropped and counted
+        taken: list[int] = []
+        wait_for(lambda: taken.append(ot.drain([rx], limit=2)) or sum(taken) == 5, 10.0)
+        assert max(taken) <= 2 and ot.seen() == {"beta": 5}
+        wait_for(lambda: ot.drain([rx]) == 0 and ot.dropped == 1, 10.0)
+        assert ot.points().shape == (5 * 9, 2)
+        rx.undeclare()
+    finally:
+        pub_s.close()
+        sub_s.close()
 
 
 class Recorder:

@@ -55,7 +55,7 @@ from fleetd.runtime.notify import Notifier
 from fleetd.runtime.planning import GoalPlanning
 from fleetd.runtime.rate import RateTimer, percentiles
 from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
-from fleetd.runtime.site import OtherTeams
+from fleetd.runtime.site import OTHER_TEAMS_RING, OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
 from fleetd.safety import (
     ESTOP,
@@ -322,10 +322,13 @@ class Daemon:
                 s.declare_subscriber(k.estop, self._guard(self._on_estop)),
                 s.declare_subscriber(k.resume, self._guard(self._on_resume)),
             ]
-            self._subs += [  # site.avoid_teams: the other teams' poses
-                s.declare_subscriber(key, self._guard(self._on_other_team))
+            # site.avoid_teams: the other teams' poses wait in a ring channel for the next tick
+            # (no callback thread woken per sample: half of a site daemon's samples)
+            self._other_subs: list[Any] = [
+                s.declare_subscriber(key, zenoh.handlers.RingChannel(OTHER_TEAMS_RING))
                 for key in self.others.keys()
             ]
+            self._subs += self._other_subs
             self._alive_sub = s.liveliness().declare_subscriber(
                 k.alive_wildcard, self._guard(self._on_alive), history=True
             )
@@ -355,9 +358,12 @@ class Daemon:
 
         return cb
 
-    def _on_other_team(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            self.others.offer(str(sample.key_expr), sample.payload.to_bytes())
+    def _take_other_teams(self) -> None:
+        try:
+            self.others.drain(self._other_subs)
+        except Exception:  # like a callback: never into the loop
+            self.counters["callback_errors"] += 1
+            log.exception("error taking the other teams' poses")
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         rid = self.keys.robot_id_of(str(sample.key_expr))
@@ -526,6 +532,8 @@ class Daemon:
         """Run one tick now (the loop calls it at each deadline); returns the telemetry line."""
         now = self.clock()
         self._apply_events()
+        if self._other_subs:
+            self._take_other_teams()
         snap = self.inputs.snapshot(now)
         wall_now = self.wall()  # the prediction's "now", on the clock of the pose stamps
         res: Any = None

@@ -15,9 +15,11 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
+import zenoh
 from numpy.typing import NDArray
 
 from fleetd.config import FleetConfig
@@ -28,6 +30,11 @@ POSE_WILDCARD = "fleet/*/robot/*/pose"
 """Every fleet's poses."""
 MAX_OTHER_ROBOTS = 256
 """Most robots of other teams tracked (a flood of made-up ids cannot grow the table further)."""
+OTHER_TEAMS_RING = 1024
+"""Samples of the other teams' poses held between two ticks per subscription (the newest; a
+flood drops the oldest)."""
+DRAIN_PER_TICK = 256
+"""Most samples taken from each subscription per tick (a flood costs a tick a bounded time)."""
 
 
 class OtherTeams:
@@ -86,6 +93,22 @@ class OtherTeams:
                 return False
             self._latest[(team, rid)] = (msg.x, msg.y, msg.theta, self.clock())
         return True
+
+    def drain(self, receivers: Sequence[Any], limit: int = DRAIN_PER_TICK) -> int:
+        """Offer what each subscription's ring channel holds (at most ``limit`` each).
+
+        The daemon calls it at every tick, so a pose counts as received at the tick after it
+        arrived (at most one period later [s]). Returns how many samples were kept.
+        """
+        kept = 0
+        for rx in receivers:
+            for _ in range(limit):
+                sample = rx.try_recv()
+                if sample is None:
+                    break
+                if sample.kind == zenoh.SampleKind.PUT:
+                    kept += self.offer(str(sample.key_expr), sample.payload.to_bytes())
+        return kept
 
     def points(self, now: float | None = None) -> NDArray[np.float64]:
         """Obstacle points ``(k, 2)`` [m] of every fresh robot of the other teams."""
