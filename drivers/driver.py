@@ -77,6 +77,16 @@ _PLAIN_FIELDS: dict[type[Any], tuple[str, ...]] = {
 """Messages of finite floats and ``seq``, in the model's field order: encoded without building
 the model (the same JSON; anything else goes through the model)."""
 
+try:
+    import orjson as _orjson
+except ImportError:  # pragma: no cover - orjson is a dependency
+    _orjson = None  # type: ignore[assignment]
+
+
+def _dumps(data: dict[str, Any]) -> bytes:
+    """``encode(data)`` for data already checked finite: the same JSON values, by orjson."""
+    return _orjson.dumps(data) if _orjson is not None else encode(data)
+
 COUNTERS = (
     "ticks",
     "late_ticks",
@@ -463,14 +473,29 @@ class Driver:
     def _encode(self, model: type[Any], **fields: Any) -> bytes | None:
         names = _PLAIN_FIELDS.get(model)
         if names is not None:  # pose, wheels: every tick per robot; the model's checks, inline
-            vals = [fields[k] for k in names if k != "seq"]
-            seq = fields["seq"]
-            if type(seq) is int and seq >= 0 and all(isinstance(v, float) for v in vals):
-                if all(math.isfinite(v) for v in vals):
-                    return encode({k: seq if k == "seq" else float(fields[k]) for k in names})
+            out: dict[str, Any] = {}
+            finite = True
+            for k in names:
+                v = fields[k]
+                if k == "seq":
+                    if type(v) is not int or v < 0:
+                        break
+                elif isinstance(v, float):
+                    finite = finite and math.isfinite(v)
+                    v = float(v)
+                else:
+                    break
+                out[k] = v
+            else:
+                if finite:
+                    return _dumps(out)
                 log.debug("not publishing %s: a non-finite value", model.__name__)
                 self._count("publish_errors")
                 return None
+        elif model is ObstaclesMsg and type(fields["seq"]) is int and fields["seq"] >= 0:
+            t, points = fields["t"], fields["points"]  # finite (float, float) (_publish_tick)
+            if isinstance(t, float) and math.isfinite(t) and len(points) <= MAX_POINTS:
+                return _dumps({"t": float(t), "seq": fields["seq"], "points": points})
         try:
             return encode(model(**fields))
         except Exception as exc:  # non-finite values from a backend
