@@ -50,7 +50,6 @@ from drivers.backends.base import MotorBackend, WheelFeedback
 from drivers.localization import LocalizedPose, PoseSource, make_pose_source
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError, MessageError
-from fleetd.kinematics import to_wheels
 from fleetd.runtime.keys import (
     MAX_POINTS,
     CmdMsg,
@@ -60,6 +59,7 @@ from fleetd.runtime.keys import (
     PoseMsg,
     WheelsMsg,
     encode,
+    encode_finite,
     parse,
 )
 from fleetd.runtime.rate import RateTimer
@@ -76,16 +76,6 @@ _PLAIN_FIELDS: dict[type[Any], tuple[str, ...]] = {
 }
 """Messages of finite floats and ``seq``, in the model's field order: encoded without building
 the model (the same JSON; anything else goes through the model)."""
-
-try:
-    import orjson as _orjson
-except ImportError:  # pragma: no cover - orjson is a dependency
-    _orjson = None  # type: ignore[assignment]
-
-
-def _dumps(data: dict[str, Any]) -> bytes:
-    """``encode(data)`` for data already checked finite: the same JSON values, by orjson."""
-    return _orjson.dumps(data) if _orjson is not None else encode(data)
 
 COUNTERS = (
     "ticks",
@@ -269,8 +259,10 @@ class Driver:
                 return False
         else:
             age = 0.0
-        w = to_wheels(np.array([[msg.v, msg.omega]]), self.params.wheel_radius, self.params.track)
-        raw_l, raw_r = float(w[0, 0]), float(w[0, 1])
+        # to_wheels (eq. 21) for one robot, in scalars: the same products and sum, no numpy
+        r, b = float(self.params.wheel_radius), float(self.params.track)
+        raw_l = (1.0 / r) * msg.v + (-0.5 * b / r) * msg.omega
+        raw_r = (1.0 / r) * msg.v + (0.5 * b / r) * msg.omega
         if not (math.isfinite(raw_l) and math.isfinite(raw_r)):
             self._count("cmd_invalid")
             return False
@@ -488,14 +480,14 @@ class Driver:
                 out[k] = v
             else:
                 if finite:
-                    return _dumps(out)
+                    return encode_finite(out)
                 log.debug("not publishing %s: a non-finite value", model.__name__)
                 self._count("publish_errors")
                 return None
         elif model is ObstaclesMsg and type(fields["seq"]) is int and fields["seq"] >= 0:
             t, points = fields["t"], fields["points"]  # finite (float, float) (_publish_tick)
             if isinstance(t, float) and math.isfinite(t) and len(points) <= MAX_POINTS:
-                return _dumps({"t": float(t), "seq": fields["seq"], "points": points})
+                return encode_finite({"t": float(t), "seq": fields["seq"], "points": points})
         try:
             return encode(model(**fields))
         except Exception as exc:  # non-finite values from a backend

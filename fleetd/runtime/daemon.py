@@ -616,6 +616,8 @@ class Daemon:
         t = self.wall()
         self._cmd_seq += 1
         ul, wl = u.tolist(), wheels.tolist()
+        finite = bool(np.isfinite(u).all() and np.isfinite(wheels).all()) and math.isfinite(t)
+        enc = K.encode_finite if finite else K.encode  # else as before: MessageError
         for i, pub in enumerate(self._cmd_pubs):
             msg: dict[str, Any] = {
                 "t": t,
@@ -628,7 +630,7 @@ class Daemon:
             }
             if pose_seq[i] is not None:
                 msg["pose_seq"] = pose_seq[i]
-            pub.put(K.encode(msg))
+            pub.put(enc(msg))
         with self._pred_lock:
             self.pipeline.sent(t, u)  # what the robots were told, zeros included
 

@@ -380,3 +380,18 @@ def encode(msg: BaseModel | dict[str, Any]) -> bytes:
         return json.dumps(data, separators=(",", ":"), allow_nan=False).encode()
     except ValueError as exc:
         raise MessageError(f"cannot encode message: {exc}") from None
+
+
+def encode_finite(data: dict[str, Any]) -> bytes:
+    """:func:`encode` of a plain dict whose numbers the caller has checked are finite.
+
+    The same JSON values by orjson, several times faster (a float may be spelled otherwise:
+    ``0.00001`` for ``1e-05``); for the messages of every tick (poses, wheels, commands). A NaN
+    given here would be written as null, not refused: check first, or call :func:`encode`.
+    """
+    if _orjson is None:  # pragma: no cover - orjson is a dependency
+        return encode(data)
+    try:
+        return bytes(_orjson.dumps(data, option=_orjson.OPT_SERIALIZE_NUMPY))
+    except TypeError:  # what orjson does not know (a big integer...): the standard way
+        return encode(data)
