@@ -446,12 +446,13 @@ class Driver:
             log.warning("scan failed: %s", exc)
             pts = None
         if pts is not None:
-            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            if len(pts):  # (an empty scan, the common case, needs no filtering)
+                pts = pts[np.all(np.isfinite(pts), axis=1)]
             payload = self._encode(
                 ObstaclesMsg,
                 t=wall,
                 seq=self._next("obstacles"),
-                points=[(float(p[0]), float(p[1])) for p in pts],
+                points=[(float(x), float(y)) for x, y in pts.tolist()],
             )
             if payload is not None:
                 self._put(self._pub_obstacles, payload)
