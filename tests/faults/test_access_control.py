@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 import zenoh
 
 from fleetd.config import FleetConfig, load_config, parse_config
@@ -34,6 +35,7 @@ from fleetd.runtime import keys as K
 from tests.conftest import ROOT, SQUARE4, Procs, config_data, read_lines, wait_for, zenoh_cli
 from tests.zenoh_util import free_port
 from tools import secure_zenoh as sz
+from tools.bench.site import team_data
 
 SECURE = ROOT / "config" / "zenoh" / "secure.json5"
 SECURE_TLS = ROOT / "config" / "zenoh" / "secure-tls.json5"
@@ -1002,3 +1004,96 @@ def test_a_daemon_reads_only_the_poses_of_the_teams_it_avoids(tmp_path: Path) ->
         assert spy.other_than(set()) == [], "alpha's viewer read beta's keys"
         assert bpose.other_than({first}) == [], "beta's daemon read alpha's poses"
         del q
+
+
+def test_two_teams_run_behind_the_site_router(procs: Procs, tmp_path: Path) -> None:
+    """Real processes behind the tool's site router, each with its own identity.
+
+    Per team: ``fleetd run`` as ``<team>.fleetd`` and one ``fleet-driver --all`` as
+    ``<team>.drivers`` (``--all-drivers drivers``). Each daemon sees its four robots alive and
+    the other team's four robots (its ``site.teams``, through the cross-team pose rule); the
+    site operator's e-stop of one team stops that team only.
+    """
+    port = free_port()
+    d = tmp_path / "secrets"
+    roles = sz.Roles(all_drivers=("drivers",))
+    paths, cfgs = [], []
+    for k in range(2):
+        data = team_data(k, port)
+        path = tmp_path / f"team{k}.yaml"
+        path.write_text(yaml.safe_dump(data, sort_keys=False))
+        paths.append(path)
+        cfgs.append(parse_config(data))
+    sz.write_site_clients(cfgs, d, "usrpwd", roles)
+    router_file = tmp_path / "site-router.json5"
+    conf = sz.site_router_config(cfgs, "usrpwd", roles, credentials=str(d / "credentials.txt"))
+    router_file.write_text(sz.render(conf))
+    zc = "--zenoh-config"
+    procs.router(port, paths[0], zc, str(router_file))
+    for k, path in enumerate(paths):
+        team = f"team{k}"
+        procs.start(
+            f"drivers-{team}",
+            [
+                "-m",
+                "drivers.cli",
+                "--config",
+                str(path),
+                "--all",
+                "--backend",
+                "fake",
+                zc,
+                str(d / f"client-{team}.drivers.json5"),
+            ],
+        )
+        procs.start(
+            f"daemon-{team}",
+            [
+                "-m",
+                "fleetd",
+                "run",
+                "--config",
+                str(path),
+                zc,
+                str(d / f"client-{team}.fleetd.json5"),
+            ],
+        )
+    site = zenoh.open(
+        zconf(
+            load_json5(d / "client-site-operator.json5"),
+            {"connect/endpoints": [f"tcp/127.0.0.1:{port}"]},
+        )
+    )
+    try:
+
+        def status(team: str) -> dict[str, Any] | None:
+            for r in site.get(f"fleet/{team}/status", timeout=2.0):
+                if r.ok is not None:
+                    return dict(json.loads(r.ok.payload.to_bytes()))
+            return None
+
+        def ready(team: str, other: str) -> dict[str, Any] | None:
+            st = status(team)
+            if st is None or st["stage"] != "IDLE":
+                return None
+            alive = all(r["alive"] for r in st["robots"].values()) and len(st["robots"]) == 4
+            return st if alive and st["site"]["teams"] == {other: 4} else None
+
+        for team, other in (("team0", "team1"), ("team1", "team0")):
+            wait_for(
+                lambda team=team, other=other: ready(team, other),
+                60.0,
+                interval=0.3,
+                what=f"{team} IDLE with its robots alive and {other}'s robots seen",
+            )
+        site.put("fleet/team1/estop", b"site stop", congestion_control=BLOCK)
+        wait_for(
+            lambda: (st := status("team1")) is not None and st["stage"] == "STOPPED",
+            20.0,
+            interval=0.2,
+            what="team1 STOPPED by the site operator",
+        )
+        st0 = status("team0")
+        assert st0 is not None and st0["stage"] == "IDLE" and not st0["estop"], st0
+    finally:
+        site.close()
