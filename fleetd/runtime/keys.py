@@ -363,8 +363,12 @@ def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[Obst
                     arr = np.array(pts, dtype=float) if pts else np.zeros((0, 2))
                 except (ValueError, TypeError):  # ragged, or not numbers
                     arr = None
-                if arr is not None and arr.shape == (len(pts), 2) and np.isfinite(arr).all():
-                    return ObstaclesMsg.model_construct(t=float(t), seq=seq, points=[]), arr
+                # (an empty scan, every tick of a robot that sees nothing, is finite as it is;
+                # validating the three plain fields costs less than model_construct)
+                if arr is not None and arr.shape == (len(pts), 2):
+                    if not len(pts) or np.isfinite(arr).all():
+                        msg = ObstaclesMsg.model_validate({"t": float(t), "seq": seq, "points": []})
+                        return msg, arr
     msg = parse(ObstaclesMsg, raw)
     return msg, np.asarray(msg.points, dtype=float).reshape(-1, 2)
 
