@@ -248,3 +248,23 @@ def test_main_makes_a_site_from_several_configs(
     assert sz.main(["names", "--config", str(paths[0]), "--site"]) == 0
     assert capsys.readouterr().out.split()[0] == "alpha.fleetd"
     assert sz.main(["names", "--config", str(paths[0]), "--site-operator", "boss"]) == 2
+
+
+def test_all_drivers_identity_has_every_drivers_rights_in_one_fleet() -> None:
+    """``--all-drivers drivers``: one identity that puts, reads and holds what each driver may."""
+    cfg = load_config(SQUARE4)
+    acl = sz.access_control(cfg, "usrpwd", sz.Roles(all_drivers=("drivers",)))
+    rules = {r["id"]: r for r in acl["rules"]}
+    per_robot = [rules[f"driver-{rid}-{what}"] for rid in cfg.robot_ids() for what in ("puts-own",)]
+    assert rules["all-drivers-put-robots"]["key_exprs"] == [
+        k for r in per_robot for k in r["key_exprs"]
+    ]
+    assert rules["all-drivers-are-alive"]["key_exprs"] == [
+        f"fleet/demo/alive/{rid}" for rid in cfg.robot_ids()
+    ]
+    pol = {p["id"]: p for p in acl["policies"]}
+    assert pol["all-drivers"]["subjects"] == ["drivers"]
+    assert "drivers" in pol["everyone"]["subjects"] and "drivers" in sz.identities(
+        cfg, sz.Roles(all_drivers=("drivers",))
+    )
+    assert "drivers" not in sz.identities(cfg)  # none by default
