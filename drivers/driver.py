@@ -50,7 +50,6 @@ from drivers.backends.base import MotorBackend, WheelFeedback
 from drivers.localization import LocalizedPose, PoseSource, make_pose_source
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError, MessageError
-from fleetd.kinematics import to_wheels
 from fleetd.runtime.keys import (
     MAX_POINTS,
     CmdMsg,
@@ -60,6 +59,7 @@ from fleetd.runtime.keys import (
     PoseMsg,
     WheelsMsg,
     encode,
+    encode_finite,
     parse,
 )
 from fleetd.runtime.rate import RateTimer
@@ -69,6 +69,13 @@ log = logging.getLogger(__name__)
 
 STATE_PERIOD_S = 0.2
 """``state`` is published at least this often (5 Hz) [s]."""
+
+_PLAIN_FIELDS: dict[type[Any], tuple[str, ...]] = {
+    PoseMsg: ("t", "seq", "x", "y", "theta"),
+    WheelsMsg: ("t", "seq", "left", "right"),
+}
+"""Messages of finite floats and ``seq``, in the model's field order: encoded without building
+the model (the same JSON; anything else goes through the model)."""
 
 COUNTERS = (
     "ticks",
@@ -252,8 +259,10 @@ class Driver:
                 return False
         else:
             age = 0.0
-        w = to_wheels(np.array([[msg.v, msg.omega]]), self.params.wheel_radius, self.params.track)
-        raw_l, raw_r = float(w[0, 0]), float(w[0, 1])
+        # to_wheels (eq. 21) for one robot, in scalars: the same products and sum, no numpy
+        r, b = float(self.params.wheel_radius), float(self.params.track)
+        raw_l = (1.0 / r) * msg.v + (-0.5 * b / r) * msg.omega
+        raw_r = (1.0 / r) * msg.v + (0.5 * b / r) * msg.omega
         if not (math.isfinite(raw_l) and math.isfinite(raw_r)):
             self._count("cmd_invalid")
             return False
@@ -437,12 +446,13 @@ class Driver:
             log.warning("scan failed: %s", exc)
             pts = None
         if pts is not None:
-            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            if len(pts):  # (an empty scan, the common case, needs no filtering)
+                pts = pts[np.all(np.isfinite(pts), axis=1)]
             payload = self._encode(
                 ObstaclesMsg,
                 t=wall,
                 seq=self._next("obstacles"),
-                points=[(float(p[0]), float(p[1])) for p in pts],
+                points=[(float(x), float(y)) for x, y in pts.tolist()],
             )
             if payload is not None:
                 self._put(self._pub_obstacles, payload)
@@ -454,6 +464,31 @@ class Driver:
             return s
 
     def _encode(self, model: type[Any], **fields: Any) -> bytes | None:
+        names = _PLAIN_FIELDS.get(model)
+        if names is not None:  # pose, wheels: every tick per robot; the model's checks, inline
+            out: dict[str, Any] = {}
+            finite = True
+            for k in names:
+                v = fields[k]
+                if k == "seq":
+                    if type(v) is not int or v < 0:
+                        break
+                elif isinstance(v, float):
+                    finite = finite and math.isfinite(v)
+                    v = float(v)
+                else:
+                    break
+                out[k] = v
+            else:
+                if finite:
+                    return encode_finite(out)
+                log.debug("not publishing %s: a non-finite value", model.__name__)
+                self._count("publish_errors")
+                return None
+        elif model is ObstaclesMsg and type(fields["seq"]) is int and fields["seq"] >= 0:
+            t, points = fields["t"], fields["points"]  # finite (float, float) (_publish_tick)
+            if isinstance(t, float) and math.isfinite(t) and len(points) <= MAX_POINTS:
+                return encode_finite({"t": float(t), "seq": fields["seq"], "points": points})
         try:
             return encode(model(**fields))
         except Exception as exc:  # non-finite values from a backend
@@ -495,7 +530,25 @@ class Driver:
             warnings=warnings,
         )
 
+    def _state_key(self) -> tuple[Any, ...]:
+        """What makes ``state`` due at once when it changes (cheaper than :meth:`state`)."""
+        with self._lock:
+            estopped, fault, deadman = self.latch.estopped, self.latch.fault, self._deadman
+        hw_estop: str | None = None
+        warnings: tuple[str, ...] = ()
+        try:
+            bstatus = self.backend.status()
+            hw_estop, warnings = bstatus.estop, tuple(bstatus.warnings)
+        except Exception:
+            pass
+        return (fault, deadman, estopped, self.pose_source.stale, hw_estop, warnings)
+
     def _publish_state(self, mono: float, force: bool = False) -> None:
+        if not force:  # most ticks: nothing changed and the period is not over
+            with self._lock:
+                recent = mono - self._last_state_mono < STATE_PERIOD_S
+            if recent and self._state_key() == self._last_state:
+                return
         st = self.state()
         key = (
             st.fault,

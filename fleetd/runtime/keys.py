@@ -363,8 +363,12 @@ def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[Obst
                     arr = np.array(pts, dtype=float) if pts else np.zeros((0, 2))
                 except (ValueError, TypeError):  # ragged, or not numbers
                     arr = None
-                if arr is not None and arr.shape == (len(pts), 2) and np.isfinite(arr).all():
-                    return ObstaclesMsg.model_construct(t=float(t), seq=seq, points=[]), arr
+                # (an empty scan, every tick of a robot that sees nothing, is finite as it is;
+                # validating the three plain fields costs less than model_construct)
+                if arr is not None and arr.shape == (len(pts), 2):
+                    if not len(pts) or np.isfinite(arr).all():
+                        msg = ObstaclesMsg.model_validate({"t": float(t), "seq": seq, "points": []})
+                        return msg, arr
     msg = parse(ObstaclesMsg, raw)
     return msg, np.asarray(msg.points, dtype=float).reshape(-1, 2)
 
@@ -380,3 +384,18 @@ def encode(msg: BaseModel | dict[str, Any]) -> bytes:
         return json.dumps(data, separators=(",", ":"), allow_nan=False).encode()
     except ValueError as exc:
         raise MessageError(f"cannot encode message: {exc}") from None
+
+
+def encode_finite(data: dict[str, Any]) -> bytes:
+    """:func:`encode` of a plain dict whose numbers the caller has checked are finite.
+
+    The same JSON values by orjson, several times faster (a float may be spelled otherwise:
+    ``0.00001`` for ``1e-05``); for the messages of every tick (poses, wheels, commands). A NaN
+    given here would be written as null, not refused: check first, or call :func:`encode`.
+    """
+    if _orjson is None:  # pragma: no cover - orjson is a dependency
+        return encode(data)
+    try:
+        return bytes(_orjson.dumps(data, option=_orjson.OPT_SERIALIZE_NUMPY))
+    except TypeError:  # what orjson does not know (a big integer...): the standard way
+        return encode(data)

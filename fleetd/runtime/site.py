@@ -2,9 +2,10 @@
 
 Each daemon sees only its own fleet's keys, so two teams whose paths cross on one floor would
 collide. With ``site.avoid_teams`` (default ``all``) the daemon also subscribes to
-``fleet/*/robot/*/pose`` and keeps, for every robot of another fleet (every fleet, or the listed
-ones), its latest valid pose; every tick those robots become obstacle points: their centre and
-``site.footprint_points`` points on a circle of ``site.footprint_radius`` around it. Poses older
+``fleet/*/robot/*/pose`` (a list: each listed team's ``fleet/<team>/robot/*/pose``) and keeps,
+for every robot of another fleet (every fleet, or the listed ones), its latest valid pose;
+every tick those robots become obstacle points: their centre and ``site.footprint_points``
+points on a circle of ``site.footprint_radius`` around it. Poses older
 than ``site.max_age_ms`` are forgotten. Payloads are parsed as strictly as the fleet's own
 (:class:`~fleetd.runtime.keys.PoseMsg`); bad ones are counted and dropped.
 """
@@ -14,9 +15,11 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
+import zenoh
 from numpy.typing import NDArray
 
 from fleetd.config import FleetConfig
@@ -27,6 +30,11 @@ POSE_WILDCARD = "fleet/*/robot/*/pose"
 """Every fleet's poses."""
 MAX_OTHER_ROBOTS = 256
 """Most robots of other teams tracked (a flood of made-up ids cannot grow the table further)."""
+OTHER_TEAMS_RING = 1024
+"""Samples of the other teams' poses held between two ticks per subscription (the newest; a
+flood drops the oldest)."""
+DRAIN_PER_TICK = 256
+"""Most samples taken from each subscription per tick (a flood costs a tick a bounded time)."""
 
 
 class OtherTeams:
@@ -52,6 +60,19 @@ class OtherTeams:
         self.dropped = 0
         """Samples of other teams that did not parse (or went over the table's size)."""
 
+    def keys(self) -> list[str]:
+        """The keys the daemon subscribes to for the other teams' poses.
+
+        ``fleet/*/robot/*/pose`` for ``all``, else each listed team's
+        ``fleet/<team>/robot/*/pose`` (so that a site's access rules can grant a daemon exactly
+        the teams it watches, ``tools/secure_zenoh.py``); none when off.
+        """
+        if not self.enabled:
+            return []
+        if self.watch is None:
+            return [POSE_WILDCARD]
+        return [K.Keys(t).robot_wildcard("pose") for t in sorted(self.watch) if t != self.fleet]
+
     def offer(self, key: str, payload: bytes) -> bool:
         """Store one sample of ``fleet/<team>/robot/<id>/pose``; False when not kept."""
         parts = key.split("/")
@@ -72,6 +93,22 @@ class OtherTeams:
                 return False
             self._latest[(team, rid)] = (msg.x, msg.y, msg.theta, self.clock())
         return True
+
+    def drain(self, receivers: Sequence[Any], limit: int = DRAIN_PER_TICK) -> int:
+        """Offer what each subscription's ring channel holds (at most ``limit`` each).
+
+        The daemon calls it at every tick, so a pose counts as received at the tick after it
+        arrived (at most one period later [s]). Returns how many samples were kept.
+        """
+        kept = 0
+        for rx in receivers:
+            for _ in range(limit):
+                sample = rx.try_recv()
+                if sample is None:
+                    break
+                if sample.kind == zenoh.SampleKind.PUT:
+                    kept += self.offer(str(sample.key_expr), sample.payload.to_bytes())
+        return kept
 
     def points(self, now: float | None = None) -> NDArray[np.float64]:
         """Obstacle points ``(k, 2)`` [m] of every fresh robot of the other teams."""
