@@ -38,7 +38,19 @@ SQUARE4 = ROOT / "config" / "square4.yaml"
 # HYPOTHESIS_PROFILE=explore draws new ones.
 settings.register_profile("ci", derandomize=True)
 settings.register_profile("explore", derandomize=False)
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+HYPOTHESIS_PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "ci")
+settings.load_profile(HYPOTHESIS_PROFILE)
+
+
+def examples(explore: int, ci: int) -> int:
+    """``max_examples`` of a costly property test: ``ci`` in ``make test``, else ``explore``.
+
+    A test's own ``@settings(max_examples=...)`` wins over the profile, so a property whose
+    examples are expensive (a real fleet, a solver) states both numbers: the fixed examples of
+    the ``ci`` profile keep ``make test`` short, ``make test-slow`` (the ``explore`` profile)
+    draws the full number of new ones.
+    """
+    return explore if HYPOTHESIS_PROFILE == "explore" else ci
 
 
 def wait_for(

@@ -15,6 +15,7 @@ from fleetd.config import load_config, parse_config
 from fleetd.errors import MessageError
 from fleetd.runtime.daemon import GoalGate
 from fleetd.runtime.inputs import FleetInputs
+from tests.conftest import examples
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = load_config(ROOT / "config" / "square4.yaml")
@@ -192,7 +193,7 @@ _payloads = st.one_of(
 )
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300, 100), deadline=None)
 @given(leaf=st.sampled_from(["pose", "wheels", "obstacles", "state"]), payload=_payloads)
 def test_random_payloads_never_raise_or_move(leaf: str, payload: bytes) -> None:
     """Random bytes and hostile JSON on driver keys: dropped or stored, never raise or NaN."""
@@ -206,7 +207,7 @@ def test_random_payloads_never_raise_or_move(leaf: str, payload: bytes) -> None:
     assert np.isfinite(snap.obstacles).all()
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300, 100), deadline=None)
 @given(payload=_payloads)
 def test_random_goals_raise_only_message_errors(payload: bytes) -> None:
     """Any goal payload either parses to finite poses inside the workspace or is a MessageError."""

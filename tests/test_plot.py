@@ -113,16 +113,25 @@ def test_series_recomputes_offset_points_and_heading_error(tmp_path):
     assert s.stages[0] == "S1" and s.stages[-1] == "ARRIVED"
 
 
-def test_ticks_with_a_missing_robot_are_skipped(tmp_path):
-    """A daemon record's first ticks (HOLD, a driver not seen: null poses) are left out."""
-    rec = synthetic_record(tmp_path / "run.jsonl")
+def record_with_a_missing_robot(path: Path) -> Path:
+    """:func:`synthetic_record` with a daemon's first tick before it: HOLD, null poses."""
+    rec = synthetic_record(path)
     lines = rec.read_text().splitlines()
     n = len(load_config(PENTAGON6).robots)
     hold = {"t": -0.1, "stage": "HOLD", "poses": [[None, None, None]] * n, "goal": None}
     rec.write_text("\n".join([lines[0], json.dumps(hold), *lines[1:]]) + "\n")
+    return rec
+
+
+def test_ticks_with_a_missing_robot_are_skipped(tmp_path):
+    """A daemon record's first ticks (HOLD, a driver not seen: null poses) are left out.
+
+    That such a record is also drawn (the four figures) is checked by
+    test_cli_plot_writes_the_files, which plots this record (one rendering for both).
+    """
+    rec = record_with_a_missing_robot(tmp_path / "run.jsonl")
     s = load_series(rec)
     assert len(s.t) == 400 and np.isfinite(s.points).all()
-    assert [f.name for f in plot_records([rec], tmp_path / "out")] == list(FIGURES)
 
 
 def test_bad_records_are_clean_errors(tmp_path):
@@ -144,8 +153,12 @@ def test_bad_records_are_clean_errors(tmp_path):
 
 
 def test_cli_plot_writes_the_files(tmp_path):
-    """The CLI `fleetd plot RECORD --out DIR` prints and writes the figures."""
-    rec = synthetic_record(tmp_path / "run.jsonl")
+    """The CLI `fleetd plot RECORD --out DIR` prints and writes the figures.
+
+    The record starts with a tick whose poses are null (a driver not seen yet), as a daemon's
+    does: it is skipped and the four figures are drawn.
+    """
+    rec = record_with_a_missing_robot(tmp_path / "run.jsonl")
     out = tmp_path / "figs"
     proc = subprocess.run(
         [sys.executable, "-m", "fleetd", "plot", str(rec), "--out", str(out)],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import subprocess
@@ -203,6 +204,21 @@ def check_target(cfg: FleetConfig, goal: Any, case: str, t_ref: float) -> SimRes
     return r
 
 
+@functools.cache
+def paper_run(fleet: str) -> SimResult:
+    """The paper's method (prediction: none) on ideal data, run once per module and fleet.
+
+    ``"experiment"``: square4 to :data:`EXPERIMENT_GOAL`; ``"random"``: ``random_fleet(5, 8)``.
+    The simulation is deterministic, so the four cases of a targets test share one reference
+    run (the result is only read).
+    """
+    if fleet == "experiment":
+        cfg, goal = load_config(SQUARE4), EXPERIMENT_GOAL
+    else:
+        cfg, goal = random_fleet(5, 8)
+    return simulate(cfg, goal, duration=90.0, prediction="none")
+
+
 @pytest.mark.parametrize("case", list(TARGETS))
 def test_targets_on_the_experiment(case):
     """The experiment (square4 to 12, -4, 90 deg): each target held, arrival within 5 %.
@@ -211,7 +227,7 @@ def test_targets_on_the_experiment(case):
     the error the prediction must beat.
     """
     cfg = load_config(SQUARE4)
-    paper = simulate(cfg, EXPERIMENT_GOAL, duration=90.0, prediction="none")
+    paper = paper_run("experiment")
     assert paper.arrived and paper.t_arrive is not None
     r = check_target(cfg, EXPERIMENT_GOAL, case, paper.t_arrive)
     if case != "latency 100, noise 0.034":
@@ -224,7 +240,7 @@ def test_targets_on_the_experiment(case):
 def test_targets_on_a_random_fleet(case):
     """An 8-robot fleet not in the repo: each target held, arrival within 5 % of the paper's."""
     cfg, goal = random_fleet(5, 8)
-    paper = simulate(cfg, goal, duration=90.0, prediction="none")
+    paper = paper_run("random")
     assert paper.arrived and paper.t_arrive is not None
     check_target(cfg, goal, case, paper.t_arrive)
 

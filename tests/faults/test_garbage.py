@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from fleetd.errors import MessageError
 from fleetd.runtime import keys as K
-from tests.conftest import wait_for, zenoh_cli
+from tests.conftest import examples, wait_for, zenoh_cli
 from tests.faults.conftest import RUN_S, Fleet, is_zero
 
 UNKNOWN_IDS = ["r9", "ghost", "R1", "r1x", "fleetd", "r_0"]
@@ -364,7 +364,7 @@ def test_hostile_payloads_on_every_key_never_crash_or_move_and_are_counted(
     )
     count = [0]
 
-    @settings(max_examples=250, deadline=None, database=None,
+    @settings(max_examples=examples(250, 100), deadline=None, database=None,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
     @given(st.one_of(robot_keys, operator, other))
     def check(case: tuple[Any, ...]) -> None:
