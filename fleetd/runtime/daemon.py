@@ -776,10 +776,11 @@ class Daemon:
                 goal["waypoints"] = [_pose_dict(p) for p in self._goal]
         heading = v.get("heading")
         herr = v.get("heading_error")
-        with self._lock:
-            last_rejected = None if self._last_rejected is None else dict(self._last_rejected)
         self.counters["record_errors"] = self.sinks.errors
         self.counters["obstacle_points_thinned"] = self.inputs.thinned
+        with self._lock:  # one snapshot: a goal rejected meanwhile is in both or in neither
+            last_rejected = None if self._last_rejected is None else dict(self._last_rejected)
+            counters = dict(self.counters)
         loop = self.timer.stats()
         loop["step_us_p50"] = percentile(self._step_us, 50)
         loop["step_us_p99"] = percentile(self._step_us, 99)
@@ -809,7 +810,7 @@ class Daemon:
                 "robots": self.inputs.robots_status(),
                 "dropped_unknown_robot": self.inputs.unknown_status(),
                 "last_rejected": last_rejected,
-                "counters": dict(self.counters),
+                "counters": counters,
                 "solved": v.get("solved"),
                 "solver_status": v.get("status"),
                 "stalled_s": v.get("stalled_s"),
