@@ -1,7 +1,9 @@
 """The fleet as users run it: router, daemon and four fake drivers as processes.
 
 Over loopback Zenoh; goals and status through the real ``zenoh`` CLI; deadman; clean SIGINT
-shutdown; e-stop with the daemon down.
+shutdown; e-stop with the daemon down. One fleet serves the whole story (a fleet start is the
+expensive part): a goal to ARRIVED, the daemon stopped with SIGINT and started again, a daemon
+killed mid-motion (deadman, e-stop without it), then every process stopped with SIGINT.
 """
 
 from __future__ import annotations
@@ -23,6 +25,14 @@ IDS = ["r1", "r2", "r3", "r4"]
 SHORT_GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a quick run
 
 
+def op_status(op: zenoh.Session) -> dict[str, Any] | None:
+    """The status from the test's own session (the waits poll this: no process per poll)."""
+    for reply in op.get("fleet/demo/status", timeout=2.0):
+        if reply.ok is not None:
+            return dict(json.loads(reply.ok.payload.to_bytes()))
+    return None
+
+
 def cli_status(port: int) -> dict[str, Any] | None:
     """``zenoh get -s fleet/demo/status --decoder text``, parsed (None when nothing answered)."""
     res = zenoh_cli(port, "get", "-s", "fleet/demo/status", "--decoder", "text")
@@ -31,79 +41,37 @@ def cli_status(port: int) -> dict[str, Any] | None:
     return json.loads(lines[-1]) if lines else None
 
 
-def start_fleet(procs: Procs, config: Path, port: int, tmp: Path) -> dict[str, Any]:
-    procs.router(port)
-    for rid in IDS:
-        procs.driver(config, rid, "--record", str(tmp / f"driver-{rid}.jsonl"))
-    procs.daemon(config, "--record", str(tmp / "record.jsonl"))
-    return wait_for(
-        lambda: (st := cli_status(port)) and st.get("stage") == "IDLE" and st,
+def wait_idle(op: zenoh.Session, port: int) -> dict[str, Any]:
+    """Wait for IDLE with every robot fresh; returns the status as ``zenoh get`` shows it."""
+    wait_for(
+        lambda: (st := op_status(op)) and st.get("stage") == "IDLE",
         40.0,
-        interval=0.3,
+        interval=0.1,
         what="the daemon's status IDLE with every robot fresh",
     )
+    st = cli_status(port)
+    assert st is not None and st["stage"] == "IDLE", st
+    return st
 
 
-def test_goal_from_zenoh_cli_reaches_arrived_then_sigint_stops_all(
+def test_goal_arrival_sigint_deadman_and_estop_without_daemon(
     procs: Procs, write_config: Any, tmp_path: Path
 ) -> None:
-    """A goal put with the zenoh CLI -> ARRIVED (seen with zenoh get); SIGINT stops everything."""
+    """The fleet's life as processes, on one router and four drivers.
+
+    1. A goal put with the zenoh CLI -> ARRIVED (seen with zenoh get); SIGINT: the daemon exits
+       0 within 2 s, with zero commands.
+    2. The daemon started again; killed (-9) mid-motion -> every deadman zeroes its wheels
+       (from the drivers' own records); an e-stop put with the CLI still stops every driver.
+    3. SIGINT: every driver and the router exit 0 within 2 s.
+    """
     port = free_port()
     cfg = write_config(port)
-    st = start_fleet(procs, cfg, port, tmp_path)
-    assert set(st["robots"]) == set(IDS) and all(r["alive"] for r in st["robots"].values())
-
-    put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(SHORT_GOAL))
-    assert put.returncode == 0, put.stderr
-    seen: set[str] = set()
-
-    def arrived() -> dict[str, Any] | None:
-        s = cli_status(port)
-        if s:
-            seen.add(s["stage"])
-        return s if s and s["stage"] == "ARRIVED" else None
-
-    final = wait_for(arrived, 60.0, interval=0.5, what="ARRIVED")
-    assert final["goal"] == SHORT_GOAL
-    assert final["distance_to_goal"] <= 0.05 + 1e-9
-    assert abs(final["heading_deg"]) <= 2.0
-    assert final["formation_error_max"] < 0.05
-    assert seen & {"S1", "S2"}
-
-    # SIGINT: every process exits 0 within 2 s, the daemon first (it sends zero commands)
-    daemon = next(p for p in procs.procs if p.name == "daemon")
-    t0 = time.monotonic()
-    assert daemon.stop(signal.SIGINT, timeout=10.0) == 0, daemon.output()[-2000:]
-    assert time.monotonic() - t0 < 2.0
-    for p in procs.procs:
-        if p.name.startswith("driver"):
-            p.popen.send_signal(signal.SIGINT)
-    t0 = time.monotonic()
-    for p in procs.procs:
-        if p.name.startswith("driver"):
-            assert p.wait(timeout=10.0) == 0, p.output()[-2000:]
-    assert time.monotonic() - t0 < 2.0
-    router = next(p for p in procs.procs if p.name == "router")
-    assert router.stop(timeout=10.0) == 0
-    assert "BLAS pinned to 1 thread" in daemon.output()
-
-    rec = read_record(tmp_path / "record.jsonl")
-    stages = [t["stage"] for t in rec.ticks]
-    assert "S2" in stages and "ARRIVED" in stages
-    assert rec.ticks[-1]["stage"] == "ARRIVED"
+    procs.router(port)
+    recs = {rid: tmp_path / f"driver-{rid}.jsonl" for rid in IDS}
     for rid in IDS:
-        lines = read_lines(tmp_path / f"driver-{rid}.jsonl")
-        assert lines, rid
-        assert lines[-1]["applied"] == [0.0, 0.0], (rid, lines[-1])
-
-
-def test_deadman_when_daemon_is_killed_and_estop_without_daemon(
-    procs: Procs, write_config: Any, tmp_path: Path
-) -> None:
-    """Daemon killed (-9) mid-motion -> every deadman zeroes its wheels; e-stop still works."""
-    port = free_port()
-    cfg = write_config(port)
-    start_fleet(procs, cfg, port, tmp_path)
+        procs.driver(cfg, rid, "--record", str(recs[rid]))
+    daemon = procs.daemon(cfg, "--record", str(tmp_path / "record.jsonl"))
     keys = K.Keys("demo")
     wheels: dict[str, tuple[float, float, float]] = {}
     states: dict[str, K.DriverStateMsg] = {}
@@ -123,13 +91,53 @@ def test_deadman_when_daemon_is_killed_and_estop_without_daemon(
             s.declare_subscriber(keys.robot_wildcard("wheels"), on_wheels),
             s.declare_subscriber(keys.robot_wildcard("state"), on_state),
         ]
+
+        # 1. a goal from the zenoh CLI to ARRIVED, then SIGINT to the daemon
+        st = wait_idle(s, port)
+        assert set(st["robots"]) == set(IDS) and all(r["alive"] for r in st["robots"].values())
+        put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(SHORT_GOAL))
+        assert put.returncode == 0, put.stderr
+        seen: set[str] = set()
+
+        def arrived() -> bool:
+            st = op_status(s)
+            if st:
+                seen.add(st["stage"])
+            return bool(st and st["stage"] == "ARRIVED")
+
+        wait_for(arrived, 60.0, interval=0.1, what="ARRIVED")
+        final = cli_status(port)  # what an operator sees with zenoh get
+        assert final is not None and final["stage"] == "ARRIVED", final
+        assert final["goal"] == SHORT_GOAL
+        assert final["distance_to_goal"] <= 0.05 + 1e-9
+        assert abs(final["heading_deg"]) <= 2.0
+        assert final["formation_error_max"] < 0.05
+        assert seen & {"S1", "S2"}
+
+        t0 = time.monotonic()
+        assert daemon.stop(signal.SIGINT, timeout=10.0) == 0, daemon.output()[-2000:]
+        assert time.monotonic() - t0 < 2.0
+        assert "BLAS pinned to 1 thread" in daemon.output()
+        rec = read_record(tmp_path / "record.jsonl")
+        stages = [t["stage"] for t in rec.ticks]
+        assert "S2" in stages and "ARRIVED" in stages
+        assert rec.ticks[-1]["stage"] == "ARRIVED"
+        for rid in IDS:
+            lines = read_lines(recs[rid])
+            assert lines, rid
+            assert lines[-1]["applied"] == [0.0, 0.0], (rid, lines[-1])
+
+        # 2. the daemon again; killed -9 mid-motion: deadman, then e-stop without a daemon
+        daemon = procs.daemon(cfg)
+        wait_idle(s, port)
         s.put(keys.goal, json.dumps({"x": 8.0, "y": -2.0, "theta_deg": 0.0}))
+        t_goal = time.monotonic()
 
         def moving() -> bool:
-            return len(wheels) == 4 and any(abs(w[1]) + abs(w[2]) > 0.5 for w in wheels.values())
+            fresh = [w for w in wheels.values() if w[0] > t_goal]
+            return len(fresh) == 4 and any(abs(w[1]) + abs(w[2]) > 0.5 for w in fresh)
 
         wait_for(moving, 20.0, what="the wheels turning")
-        daemon = next(p for p in procs.procs if p.name == "daemon")
         t_kill = time.monotonic()
         t_kill_wall = time.time()
         daemon.popen.send_signal(signal.SIGKILL)
@@ -145,9 +153,9 @@ def test_deadman_when_daemon_is_killed_and_estop_without_daemon(
         # plus a driver tick; the bound here is generous (a loaded 2-core machine), the figure
         # is printed (pytest -s) for the report
         for rid in IDS:
-            lines = read_lines(tmp_path / f"driver-{rid}.jsonl")
+            lines = read_lines(recs[rid])
             moving_lines = [ln for ln in lines if ln["applied"] != [0.0, 0.0]]
-            assert moving_lines, rid
+            assert moving_lines and moving_lines[-1]["t"] > t_kill_wall - 1.0, rid
             stop = next(ln for ln in lines if ln["deadman"] and ln["t"] > moving_lines[-1]["t"])
             assert stop["applied"] == [0.0, 0.0]
             delay = stop["t"] - t_kill_wall
@@ -166,3 +174,14 @@ def test_deadman_when_daemon_is_killed_and_estop_without_daemon(
             sub.undeclare()
     finally:
         s.close()
+
+    # 3. SIGINT: every driver exits 0 within 2 s, then the router
+    drivers = [p for p in procs.procs if p.name.startswith("driver")]
+    for p in drivers:
+        p.popen.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
+    for p in drivers:
+        assert p.wait(timeout=10.0) == 0, p.output()[-2000:]
+    assert time.monotonic() - t0 < 2.0
+    router = next(p for p in procs.procs if p.name == "router")
+    assert router.stop(timeout=10.0) == 0
