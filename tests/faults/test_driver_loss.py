@@ -1,15 +1,21 @@
-"""A driver killed mid-motion: the fleet holds at once, and goes on when the driver is back.
+"""A driver lost mid-motion: the fleet holds at once, and goes on when the driver is back.
 
-Real processes on loopback (router, daemon, four fake drivers); what the robots did is read from
-the drivers' own records.
+Real processes on loopback (router, daemon, fake drivers); what the robots did is read from
+the drivers' own records. One fleet serves the module (a fleet start is the expensive part):
+robot r3's driver is a process (killed -9 and started again), robot r2's runs in the test
+process (its backend takes an injected drive fault). Each test starts from a fleet at rest with
+every robot healthy, whatever the other test left.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Iterator
+
+import pytest
 
 from fleetd.runtime import keys as K
+from tests.conftest import Procs
 from tests.faults.conftest import (
     RUN_S,
     SHORT_GOAL,
@@ -20,31 +26,63 @@ from tests.faults.conftest import (
     is_zero,
 )
 
-VICTIM = "r2"
+KILLED = "r3"
+"""The robot whose driver process is killed."""
+FAULTED = "r2"
+"""The robot whose (in-process) driver's backend takes a drive fault."""
+FAULT_GOAL = {"x": 6.0, "y": -2.0, "theta_deg": 0.0}
+"""The drive-fault test's goal: 2 m on from :data:`SHORT_GOAL`, 4 m from the start."""
 STOP_WITHIN_S = 0.3
 """Issue 7: the others are at zero within 300 ms of the kill (``pose_timeout_ms`` 200 ms, or the
 liveliness token's loss, plus a daemon tick and a driver tick) [s]."""
 
 
-def test_kill_driver_mid_s2_holds_then_restart_reforms_and_arrives(
-    make_fleet: Callable[..., Fleet],
-) -> None:
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
+    """One started fleet for the module, robot :data:`FAULTED`'s driver in this process."""
+    folder = tmp_path_factory.mktemp("driver-loss")
+    fl = Fleet(procs=Procs(folder=folder), folder=folder)
+    try:
+        fl.start(local=(FAULTED,))
+        yield fl
+    finally:
+        fl.close()
+
+
+def reforms(fleet: Fleet) -> int:
+    """How often the daemon's log says it re-forms (S1) so far."""
+    assert fleet.daemon is not None
+    return fleet.daemon.output().count("re-forming (S1)")
+
+
+def at_rest(fleet: Fleet) -> None:
+    """Wait until the fleet is at rest (IDLE or ARRIVED) with every robot healthy."""
+    fleet.wait_status(
+        lambda st: st["stage"] in ("IDLE", "ARRIVED")
+        and all(r["healthy"] for r in st["robots"].values()),
+        RUN_S,
+        "the fleet at rest with every robot healthy",
+    )
+
+
+def test_kill_driver_mid_s2_holds_then_restart_reforms_and_arrives(fleet: Fleet) -> None:
     """A driver killed (-9) in S2 -> the others at zero within 300 ms; restarted -> S1, ARRIVED."""
-    fleet = make_fleet()
-    fleet.start()
+    victim = KILLED
+    at_rest(fleet)
+    reformed0 = reforms(fleet)
     fleet.put(fleet.keys.goal, K.encode(SHORT_GOAL))
     fleet.wait_stage("S2", RUN_S)
     fleet.wait_all_moving(20.0)
-    t_kill = fleet.kill(fleet.drivers[VICTIM])
+    t_kill = fleet.kill(fleet.drivers[victim])
 
     held = fleet.wait_status(
-        lambda st: st["stage"] == "HOLD" and VICTIM in st["reason"], 10.0, "HOLD naming r2"
+        lambda st: st["stage"] == "HOLD" and victim in st["reason"], 10.0, f"HOLD naming {victim}"
     )
     assert held["goal"]["x"] == SHORT_GOAL["x"], held["goal"]
     time.sleep(1.5)  # the fleet must stay put while the robot is away
     assert fleet.status()["stage"] == "HOLD"  # type: ignore[index]
 
-    others = [r for r in fleet.cfg.robot_ids() if r != VICTIM]
+    others = [r for r in fleet.cfg.robot_ids() if r != victim]
     t_restart = time.time()
     for rid in others:
         ticks = [ln for ln in fleet.driver_lines(rid) if ln["event"] == "tick"]
@@ -59,39 +97,38 @@ def test_kill_driver_mid_s2_holds_then_restart_reforms_and_arrives(
         assert after[-1]["t"] - after[first_zero]["t"] > 1.0, rid
 
     # restart it where it stopped (the fake starts at its config's start pose)
-    where = fleet.last_true_pose(VICTIM)
-    cfg2 = fleet.config_with_start(VICTIM, where, f"restart-{VICTIM}.yaml")
+    where = fleet.last_true_pose(victim)
+    cfg2 = fleet.config_with_start(victim, where, f"restart-{victim}.yaml")
     t_restart = time.time()
-    fleet.start_driver(VICTIM, cfg2)
+    fleet.start_driver(victim, cfg2)
     fleet.wait_stage("ARRIVED", RUN_S)
     time.sleep(0.3)  # a few more record lines at rest
 
     ticks = assert_reformed(fleet, t_restart)
     first_move = next(k for k, t in enumerate(ticks) if t["stage"] != "HOLD")
     recovering = [t["reason"] for t in ticks[:first_move] if "recovering" in t["reason"]]
-    assert recovering and VICTIM in recovering[0]
-    assert "re-forming (S1)" in fleet.daemon.output()  # type: ignore[union-attr]
+    assert recovering and victim in recovering[0]
+    assert reforms(fleet) > reformed0
     assert_arrived(fleet, SHORT_GOAL, after=t_restart)
     assert all(fleet.alive().values()), fleet.logs()
 
 
-def test_drive_fault_on_one_robot_holds_the_fleet_then_resume_arrives(
-    make_fleet: Callable[..., Fleet],
-) -> None:
+def test_drive_fault_on_one_robot_holds_the_fleet_then_resume_arrives(fleet: Fleet) -> None:
     """A latched drive fault on one robot in S2 -> all at zero, HOLD naming it; resume: ARRIVED."""
-    fleet = make_fleet()
-    fleet.start(local=(VICTIM,))
-    fleet.put(fleet.keys.goal, K.encode(SHORT_GOAL))
+    victim = FAULTED
+    at_rest(fleet)
+    reformed0 = reforms(fleet)
+    fleet.put(fleet.keys.goal, K.encode(FAULT_GOAL))
     fleet.wait_stage("S2", RUN_S)
     fleet.wait_all_moving(20.0)
     t_fault = time.time()
-    fleet.local[VICTIM].backend.inject_fault("injected drive fault")
+    fleet.local[victim].backend.inject_fault("injected drive fault")
 
     held = fleet.wait_status(
-        lambda st: st["stage"] == "HOLD" and VICTIM in st["reason"], 10.0, "HOLD naming r2"
+        lambda st: st["stage"] == "HOLD" and victim in st["reason"], 10.0, f"HOLD naming {victim}"
     )
     assert "injected drive fault" in held["reason"], held["reason"]
-    assert held["robots"][VICTIM]["healthy"] is False
+    assert held["robots"][victim]["healthy"] is False
     time.sleep(1.0)
     t_resume = time.time()
     for rid in fleet.cfg.robot_ids():
@@ -108,5 +145,5 @@ def test_drive_fault_on_one_robot_holds_the_fleet_then_resume_arrives(
     fleet.wait_stage("ARRIVED", RUN_S)
     time.sleep(0.3)
     assert_reformed(fleet, t_resume, hold_reason="drive fault")
-    assert "re-forming (S1)" in fleet.daemon.output()  # type: ignore[union-attr]
-    assert_arrived(fleet, SHORT_GOAL, after=t_resume)
+    assert reforms(fleet) > reformed0
+    assert_arrived(fleet, FAULT_GOAL, after=t_resume)
