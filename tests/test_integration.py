@@ -41,6 +41,23 @@ def cli_status(port: int) -> dict[str, Any] | None:
     return json.loads(lines[-1]) if lines else None
 
 
+def start_fleet(procs: Procs, config: Path, port: int, tmp: Path) -> dict[str, Any]:
+    """Router, four fake drivers and the daemon (records in ``tmp``); waits for IDLE.
+
+    Used by other modules' process tests (tests/test_daemon_prediction.py).
+    """
+    procs.router(port)
+    for rid in IDS:
+        procs.driver(config, rid, "--record", str(tmp / f"driver-{rid}.jsonl"))
+    procs.daemon(config, "--record", str(tmp / "record.jsonl"))
+    return wait_for(
+        lambda: (st := cli_status(port)) and st.get("stage") == "IDLE" and st,
+        40.0,
+        interval=0.3,
+        what="the daemon's status IDLE with every robot fresh",
+    )
+
+
 def wait_idle(op: zenoh.Session, port: int) -> dict[str, Any]:
     """Wait for IDLE with every robot fresh; returns the status as ``zenoh get`` shows it."""
     wait_for(
