@@ -284,6 +284,60 @@ def zenoh_cli(port: int, *args: str, timeout: float = 20.0) -> subprocess.Comple
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=child_env())
 
 
+def cli_status(port: int, key: str = "fleet/demo/status") -> dict[str, Any] | None:
+    """``zenoh get -s KEY --decoder text`` with the real CLI, parsed (None: nothing answered)."""
+    res = zenoh_cli(port, "get", "-s", key, "--decoder", "text")
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("{")]
+    return dict(json.loads(lines[-1])) if lines else None
+
+
+def query_status(
+    session: zenoh.Session, key: str = "fleet/demo/status", timeout: float = 2.0
+) -> dict[str, Any] | None:
+    """The daemon's status through ``session`` (what ``zenoh get`` does, without a process)."""
+    for reply in session.get(key, timeout=timeout):
+        if reply.ok is not None:
+            return dict(json.loads(reply.ok.payload.to_bytes()))
+    return None
+
+
+def wait_stage_cli(
+    session: zenoh.Session,
+    port: int,
+    stage: str,
+    timeout: float,
+    alive: Callable[[], None] | None = None,
+    key: str = "fleet/demo/status",
+) -> dict[str, Any]:
+    """Wait for a lasting ``stage`` (IDLE, ARRIVED), then return the status the CLI shows.
+
+    The wait polls through ``session`` (a ``zenoh`` process per poll would take a core's share
+    from the fleet under test); the real CLI then reads the status, as an operator would (again
+    if a get on a loaded machine answers nothing in time).
+    ``alive`` is called at each poll (e.g. to fail at once when a process exited).
+    """
+
+    def reached() -> bool:
+        if alive is not None:
+            alive()
+        st = query_status(session, key)
+        return bool(st and st.get("stage") == stage)
+
+    wait_for(reached, timeout, interval=0.1, what=f"the daemon's status {stage}")
+    seen: list[Any] = []
+
+    def cli_shows() -> dict[str, Any] | None:
+        st = cli_status(port, key)
+        seen.append(None if st is None else st.get("stage"))
+        return st if st is not None and st.get("stage") == stage else None
+
+    shown: dict[str, Any] = wait_for(
+        cli_shows, 30.0, interval=0.2, what=f"zenoh get showing {stage} (it showed {seen})"
+    )
+    return shown
+
+
 def read_lines(path: Path) -> list[dict[str, Any]]:
     """Read a driver record (JSON lines); a torn line (the writer was killed) is skipped."""
     if not path.exists():

@@ -14,20 +14,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import zenoh
 
-from tests.conftest import Procs, read_lines, wait_for, zenoh_cli
-from tests.zenoh_util import free_port
+from tests.conftest import Procs, query_status, read_lines, wait_stage_cli, zenoh_cli
+from tests.zenoh_util import client_conf, free_port
 
 BACKENDS = {"r1": ["--backend", "can", "--simulate"], "r2": ["--backend", "serial", "--simulate"]}
 SHORT_GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}
 DEMO_GOAL = {"x": 12.0, "y": -4.0, "theta_deg": 90.0}  # the paper's experiment (config comment)
-
-
-def cli_status(port: int) -> dict[str, Any] | None:
-    res = zenoh_cli(port, "get", "-s", "fleet/demo/status", "--decoder", "text")
-    assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("{")]
-    return json.loads(lines[-1]) if lines else None
 
 
 def run_to_goal(
@@ -39,32 +33,24 @@ def run_to_goal(
     for rid in ("r1", "r2", "r3", "r4"):
         procs.driver(cfg, rid, *BACKENDS.get(rid, []), "--record", str(tmp / f"{rid}.jsonl"))
     procs.daemon(cfg)
-    wait_for(
-        lambda: (st := cli_status(port)) and st.get("stage") == "IDLE" and st,
-        60.0,
-        interval=0.3,
-        what="the daemon's status IDLE with every robot fresh",
-    )
-    put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(goal))
-    assert put.returncode == 0, put.stderr
 
-    last: list[dict[str, Any]] = []
-
-    def arrived() -> dict[str, Any] | None:
+    def alive() -> None:
         for p in procs.procs:
             assert p.alive(), f"{p.name} exited:\n{p.output()[-3000:]}"
-        s = cli_status(port)
-        if s:
-            last[:] = [s]
-        return s if s and s["stage"] == "ARRIVED" else None
 
+    op = zenoh.open(client_conf(port))
     try:
-        final = wait_for(arrived, timeout, interval=0.5, what="ARRIVED")
+        wait_stage_cli(op, port, "IDLE", 60.0, alive)
+        put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(goal))
+        assert put.returncode == 0, put.stderr
+        final = wait_stage_cli(op, port, "ARRIVED", timeout, alive)
     except BaseException:
-        print("last status:", json.dumps(last[-1] if last else None))
+        print("last status:", json.dumps(query_status(op)))
         for p in procs.procs:
             print(f"--- {p.name}\n{p.output()[-1500:]}")
         raise
+    finally:
+        op.close()
     for p in reversed(procs.procs):
         p.popen.send_signal(signal.SIGINT)
     for p in procs.procs:  # one SIGINT each: wait, do not signal again

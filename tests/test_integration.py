@@ -18,27 +18,19 @@ import zenoh
 
 from fleetd.runtime import keys as K
 from fleetd.runtime.record import read_record
-from tests.conftest import Procs, read_lines, wait_for, zenoh_cli
+from tests.conftest import (
+    Procs,
+    cli_status,
+    query_status,
+    read_lines,
+    wait_for,
+    wait_stage_cli,
+    zenoh_cli,
+)
 from tests.zenoh_util import client_conf, free_port
 
 IDS = ["r1", "r2", "r3", "r4"]
 SHORT_GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a quick run
-
-
-def op_status(op: zenoh.Session) -> dict[str, Any] | None:
-    """The status from the test's own session (the waits poll this: no process per poll)."""
-    for reply in op.get("fleet/demo/status", timeout=2.0):
-        if reply.ok is not None:
-            return dict(json.loads(reply.ok.payload.to_bytes()))
-    return None
-
-
-def cli_status(port: int) -> dict[str, Any] | None:
-    """``zenoh get -s fleet/demo/status --decoder text``, parsed (None when nothing answered)."""
-    res = zenoh_cli(port, "get", "-s", "fleet/demo/status", "--decoder", "text")
-    assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("{")]
-    return json.loads(lines[-1]) if lines else None
 
 
 def start_fleet(procs: Procs, config: Path, port: int, tmp: Path) -> dict[str, Any]:
@@ -56,19 +48,6 @@ def start_fleet(procs: Procs, config: Path, port: int, tmp: Path) -> dict[str, A
         interval=0.3,
         what="the daemon's status IDLE with every robot fresh",
     )
-
-
-def wait_idle(op: zenoh.Session, port: int) -> dict[str, Any]:
-    """Wait for IDLE with every robot fresh; returns the status as ``zenoh get`` shows it."""
-    wait_for(
-        lambda: (st := op_status(op)) and st.get("stage") == "IDLE",
-        40.0,
-        interval=0.1,
-        what="the daemon's status IDLE with every robot fresh",
-    )
-    st = cli_status(port)
-    assert st is not None and st["stage"] == "IDLE", st
-    return st
 
 
 def test_goal_arrival_sigint_deadman_and_estop_without_daemon(
@@ -110,21 +89,20 @@ def test_goal_arrival_sigint_deadman_and_estop_without_daemon(
         ]
 
         # 1. a goal from the zenoh CLI to ARRIVED, then SIGINT to the daemon
-        st = wait_idle(s, port)
+        st = wait_stage_cli(s, port, "IDLE", 40.0)
         assert set(st["robots"]) == set(IDS) and all(r["alive"] for r in st["robots"].values())
         put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(SHORT_GOAL))
         assert put.returncode == 0, put.stderr
         seen: set[str] = set()
 
         def arrived() -> bool:
-            st = op_status(s)
+            st = query_status(s)
             if st:
                 seen.add(st["stage"])
             return bool(st and st["stage"] == "ARRIVED")
 
         wait_for(arrived, 60.0, interval=0.1, what="ARRIVED")
-        final = cli_status(port)  # what an operator sees with zenoh get
-        assert final is not None and final["stage"] == "ARRIVED", final
+        final = wait_stage_cli(s, port, "ARRIVED", 10.0)  # what an operator sees with zenoh get
         assert final["goal"] == SHORT_GOAL
         assert final["distance_to_goal"] <= 0.05 + 1e-9
         assert abs(final["heading_deg"]) <= 2.0
@@ -146,7 +124,7 @@ def test_goal_arrival_sigint_deadman_and_estop_without_daemon(
 
         # 2. the daemon again; killed -9 mid-motion: deadman, then e-stop without a daemon
         daemon = procs.daemon(cfg)
-        wait_idle(s, port)
+        wait_stage_cli(s, port, "IDLE", 40.0)
         s.put(keys.goal, json.dumps({"x": 8.0, "y": -2.0, "theta_deg": 0.0}))
         t_goal = time.monotonic()
 
@@ -199,6 +177,7 @@ def test_goal_arrival_sigint_deadman_and_estop_without_daemon(
     t0 = time.monotonic()
     for p in drivers:
         assert p.wait(timeout=10.0) == 0, p.output()[-2000:]
+        print(f"{p.name}: exit 0 {time.monotonic() - t0:.2f} s after SIGINT")
     assert time.monotonic() - t0 < 2.0
     router = next(p for p in procs.procs if p.name == "router")
     assert router.stop(timeout=10.0) == 0

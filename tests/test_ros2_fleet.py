@@ -18,23 +18,16 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+import zenoh
 
 from fleetd.config import load_config
-from tests.conftest import Loopback, Procs, config_data, wait_for, zenoh_cli
+from tests.conftest import Loopback, Procs, config_data, wait_for, wait_stage_cli, zenoh_cli
 from tests.ros2_robot import StandInRobot, parse_attachment, world
 from tests.zenoh_util import client_conf, free_port
 
 IDS = ["r1", "r2", "r3", "r4"]
 GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a quick run
 GOAL2 = {"x": 6.0, "y": -2.0, "theta_deg": 0.0}
-
-
-def cli_status(port: int) -> dict[str, Any] | None:
-    """``zenoh get`` of the fleet status, parsed (None when nothing answered)."""
-    res = zenoh_cli(port, "get", "-s", "fleet/demo/status", "--decoder", "text")
-    assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stdout.splitlines() if ln.strip().startswith("{")]
-    return json.loads(lines[-1]) if lines else None
 
 
 @pytest.mark.parametrize(
@@ -69,20 +62,11 @@ def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
         for rid in IDS:
             procs.driver(cfg, rid, "--backend", "ros2")
         procs.daemon(cfg)
-        wait_for(
-            lambda: (st := cli_status(port)) and st.get("stage") == "IDLE" and st,
-            60.0,
-            interval=0.5,
-            what="the daemon's status IDLE with every robot fresh",
-        )
-        put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(GOAL))
-        assert put.returncode == 0, put.stderr
-        final = wait_for(
-            lambda: (s := cli_status(port)) and s["stage"] == "ARRIVED" and s,
-            90.0,
-            interval=0.5,
-            what="ARRIVED",
-        )
+        with zenoh.open(client_conf(port)) as op:
+            wait_stage_cli(op, port, "IDLE", 60.0)
+            put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(GOAL))
+            assert put.returncode == 0, put.stderr
+            final = wait_stage_cli(op, port, "ARRIVED", 90.0)
         assert final["goal"] == GOAL
 
         # the team's centroid is the centroid of the controlled (offset) points, eq. 4
