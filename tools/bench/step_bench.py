@@ -311,6 +311,11 @@ def run_case(
                 build_problem(ctrl.hierarchies["S2"], st0, ctrl.limits)))
             out.compile_s = time.perf_counter() - t0
             solvers["cvxpy"] = cvx
+        # Warm-up, not timed: the same loop on a throwaway Controller (the first timed case of
+        # a run measured twice its later figure without it: a CPU waking up, cold caches).
+        warm = Case(case.n, case.edges, case.side, min(case.steps, 100), case.noise, case.seed)
+        for _ in closed_loop(Controller(config), warm, obstacles):
+            pass
         # fleetd alone first: the closed loop's own consecutive steps are what is timed
         run = list(closed_loop(ctrl, case, obstacles))
         for poses, r, dt in run:
