@@ -94,22 +94,22 @@ _SMALL = 256
 """Up to this many elements the reductions go through Python lists."""
 
 
-def vmax(a: Array) -> float:
-    """Largest element of the non-empty array ``a``; NaN when it holds a NaN (or +inf and -inf)."""
+def _extreme(a: Array, pick: Any, large: Any) -> float:
     if a.size > _SMALL:
-        return float(a.max())
+        return float(large(a))
     vals = a.tolist() if a.ndim == 1 else a.ravel().tolist()
     total = sum(vals)
-    return total if total != total else max(vals)
+    return float(total) if total != total else float(pick(vals))
+
+
+def vmax(a: Array) -> float:
+    """Largest element of the non-empty array ``a``; NaN when it holds a NaN (or +inf and -inf)."""
+    return _extreme(a, max, np.max)
 
 
 def vmin(a: Array) -> float:
     """Smallest element of the non-empty array ``a``; NaN when it holds a NaN (or +inf and -inf)."""
-    if a.size > _SMALL:
-        return float(a.min())
-    vals = a.tolist() if a.ndim == 1 else a.ravel().tolist()
-    total = sum(vals)
-    return total if total != total else min(vals)
+    return _extreme(a, min, np.min)
 
 
 def all_finite(a: Array) -> bool:

@@ -172,6 +172,19 @@ def _router(data: dict[str, Any], inserts: dict[str, Any]) -> zenoh.Session:
     return zenoh.open(zconf(data, inserts))
 
 
+def _serve(
+    data: dict[str, Any], ep: str, inserts: dict[str, Any], clients: Path
+) -> Iterator[Net]:
+    """A router of ``data`` on ``ep`` and the :class:`Net` of the client configs in ``clients``."""
+    router = _router(data, {"listen/endpoints": [ep], **inserts})
+    net = Net(ep, lambda name: load_json5(clients / f"client-{name}.json5"))
+    try:
+        yield net
+    finally:
+        net.close()
+        router.close()
+
+
 def usrpwd_net(
     secrets: Path, acl: bool = True, extra: dict[str, Any] | None = None
 ) -> Iterator[Net]:
@@ -183,20 +196,8 @@ def usrpwd_net(
     data = load_json5(SECURE)
     if not acl:
         data["access_control"]["enabled"] = False
-    router = _router(
-        data,
-        {
-            "listen/endpoints": [ep],
-            "transport/auth/usrpwd/dictionary_file": str(secrets / "credentials.txt"),
-            **(extra or {}),
-        },
-    )
-    net = Net(ep, lambda name: load_json5(secrets / f"client-{name}.json5"))
-    try:
-        yield net
-    finally:
-        net.close()
-        router.close()
+    creds = {"transport/auth/usrpwd/dictionary_file": str(secrets / "credentials.txt")}
+    yield from _serve(data, ep, {**creds, **(extra or {})}, secrets)
 
 
 @dataclass(frozen=True)
@@ -868,14 +869,7 @@ def site_net(tmp_path: Path, mode: str, beta_watch: Any = "all") -> Iterator[Net
         )
         names = [s["id"] for s in acl["subjects"]]
         acl["policies"].append({"id": "test", "rules": ["test-egress-open"], "subjects": names})
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = _router(data, {"listen/endpoints": [ep]})
-    net = Net(ep, lambda name: load_json5(d / f"client-{name}.json5"))
-    try:
-        yield net
-    finally:
-        net.close()
-        router.close()
+    yield from _serve(data, f"tcp/127.0.0.1:{free_port()}", {}, d)
 
 
 def beta_attack(net: Net, heard: bool) -> tuple[Inbox, Inbox, Inbox]:
