@@ -39,7 +39,7 @@ from typing import Any
 
 from drivers.backends.base import MotorBackend, get_backend
 from drivers.driver import Driver, run_drivers
-from fleetd.cli import add_zenoh_config
+from fleetd.cli import add_connect, add_zenoh_config
 from fleetd.config import load_config
 from fleetd.errors import ConfigError, DriverError, FleetError
 from fleetd.runtime.session import open_session_retry, with_zenoh_file, zenoh_config
@@ -77,13 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="motor backend (default: driver.backend of the config)",
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="ENDPOINT",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
-        "overrides zenoh.connect)",
-    )
+    add_connect(p)
     add_zenoh_config(p)
     p.add_argument("--rate", type=float, metavar="HZ", help="loop rate [Hz] (driver.rate_hz)")
     p.add_argument("--record", metavar="FILE.jsonl", help="write one JSON line per tick")

@@ -46,6 +46,21 @@ def add_foxglove(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_connect(p: argparse.ArgumentParser) -> None:
+    """Add a client's ``--connect ENDPOINT`` (repeatable; overrides ``zenoh.connect``).
+
+    Used by ``fleetd run``, ``fleetd view`` and ``fleet-driver`` (``fleetd router``'s
+    ``--connect`` is another router's, ``zenoh.router_connect``).
+    """
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
+        "overrides zenoh.connect)",
+    )
+
+
 def add_zenoh_config(p: argparse.ArgumentParser) -> None:
     """Add ``--zenoh-config FILE.json5`` (overrides ``zenoh.file``) to a parser.
 
@@ -75,12 +90,7 @@ def add_run(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "view's channels (an existing file is kept: a new name is chosen)",
     )
     add_foxglove(p)
-    p.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        help="zenoh endpoint to connect to (repeatable; overrides zenoh.connect)",
-    )
+    add_connect(p)
     add_zenoh_config(p)
     p.add_argument(
         "--state-file",

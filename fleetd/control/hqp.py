@@ -194,9 +194,8 @@ def build_problem(
         else:
             obj = stack_objectives([t.compute_objective(state) for t in tasks])
         if len(cons) == 1:
-            rows: Inequality | None = cons[0].compute_inequality(state)
-            if rows is not None and not len(rows.d):
-                rows = None
+            only = cons[0].compute_inequality(state)
+            rows: Inequality | None = only if len(only.d) else None
         else:
             rows = stack_inequalities([c.compute_inequality(state) for c in cons])
         levels.append(LevelData(obj, rows, lvl.name))

@@ -223,7 +223,7 @@ def make_server(fleet: FleetState, host: str, port: int) -> ThreadingHTTPServer:
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """``fleetd view [--listen 127.0.0.1:8080] [--config C] [--zenoh-config F]``."""
-    from fleetd.cli import add_zenoh_config
+    from fleetd.cli import add_connect, add_zenoh_config
 
     p = sub.add_parser(
         "view",
@@ -238,12 +238,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help=f"where the page is served (default {DEFAULT_LISTEN}; port 0: a free one)",
     )
     p.add_argument("--config", "-c", default="config/square4.yaml", help="fleet config (YAML)")
-    p.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        help="zenoh endpoint to connect to (repeatable; overrides zenoh.connect)",
-    )
+    add_connect(p)
     add_zenoh_config(p)
     p.set_defaults(func=cmd_view)
     return p

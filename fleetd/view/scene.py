@@ -129,6 +129,26 @@ def contour(obstacle: Obstacle, distance: float, rays: int = 72) -> np.ndarray:
     return np.asarray(c + hi[:, None] * d)
 
 
+def _spheres(
+    ts: Timestamp, name: str, points: Any, z: float, size: float, colors: list[Color]
+) -> SceneEntity:
+    """One entity of spheres of ``size`` [m] at ``points`` ``(k, 2)`` [m], height ``z`` [m].
+
+    ``colors``: one per point, or a single one for all.
+    """
+    return SceneEntity(
+        timestamp=ts,
+        frame_id=MAP_FRAME,
+        id=entity_id(name),
+        spheres=[
+            SpherePrimitive(pose=_pose(float(p[0]), float(p[1]), z),
+                            size=Vector3(x=size, y=size, z=size),
+                            color=colors[i % len(colors)])
+            for i, p in enumerate(points)
+        ],
+    )
+
+
 def _loop(points: np.ndarray, color: Color, thickness: float, z: float = 0.02) -> LinePrimitive:
     return LinePrimitive(
         type=LinePrimitiveLineType.LineLoop,
@@ -295,19 +315,8 @@ class SceneBuilder:
         if known and len(known) == len(self.ids):
             arr = np.asarray(poses, dtype=float)
             pts = self.geo.points(arr)
-            entities.append(
-                SceneEntity(
-                    timestamp=ts,
-                    frame_id=MAP_FRAME,
-                    id=entity_id("offsets"),
-                    spheres=[
-                        SpherePrimitive(pose=_pose(float(p[0]), float(p[1]), 0.1),
-                                        size=Vector3(x=0.12, y=0.12, z=0.12),
-                                        color=_color(PALETTE[i % len(PALETTE)]))
-                        for i, p in enumerate(pts)
-                    ],
-                )
-            )
+            palette = [_color(c) for c in PALETTE]
+            entities.append(_spheres(ts, "offsets", pts, 0.1, 0.12, palette))
             fe = line.get("formation_error")
             errs = list(fe) if isinstance(fe, list) else [None] * len(self.geo.edges)
             seg: list[Point3] = []
@@ -344,19 +353,8 @@ class SceneBuilder:
             entities.append(goal)
         if sensed is not None and len(sensed):
             pts_s = np.asarray(sensed, dtype=float).reshape(-1, 2)
-            entities.append(
-                SceneEntity(
-                    timestamp=ts,
-                    frame_id=MAP_FRAME,
-                    id=entity_id("sensed"),
-                    spheres=[
-                        SpherePrimitive(pose=_pose(float(p[0]), float(p[1]), 0.05),
-                                        size=Vector3(x=0.08, y=0.08, z=0.08),
-                                        color=Color(r=0.9, g=0.1, b=0.6, a=1.0))
-                        for p in pts_s[:512]
-                    ],
-                )
-            )
+            magenta = [Color(r=0.9, g=0.1, b=0.6, a=1.0)]
+            entities.append(_spheres(ts, "sensed", pts_s[:512], 0.05, 0.08, magenta))
         return SceneUpdate(entities=entities)
 
     def transforms(self, line: dict[str, Any], t: float) -> FrameTransforms | None:

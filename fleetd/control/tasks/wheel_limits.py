@@ -73,8 +73,7 @@ class WheelSpeedLimit:
         for a in (self.wheel_matrix, self.inverse, self.inverse_dense, self._lower, self._upper,
                   self.mid, self.half):
             a.setflags(write=False)
-        self._coeff_key: Array | None = None
-        self._coeff: tuple[Array, Array] = (self.inv_radius[:, None], self.inv_radius[:, None])
+        self._kept: tuple[Array, tuple[Array, Array]] | None = None  # (offset, coefficients)
 
     def ginv_coefficients(self, offset: Array) -> tuple[Array, Array]:
         """``(1/r, b / (2 r l))`` as ``(n, 1)`` columns for offsets ``l`` ``(n,)`` [1/m, -].
@@ -83,11 +82,12 @@ class WheelSpeedLimit:
         kept for the last read-only ``offset`` array that owns its data (the Controller passes
         the same one every tick).
         """
-        if offset is self._coeff_key:
-            return self._coeff
+        kept = self._kept
+        if kept is not None and offset is kept[0]:
+            return kept[1]
         coeff = (self.inv_radius[:, None], (self.half_track_over_radius / offset)[:, None])
         if not offset.flags.writeable and offset.base is None:  # owned and read-only
-            self._coeff_key, self._coeff = offset, coeff
+            self._kept = (offset, coeff)
         return coeff
 
     @classmethod
