@@ -12,7 +12,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     OPENBLAS_NUM_THREADS=1 \
     OMP_NUM_THREADS=1 \
-    MKL_NUM_THREADS=1
+    MKL_NUM_THREADS=1 \
+    NUMBA_CACHE_DIR=/var/cache/fleetd/numba
 
 WORKDIR /opt/fleetd/src
 # Direct dependencies are pinned (==) in pyproject.toml, every transitive one by constraints.txt;
@@ -23,7 +24,8 @@ COPY fleetd/ fleetd/
 COPY drivers/ drivers/
 RUN pip install --constraint constraints.txt ".[can,serial,ros2,view]" \
     && useradd --system --uid 10001 --user-group --home-dir /var/lib/fleetd --create-home fleetd \
-    && mkdir -p /etc/fleetd
+    && mkdir -p /etc/fleetd \
+    && install -d -o fleetd -g fleetd /var/cache/fleetd /var/cache/fleetd/numba
 
 # The demo fleet as the default config; mount your own over /etc/fleetd.
 COPY config/ /usr/share/fleetd/config/
@@ -31,6 +33,10 @@ COPY config/square4.yaml /etc/fleetd/fleet.yaml
 
 USER fleetd
 WORKDIR /var/lib/fleetd
+# The compiled S2 tick (fleetd/control/compiled.py) compiled once into numba's cache, as the
+# user that runs the daemon; a host whose CPU differs from the build host's compiles it again at
+# the daemon's first start (some seconds, before the control loop starts).
+RUN python -c "import fleetd.control.compiled"
 # The router's default endpoint (fleetd router); the daemon and drivers connect to it.
 EXPOSE 7447
 ENTRYPOINT ["fleetd"]

@@ -23,6 +23,7 @@ import yaml
 import zenoh
 from hypothesis import settings
 
+import fleetd.control.compiled  # noqa: F401  (loaded, or compiled once, before any fleet process)
 from tests.zenoh_util import client_conf, endpoint, free_port, router
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,9 +14,17 @@ from hypothesis import strategies as st
 
 from fleetd.config import FleetConfig
 from fleetd.control import Controller, HQPSolver, Level, build_problem
+from fleetd.control.hqp import _nnls
 from fleetd.control.tasks import FleetState
 from fleetd.kinematics import integrate_unicycle, jx
-from tests.fleets import offsets, poses_on_shape, random_config, rotation
+from tests.fleets import (
+    make_config,
+    offsets,
+    poses_on_shape,
+    random_config,
+    regular_polygon,
+    rotation,
+)
 
 TOL = 1e-6
 """Agreement required between fleetd and the independent solves [task units / s]."""
@@ -360,3 +368,50 @@ def test_rigid_edges_for_a_large_fleet() -> None:
         assert ctrl.limits.max_violation(res.wheels) <= 1e-9
         poses = integrate_unicycle(poses, res.u, 0.02)
     assert len(ctrl.edges) == 97
+
+
+@pytest.mark.parametrize(("n", "goal"), [(5, (15.0, 0.0, 0.0)), (6, (15.0, 3.0, 0.3)),
+                                         (14, (-10.0, 5.0, 1.0))])
+def test_a_symmetric_fleet_at_its_wheel_limits_is_polished_exactly(n: int, goal: tuple) -> None:
+    """Every wheel at its limit at once: level 2's optimum is a degenerate vertex.
+
+    A regular polygon, all robots heading the same way: the multipliers at the optimum are
+    spread over many rows. Before the degenerate polish, every tick was two proxsuite solves
+    whose answer was used unverified ("unpolished"); now a basic subset of those rows is found
+    and checked, the next ticks reuse it, and each answer is still eq. 24's optimum (quadprog).
+    """
+    cfg = make_config(regular_polygon(n, 0.5 * n), edges="all" if n < 10 else "rigid")
+    poses = poses_on_shape(cfg, (0.0, 0.0), 0.0)
+    ctrl = Controller(cfg)
+    for k in range(40):
+        res = ctrl.step(poses, goal=goal, stage="S2")
+        assert res.solved, res.status
+        if k % 8 == 0:
+            p = paper_problem(ctrl, poses, np.zeros((0, 2)))
+            u1 = level1_alone(p, with_individual=False)
+            u2 = level2_given(p, u1)
+            r2_ref = float(np.linalg.norm(p.A2 @ u2 - p.b2))
+            r2 = float(np.linalg.norm(p.A2 @ res.u.ravel() - p.b2))
+            assert r2 == pytest.approx(r2_ref, abs=TOL * (1.0 + r2_ref))
+            assert np.all(p.G @ res.u.ravel() <= p.h + 1e-9)
+        poses = integrate_unicycle(poses, res.u, 0.02)
+    stats = ctrl.solver.stats
+    assert stats["degenerate"] >= 1 and stats["unpolished"] == 0, stats
+    assert stats["proxsuite_solves"] <= 3, stats  # the other ticks reuse the polished set
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_nnls_finds_a_basic_non_negative_solution(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    k = int(rng.integers(1, 12))
+    A = rng.normal(size=(3, k))
+    mu = np.zeros(k)
+    on = rng.choice(k, min(k, int(rng.integers(1, 4))), replace=False)
+    mu[on] = rng.uniform(0.1, 2.0, len(on))
+    support = _nnls(A, A @ mu)
+    assert support is not None and 1 <= len(support) <= 3
+    sol = np.linalg.lstsq(A[:, support], A @ mu, rcond=None)[0]
+    assert np.all(sol >= -1e-12)
+    np.testing.assert_allclose(A[:, support] @ sol, A @ mu, atol=1e-9)
+    # a target outside the cone of the columns: no solution
+    assert _nnls(np.eye(3)[:, :2], np.array([1.0, -1.0, 0.0])) is None

@@ -240,3 +240,24 @@ def test_driver_unit_zeroes_the_wheels_after_the_driver_is_gone(units):
     assert args.zero and args.robot == "r3" and args.backend == "can"
     # a "-" prefix would hide a failed zeroing from systemctl status: it must not be there
     assert not post.startswith(("-", "@", "+", "!"))
+
+
+def test_the_compiled_tick_has_a_writable_cache_under_systemd_and_docker(units):
+    """The cache of numba (fleetd/control/compiled.py) lives where the daemon's user may write."""
+    unit = units["fleetd.service"]
+    cache = one(unit, "Service", "CacheDirectory")
+    env = " ".join(unit["Service"].get("Environment", []))
+    found = re.search(r"NUMBA_CACHE_DIR=(\S+)", env)
+    assert found and found.group(1).startswith(f"/var/cache/{cache}/")
+    assert seconds(one(unit, "Service", "TimeoutStartSec")) >= 30.0  # a first compile fits
+    instrs = dockerfile()
+    envs = " ".join(a for i, a in instrs if i == "ENV")
+    found = re.search(r"NUMBA_CACHE_DIR=(\S+)", envs)
+    assert found
+    where = found.group(1)
+    runs = [a for i, a in instrs if i == "RUN"]
+    assert any(where in r and "-o fleetd" in r for r in runs)  # owned by the runtime user
+    last_user = max(k for k, (i, _a) in enumerate(instrs) if i == "USER")
+    assert any(
+        "import fleetd.control.compiled" in a for i, a in instrs[last_user:] if i == "RUN"
+    ), "the image compiles the tick as its runtime user"

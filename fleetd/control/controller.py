@@ -17,6 +17,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import os
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -25,7 +26,7 @@ import numpy as np
 
 from fleetd.control import linalg
 from fleetd.control import stages as st
-from fleetd.control.hqp import HQPSolver, Level, build_problem
+from fleetd.control.hqp import HQPSolution, HQPSolver, Level, build_problem, objective_key
 from fleetd.control.progress import ProgressMonitor
 from fleetd.control.tasks.base import Array, FleetState
 from fleetd.control.tasks.formation import FormationTask
@@ -186,13 +187,22 @@ class Controller:
     Args:
         config: the validated fleet config.
         solver: an :class:`~fleetd.control.hqp.HQPSolver` (default: a new one).
+        compiled: use the compiled S2 path (:mod:`fleetd.control.compiled`); None (default):
+            when numba is available and ``FLEETD_JIT`` is not ``0``. It applies to both
+            formation tasks with the default S2 hierarchy and solver; every tick it cannot
+            answer exactly runs the generic path (:attr:`compiled_stats`).
 
     Hierarchies: ``S1`` = [formation s.t. individual obstacles]; ``S2`` = [formation; navigation
     s.t. team obstacles]; the wheel limits hold at every level, then a minimal ``||u||``
     choice among equal solutions.
     """
 
-    def __init__(self, config: FleetConfig, solver: HQPSolver | None = None) -> None:
+    def __init__(
+        self,
+        config: FleetConfig,
+        solver: HQPSolver | None = None,
+        compiled: bool | None = None,
+    ) -> None:
         self.config = config
         self.n = len(config.robots)
         params = [config.robot_params(i) for i in range(self.n)]
@@ -237,6 +247,38 @@ class Controller:
         radius = float(np.max(np.linalg.norm(shape - shape.mean(axis=0), axis=1)))
         self._top_speed, self._top_rate = top, top / max(radius, 1e-6)
         self.navigation.through_speed = top  # intermediate waypoints: at speed (issue 14)
+        self._s2_levels = tuple(self.hierarchies[st.S2])
+        self._fast = self._compiled_path(compiled)
+        self.compiled_stats: dict[str, int] = {"ticks": 0}
+        """S2 ticks answered by the compiled path (``ticks``), and per reason those it left to
+        the generic path (:data:`fleetd.control.compiled.REASONS`)."""
+
+    def _compiled_path(self, wanted: bool | None) -> Any:
+        """The :class:`~fleetd.control.compiled.FastS2` of this controller, or None."""
+        if wanted is False:
+            return None
+        if os.environ.get("FLEETD_JIT", "1") == "0":
+            if wanted:
+                raise ControlError("compiled=True, but FLEETD_JIT=0 in the environment")
+            return None
+        try:
+            from fleetd.control import compiled  # numba: imported (and loaded) on first use
+        except ImportError as exc:  # pragma: no cover - numba is a pinned dependency
+            if wanted:
+                raise ControlError(f"compiled=True needs numba: {exc}") from None
+            return None
+        form, nav, team, lim = self.formation, self.navigation, self.team, self.limits
+        if isinstance(form, FrameFormationTask):
+            kind, hoff = compiled.FRAME, form.heading_offset
+            edges, d_star, shape = np.zeros((0, 2), dtype=np.int64), np.zeros(0), form.s
+        else:
+            kind, hoff = compiled.DISTANCES, nav.heading_offset
+            edges, d_star, shape = form.edges, form.d_star, np.zeros((self.n, 2))
+        return compiled.FastS2(
+            kind, edges, d_star, shape, hoff, float(form.gain), self.offset,
+            nav.weights, team.safety, team.gain, team.sensing_range,
+            lim.wheel_radius, lim.track, lim.bounds()[0], lim.bounds()[1],
+        )
 
     # -- state machine controls ------------------------------------------------------------------
 
@@ -332,13 +374,24 @@ class Controller:
             if stage == st.S2 and target is None:
                 raise ControlError("stage 'S2' needs a goal")
 
-        state = FleetState.from_poses(p, self.offset, obs)
-        ferr = self.formation.compute_error(state)
-        fnorm = math.sqrt(float(ferr.dot(ferr)))
-        if self.formation_task == "frame":
-            ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
-        heading = self.navigation.team_heading(state)  # first: it leaves the centroid cached
-        centroid = state.centroid
+        fast = self._fast
+        state: FleetState | None = None
+        if fast is not None:
+            geo = fast.geometry(p, obs)
+            ferr, info = geo[3], geo[4]
+            cx, cy, fnorm, k_team, hx, hy = info.tolist()[:6]
+            if self.formation_task == "frame":
+                ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
+            heading = self.navigation.heading_of(hx, hy)
+            centroid = info[:2]
+        else:
+            state = FleetState.from_poses(p, self.offset, obs)
+            ferr = self.formation.compute_error(state)
+            fnorm = math.sqrt(float(ferr.dot(ferr)))
+            if self.formation_task == "frame":
+                ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
+            heading = self.navigation.team_heading(state)  # first: it leaves the centroid cached
+            centroid = state.centroid
 
         if stage is None:
             if not m.set_goal(waypoints):
@@ -356,8 +409,14 @@ class Controller:
             rest = _rest_length(waypoints, index) if waypoints is not None else 0.0
             self.navigation.set_target(target, rest)
             self._soft_start(active if stage is None else None)
-            problem = build_problem(self.hierarchies[active], state, self.limits)
-            sol = self.solver.solve(problem)
+            sol = None
+            if fast is not None and active == st.S2:
+                sol = self._compiled_s2(fast, geo, obs, cx, cy, heading, int(k_team))
+            if sol is None:
+                if state is None:
+                    state = FleetState.from_poses(p, self.offset, obs)
+                problem = build_problem(self.hierarchies[active], state, self.limits)
+                sol = self.solver.solve(problem)
             u, w = sol.u, sol.w.reshape(self.n, 2)
             solved, status, residuals = sol.solved, sol.status, sol.level_residuals
             slack, qps = sol.slack, sol.qp_solves
@@ -393,6 +452,29 @@ class Controller:
             qp_solves=qps,
             stalled_s=stalled,
         )
+
+    def _compiled_s2(
+        self, fast: Any, geo: Any, obs: Array, cx: float, cy: float, heading: float, k_team: int
+    ) -> HQPSolution | None:
+        """The S2 answer of the compiled path, or None: the generic path answers this tick."""
+        solver = self.solver
+        if type(solver).solve is not HQPSolver.solve or tuple(
+            self.hierarchies[st.S2]
+        ) != self._s2_levels:
+            return None
+        from fleetd.control import compiled
+
+        rates = self.navigation.rates(cx, cy, heading)
+        active = solver.previous_active(objective_key(1, 3, 2 * self.n + k_team))
+        code, w, u, r1, r2, hit = fast.solve(geo, obs, rates, active)
+        stats = self.compiled_stats
+        if code != compiled.OK:
+            reason = compiled.REASONS[code]
+            stats[reason] = stats.get(reason, 0) + 1
+            return None
+        stats["ticks"] += 1
+        solver.count_fast(hit)
+        return HQPSolution(w, u, True, "solved", (r1, r2), 0.0, int(hit))
 
     def _soft_start(self, stage: str | None) -> None:
         """Cap the navigation task during the first ``stages.start_ramp_s`` of S2.

@@ -157,6 +157,14 @@ class HQPProblem(NamedTuple):
     wheel_map: WheelMap
 
 
+def objective_key(level: int, q: int, rows: int) -> tuple[Any, ...]:
+    """The key of a level's objective QP over a general frame.
+
+    ``q`` free dimensions and ``rows`` rows (the box's ``2n`` and the inequalities kept so far).
+    """
+    return (level, "objective", q, rows, False)
+
+
 def stack_objectives(objectives: Sequence[Objective]) -> Objective | None:
     """Stack several objectives of one level (null-space/solution hints kept only for one)."""
     if not objectives:
@@ -345,6 +353,8 @@ class _Pool:
     cold_solves: int = 0
     unpolished: int = 0
     origin_certified: int = 0
+    degenerate: int = 0
+    certified: int = 0
 
     def _new(self, n: int, n_in: int, box: bool) -> Any:
         qp = proxqp.dense.QP(n, 0, n_in, box_constraints=box)
@@ -414,6 +424,31 @@ class _Pool:
                 return None
         return x
 
+    def _degenerate(
+        self, H: Array, g: Array, rows: _Rows, idx: NDArray[Any], z: Array, x0: Array
+    ) -> tuple[tuple[NDArray[Any], NDArray[Any]], Array | None]:
+        """The optimum at a degenerate point: more rows with multipliers than variables.
+
+        When several rows meet at the optimum (e.g. every wheel of a fleet driving straight
+        at its limit) the multipliers are not unique and proxsuite's spread over all of them,
+        so the KKT system of all those rows is over-determined. By Caratheodory's theorem some
+        multipliers of the right signs use at most ``n`` of them: a basic non-negative solution
+        of the stationarity condition at proxsuite's point ``x0`` (:func:`_nnls`) names them,
+        and :meth:`_kkt` then checks that subset exactly. Returns the subset and its point, or
+        ``(the rows, None)``.
+        """
+        sign = np.where(z > 0.0, 1.0, -1.0)
+        normals = rows.C[idx] * sign[:, None]  # outward normals of the rows
+        target = -(H.dot(x0) + g)
+        support = _nnls(normals.T, target)
+        if support is not None and 0 < len(support) <= len(g):
+            sub = (idx[support], sign[support])
+            x = self._kkt(H, g, rows, sub)
+            if x is not None:
+                self.degenerate += 1
+                return sub, x
+        return (idx, sign), None
+
     def has_active(self, key: tuple[Any, ...]) -> bool:
         """Whether the last solve of ``key`` = ``(level, role, n, n_in, box)`` had active rows."""
         act = self.active.get(key) if self.warm_start else None
@@ -440,6 +475,8 @@ class _Pool:
         idx = np.flatnonzero(np.abs(z) > 1e-9 * scale)
         act = (idx, np.where(z[idx] > 0.0, 1.0, -1.0))
         x = self._kkt(H, g, rows, act)
+        if x is None and len(idx) > len(g):
+            act, x = self._degenerate(H, g, rows, idx, z[idx], np.asarray(qp.results.x))
         if x is not None:
             self.active[key] = act
             while len(self.active) > 64:
@@ -500,7 +537,8 @@ class _Pool:
                 qp.init(H, g, None, None, C, lo, hi, precondition)
             qp.solve()
             status = qp.results.info.status
-            if status == _SOLVED and np.isfinite(qp.results.x).all():
+            finite = bool(np.isfinite(qp.results.x).all())
+            if status == _SOLVED and finite:
                 self.qps.pop(key, None)
                 self.qps[key] = qp
                 while len(self.qps) > 64:
@@ -511,6 +549,16 @@ class _Pool:
                 self.unpolished += 1
                 self.active.pop(key, None)
                 return np.array(qp.results.x)
+            if finite:
+                # Out of iterations short of its tolerance (measured: degenerate 3-variable
+                # level-2 QPs, many rows meeting at the optimum, whose x was already the
+                # optimum to 1e-9): the answer counts when its active set is the optimum's.
+                x = self._polish(key, H, g, rows, qp)
+                if x is not None:
+                    self.certified += 1
+                    self.qps.pop(key, None)
+                    self.qps[key] = qp
+                    return x
         if _origin_is_optimal(H, g, rows):
             self.origin_certified += 1
             return np.zeros(n)
@@ -544,7 +592,10 @@ class HQPSolver:
         by the previous active set), ``warm_failures`` (warm solves redone cold),
         ``cold_solves``, ``unpolished`` (cold answers whose active set could not be verified,
         used as proxsuite returned them), ``origin_certified`` (QPs proxsuite could not solve
-        whose current point was proven optimal instead).
+        whose current point was proven optimal instead), ``degenerate`` (answers polished at a
+        point where more rows than variables carry multipliers, by a subset of them),
+        ``certified`` (answers of a proxsuite solve that ran out of iterations, kept because
+        their active set passed the KKT check).
         """
         p = self._pool
         return {
@@ -555,7 +606,26 @@ class HQPSolver:
             "cold_solves": p.cold_solves,
             "unpolished": p.unpolished,
             "origin_certified": p.origin_certified,
+            "degenerate": p.degenerate,
+            "certified": p.certified,
         }
+
+    def previous_active(self, key: tuple[Any, ...]) -> tuple[NDArray[Any], NDArray[Any]] | None:
+        """The active set ``(rows, signs)`` of the last proxsuite solve of ``key``, or None.
+
+        None: none, empty, or no warm start. ``key``: :func:`objective_key`. For
+        :mod:`fleetd.control.compiled`, which tries it as this solver would.
+        """
+        return self._pool.active.get(key) if self._pool.has_active(key) else None
+
+    def count_fast(self, kkt_hit: bool) -> None:
+        """Count a hierarchy answered by :mod:`fleetd.control.compiled` in :attr:`stats`.
+
+        A level answered by the previous active set is a solve and a KKT hit, as here.
+        """
+        if kkt_hit:
+            self._pool.solves += 1
+            self._pool.kkt_hits += 1
 
     def reset(self) -> None:
         """Forget every workspace and active set (the next solves are cold)."""
@@ -722,7 +792,7 @@ class HQPSolver:
             nw = nv = _empty(len(fr.xw))
         if cz_new is None or dz_new is None:
             cz_new, dz_new = fr.rows_z(C, d, wm)
-        key = (k, "objective", fr.q, len(wm.lower) + len(d), False)
+        key = objective_key(k, fr.q, len(wm.lower) + len(d))
         pool = self._pool
         rows: tuple[Array, Array, Array] | None = None
         if pool.has_active(key):
@@ -873,6 +943,46 @@ def _least_squares(az: Array, bz: Array) -> tuple[Array, Array]:
 
 
 _EMPTY3 = np.zeros((3, 0))
+
+
+def _nnls(A: Array, t: Array, max_iter: int = 50) -> NDArray[Any] | None:
+    """The support of a basic solution of ``A mu = t``, ``mu >= 0`` (Lawson and Hanson).
+
+    ``A`` is ``(n, k)`` with ``k`` possibly much larger than ``n``; the passive set stays
+    linearly independent, so the support has at most ``n`` columns. Returns the sorted column
+    indices, or None when no such solution exists to ``1e-9`` relative (or the iterations run
+    out).
+    """
+    n, k = A.shape
+    mu = np.zeros(k)
+    passive: list[int] = []
+    tol = 1e-12 * max(1.0, float(np.abs(A).max(initial=0.0)) * float(np.abs(t).max(initial=0.0)))
+    for _ in range(max_iter):
+        w = A.T.dot(t - A.dot(mu))
+        free = [j for j in range(k) if j not in passive and w[j] > tol]
+        if not free or len(passive) >= n:
+            break
+        passive.append(max(free, key=lambda j: w[j]))
+        while True:
+            cols = A[:, passive]
+            sol = np.linalg.lstsq(cols, t, rcond=None)[0]
+            if sol.min() > 0.0:
+                mu[:] = 0.0
+                mu[passive] = sol
+                break
+            cur = mu[passive]
+            neg = sol <= 0.0
+            step = float(np.min(cur[neg] / (cur[neg] - sol[neg])))
+            new = cur + step * (sol - cur)
+            mu[:] = 0.0
+            mu[passive] = new
+            passive = [j for j, v in zip(passive, new, strict=True) if v > 1e-15]
+            if not passive:
+                break
+    res = float(np.linalg.norm(A.dot(mu) - t))
+    if res > 1e-9 * max(1.0, float(np.linalg.norm(t))):
+        return None
+    return np.array(sorted(passive), dtype=np.int64)
 
 
 def _origin_is_optimal(H: Array, g: Array, rows: _Rows, max_tight: int = 12) -> bool:

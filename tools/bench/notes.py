@@ -36,25 +36,23 @@ def _step_section(results: Sequence[CaseResult], targets: Sequence[Target],
         qp = st.get("proxsuite_solves", st.get("solves", 0))
         kkt = st.get("kkt_hits")
         calls = f"{prof4.calls_per_step:.0f}" if prof4 is not None else "?"
+        comp = r4.compiled_stats
+        fast = comp.get("ticks", 0)
+        others = ", ".join(f"{v} {k}" for k, v in comp.items() if k != "ticks")
         out.append(
             f"**n = 4** (target <= 150 us and >= 50x cvxpy): median {f.median:.0f} us, "
             + (f"cvxpy {cv.median:,.0f} us ({r4.ratio('cvxpy'):.1f}x). " if cv and cv.steps else "")
-            + f"One step makes about {calls} Python/C function calls (cProfile) and no single "
-            "one dominates the profile below: evaluating the tasks (`build_problem`, with the "
-            "formation's min-norm solution and null space), the HQP levels and the Controller's "
-            "own bookkeeping share the time. proxsuite itself is called "
-            f"{qp} times in {f.steps} steps"
+            + f"{fast} of {f.steps} steps were answered by the compiled S2 tick "
+            "(`fleetd/control/compiled.py`: the tasks, level 1 over the rigid motions and level 2 "
+            "by the previous active set or the least-squares point, in numba)"
+            + (f"; the others went to the generic Python path ({others})" if others else "")
+            + f". proxsuite was called {qp} times in {f.steps} steps"
             + (f" ({kkt} level QPs were answered by the active-set KKT guess)" if kkt else "")
-            + ": the solver is not the cost, the interpreter is (about 1 us per numpy call on "
-            "this machine, more under load). The 50x ratio asks for about "
-            + (f"{cv.median / 50:.0f} us, " if cv and cv.steps else "")
-            + "a budget of a few dozen numpy calls. What would close it: (1) a fused S2 path "
-            "that builds the wheel-space rows of formation, navigation and team obstacles in one "
-            "pass into preallocated buffers (no per-task objects, no `FleetState` cache dicts, no "
-            "result copies), which we estimate would about halve it; (2) the same step compiled "
-            "(numba, or C++ on proxsuite/Eigen with fixed-size matrices), where n = 4 costs "
-            "microseconds; (3) a quiet machine: the load average above inflates every figure "
-            "(see the first lines)."
+            + f". One step makes about {calls} Python/C function calls (cProfile): what is left "
+            "in Python is the Controller's own work around the two compiled calls (input checks, "
+            "the goal, the stage machine, the navigation rates, the result), a few microseconds "
+            "each. The p99 and the maximum are the steps that need proxsuite: those run the "
+            "generic path, about as fast as before the compiled tick."
         )
         out.append("")
     r50 = _find(results, "n=50 all")

@@ -200,6 +200,8 @@ class CaseResult:
         compile_s: cvxpy problem construction and first solve [s] (not in the step times).
         baseline_s: time spent in the timed baseline steps [s].
         interleaved: the repeated fleetd / naive comparison (:func:`interleaved`), or None.
+        compiled_stats: the Controller's ``compiled_stats`` at the end (S2 ticks answered by
+            the compiled path, and the others per reason).
     """
 
     case: Case
@@ -214,6 +216,7 @@ class CaseResult:
     compile_s: float = float("nan")
     baseline_s: float = 0.0
     interleaved: Interleaved | None = None
+    compiled_stats: dict[str, int] = field(default_factory=dict)
 
     def ratio(self, method: str) -> float:
         """Median step time of ``method`` over fleetd's [-]."""
@@ -353,6 +356,7 @@ def run_case(
     if reps > 0 and obstacles is OBSTACLES:
         out.interleaved = interleaved(case, [poses for poses, _r, _dt in run], reps)
     out.solver_stats = dict(ctrl.solver.stats)
+    out.compiled_stats = dict(ctrl.compiled_stats)
     out.baseline_s = sum(st.spent for st in strides.values())
     return out
 

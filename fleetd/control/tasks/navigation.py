@@ -60,6 +60,7 @@ class NavigationTask(Task):
         if not math.isfinite(heading_offset):
             raise ControlError("navigation: heading_offset must be finite [rad]")
         super().__init__(np.array([position_gain, position_gain, heading_gain], dtype=float))
+        self._gains: tuple[float, float, float] = tuple(np.asarray(self.gain).tolist())
         self.n = n = len(w)
         self.weights = w
         self._c = w - 1.0 / n  # a_i - 1/n
@@ -129,9 +130,16 @@ class NavigationTask(Task):
         h: float | None = state.cache.get(key)
         if h is None:
             x, y = self._geometry(state)
-            h = wrap(math.atan2(y, x) - self.heading_offset)
+            h = self.heading_of(x, y)
             state.cache[key] = h
         return h
+
+    def heading_of(self, x: float, y: float) -> float:
+        """Team heading of the heading vector ``(X, Y)`` [m], wrapped [rad].
+
+        ``(X, Y) = sum_i (a_i - 1/n) p_i``: eq. 13 minus :attr:`heading_offset`.
+        """
+        return wrap(math.atan2(y, x) - self.heading_offset)
 
     def compute_error(self, state: FleetState) -> Array:
         """``(x_c - x_d, y_c - y_d, wrap(theta_c - theta_d))`` ``(3,)`` [m, m, rad]."""
@@ -156,24 +164,37 @@ class NavigationTask(Task):
         their direction and their ratio; with both infinite (the default) and the final
         waypoint this is eq. 16 as in the paper.
         """
-        b = -self.gain * self.compute_error(state)
+        cx, cy = state.centroid.tolist()
+        b = self.rates(cx, cy, self.team_heading(state))
+        return Objective(self.compute_jacobian(state), np.array(b))
+
+    def rates(self, cx: float, cy: float, heading: float) -> tuple[float, float, float]:
+        """``b`` of :meth:`compute_objective`: ``(x_c', y_c', theta_c')`` [m/s, m/s, rad/s].
+
+        For the centroid ``(cx, cy)`` [m] and the team ``heading`` [rad].
+        """
+        if self.target is None:
+            raise ControlError("navigation: no target set")
+        xd, yd, thd = self.target
+        gp, gq, gh = self._gains
+        b0, b1, b2 = -gp * (cx - xd), -gq * (cy - yd), -gh * wrap(heading - thd)
         if self.rest > 0.0 and self.through_speed > 0.0:
-            speed = math.hypot(float(b[0]), float(b[1]))  # lambda_p d
-            lam = float(np.asarray(self.gain).reshape(-1)[0])  # lambda_p [1/s]
-            want = min(self.through_speed, speed + lam * self.rest)
+            speed = math.hypot(b0, b1)  # lambda_p d
+            want = min(self.through_speed, speed + gp * self.rest)
             if 0.0 < speed < want:
-                b[:2] *= want / speed
+                f = want / speed
+                b0, b1 = b0 * f, b1 * f
         if self.speed_cap < math.inf or self.rate_cap < math.inf:
             # One factor for the whole of b: the fleet moves and turns in the proportion eq. 16
             # asks for, only slower.
-            speed, rate = math.hypot(float(b[0]), float(b[1])), abs(float(b[2]))
+            speed, rate = math.hypot(b0, b1), abs(b2)
             f = min(
                 1.0,
                 self.speed_cap / speed if speed > 0.0 else math.inf,
                 self.rate_cap / rate if rate > 0.0 else math.inf,
             )
-            b *= f
-        return Objective(self.compute_jacobian(state), b)
+            b0, b1, b2 = b0 * f, b1 * f, b2 * f
+        return b0, b1, b2
 
     def compute_jacobian(self, state: FleetState) -> Array:
         """``J_n`` ``(3, 2n)`` of eq. 14: centroid rows ``1/n``, heading row ``(-m_y, m_x)``."""
