@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -415,3 +416,26 @@ def test_nnls_finds_a_basic_non_negative_solution(seed: int) -> None:
     np.testing.assert_allclose(A[:, support] @ sol, A @ mu, atol=1e-9)
     # a target outside the cone of the columns: no solution
     assert _nnls(np.eye(3)[:, :2], np.array([1.0, -1.0, 0.0])) is None
+
+
+def test_a_degenerate_level2_qp_is_answered_exactly_by_one_cold_solve() -> None:
+    """A captured level-2 QP that made proxsuite stall is answered at once, and exactly.
+
+    20 robots turning at their wheel limits: 3 variables, 40 rows, many meeting at the optimum.
+    With its preconditioner proxsuite ran 118,765 inner iterations on it (7.7 s here) and
+    stopped at its iteration limit. For such small QPs the unpreconditioned solve goes first,
+    and an answer out of iterations is kept when its active set passes the KKT check.
+    """
+    import quadprog
+
+    d = np.load(Path(__file__).parent / "data" / "degenerate_level2_qp.npz")
+    H, g, C, lo, hi = d["H"], d["g"], d["C"], d["l"], d["u"]
+    solver = HQPSolver()
+    x = solver._pool.solve(1, "objective", H, g, C, lo, hi, try_kkt=False)
+    assert solver.stats["cold_solves"] == 1, solver.stats
+    rows = np.vstack([C, -C])
+    bounds = np.concatenate([lo, -hi])
+    keep = np.abs(bounds) < 1e19
+    ref = quadprog.solve_qp(H, -g, rows[keep].T, bounds[keep])[0]
+    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-8)
+    assert np.all(C @ x <= hi + 1e-9) and np.all(C @ x >= lo - 1e-9)

@@ -526,9 +526,13 @@ class _Pool:
                     return x
             self.warm_failures += 1
         status = None
-        for precondition in (True, False):
-            # Degenerate problems (the current point on a corner of the box, a thin feasible
-            # set) made proxsuite stall with its Ruiz preconditioner; without it, it solved them.
+        # Degenerate problems (the current point on a corner of the box, a thin feasible set,
+        # many rows meeting at the optimum) made proxsuite stall with its Ruiz preconditioner;
+        # without it, it solved them. The level-2 QPs (3 variables, tens of rows) are the ones
+        # that degenerate: there the unpreconditioned solve goes first (measured: 0.07 s for a
+        # QP that took 7.7 s with the preconditioner, tests/test_hqp.py).
+        order = (False, True) if n <= 3 else (True, False)
+        for precondition in order:
             self.cold_solves += 1
             qp = self._new(n, n_in, box)
             if box:
