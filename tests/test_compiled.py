@@ -243,6 +243,16 @@ def test_a_custom_hierarchy_or_solver_uses_the_generic_path() -> None:
 # -- the kernels' pieces against the generic path's ----------------------------------------
 
 
+def test_the_tolerances_are_the_generic_paths() -> None:
+    from fleetd.control.tasks import formation, obstacles
+
+    assert compiled.FORMATION_RANK_TOL == formation.RANK_TOL
+    assert compiled.HQP_RANK_TOL == hqp.RANK_TOL
+    assert compiled.FEAS_TOL == hqp.FEAS_TOL
+    assert compiled.TINY == obstacles._TINY
+    assert compiled.ROW_INF == hqp._INF
+
+
 @pytest.mark.parametrize("seed", range(30))
 def test_solve3_is_the_generic_one(seed: int) -> None:
     rng = np.random.default_rng(seed)

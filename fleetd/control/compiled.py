@@ -58,6 +58,9 @@ REASONS = {
 }
 """Why :func:`s2_solve` left a tick to the generic path, by return code."""
 
+# The tolerances are the generic path's, written out rather than imported: numba freezes a
+# global into the machine code it caches, and its cache notices changes to this file only, so
+# an imported value could go stale. tests/test_compiled.py checks that they agree.
 FORMATION_RANK_TOL = 1e-10
 """As :data:`fleetd.control.tasks.formation.RANK_TOL` (relative squared pivot) [-]."""
 HQP_RANK_TOL = 1e-9
