@@ -38,7 +38,7 @@ def _step_section(results: Sequence[CaseResult], targets: Sequence[Target],
         calls = f"{prof4.calls_per_step:.0f}" if prof4 is not None else "?"
         comp = r4.compiled_stats
         fast = comp.get("ticks", 0)
-        others = ", ".join(f"{v} {k}" for k, v in comp.items() if k != "ticks")
+        others = ", ".join(f"{k}: {v}" for k, v in comp.items() if k != "ticks")
         out.append(
             f"**n = 4** (target <= 150 us and >= 50x cvxpy): median {f.median:.0f} us, "
             + (f"cvxpy {cv.median:,.0f} us ({r4.ratio('cvxpy'):.1f}x). " if cv and cv.steps else "")
@@ -187,8 +187,15 @@ def _e2e_section(
                  f"worth of callbacks (3 samples per robot parsed by pydantic) costs "
                  f"{dprof.callbacks_us:.0f} us, encoding of the fake samples included.")
     line += (" What would close it (or give it margin)" if cpu_ok else " What would close it")
-    line += (": the step's speed-up above and the telemetry line encoded with fewer fields or "
-             "at a lower rate (the biggest item after the step). The `python` threads are "
+    line += (": not the step any more (the compiled S2 tick; with `FLEETD_JIT=0` the site run "
+             "measured about 0.4 % of a core more per daemon). Measured without a profiler "
+             "(2026-12-17, 4 robots in-process), a tick's Python work is about 0.7 ms (the "
+             "prediction 0.15, the obstacle points 0.14, the step 0.12, status and telemetry "
+             "0.06, publishing 0.06, the snapshot 0.05) and parsing a tick's 12 samples 0.33 ms: "
+             "about 5 % of a core at 50 Hz, so most of the daemon's share is waiting, waking "
+             "and handing the interpreter lock between its threads. Candidates: fewer threads "
+             "(the samples drained by the loop from zenoh channels instead of callbacks), the "
+             "prediction and the obstacle points compiled as the step is. The `python` threads are "
              "zenoh-python's, one per subscriber callback: parsing and checking one sample costs "
              "about 10 us in-process, so their share is mostly thread wake-ups and hand-offs of "
              "the interpreter lock; running the callbacks on zenoh's own thread instead "
