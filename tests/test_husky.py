@@ -188,11 +188,17 @@ def test_unacknowledged_command_is_resent_identically(husky: HuskyBackend, mcu: 
 
 
 def test_mute_mcu_faults_the_backend(husky: HuskyBackend, mcu: HuskyMcu) -> None:
-    """No acknowledgment within ack_timeout_ms x (retries + 1) latches a fault."""
+    """No acknowledgment within ack_timeout_ms x (retries + 1) latches a fault.
+
+    Both the speed command (0x0200) and the safety status request (0x4010) go unacknowledged;
+    which one runs out of resends first depends on the scheduling (a loaded machine reported
+    0x4010 first), and either latches the fault.
+    """
     mcu.drop_acks(10_000)
     pump_for(husky, 0.6, cmd=(1.0, 1.0))
     fault = husky.status().fault
-    assert fault is not None and "did not acknowledge 0x0200" in fault
+    assert fault is not None
+    assert "did not acknowledge 0x0200" in fault or "did not acknowledge 0x4010" in fault, fault
 
 
 def test_silent_mcu_faults_stops_and_clears_only_when_back(
