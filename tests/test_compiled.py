@@ -261,9 +261,9 @@ def test_solve3_is_the_generic_one(seed: int) -> None:
         a[2] = a[0] + 1e-13 * a[1]  # not certainly of full rank: both refuse
     b = rng.normal(size=3)
     out = np.full(3, np.nan)
-    ok, _, _ = compiled._solve3(a, b, out)
+    ok = compiled._solve3(a, b, out)
     ref = hqp._solve3(a, b)
-    assert (ok == 1.0) == (ref is not None)
+    assert ok == (ref is not None)
     if ref is not None:
         assert out.tolist() == ref.tolist()  # same formulas, same order: to the bit
 

@@ -34,7 +34,7 @@ tick).
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
@@ -97,11 +97,11 @@ def _jit(signature: str | None = None) -> Any:
 
 
 @_jit()
-def _solve3(a: Array, b: Array, out: Array) -> tuple[float, float, float]:
-    """``out = a^-1 b`` for a 3 x 3 ``a`` by cofactors; returns ``(ok, det, fro2)``.
+def _solve3(a: Array, b: Array, out: Array) -> bool:
+    """``out = a^-1 b`` for a 3 x 3 ``a`` by cofactors, when ``a`` is certainly of full rank.
 
-    ``ok`` is 1.0 when ``|det| >= HQP_RANK_TOL ||a||_F^3`` (the certificate of
-    :func:`fleetd.control.hqp._solve3`), else 0.0 and ``out`` is untouched.
+    True when ``|det| >= HQP_RANK_TOL ||a||_F^3`` (the certificate of
+    :func:`fleetd.control.hqp._solve3`), else False and ``out`` is untouched.
     """
     a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
     a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
@@ -116,7 +116,7 @@ def _solve3(a: Array, b: Array, out: Array) -> tuple[float, float, float]:
         + a20 * a20 + a21 * a21 + a22 * a22
     )
     if not abs(det) >= HQP_RANK_TOL * fro2 * math.sqrt(fro2) or fro2 == 0.0:
-        return 0.0, det, fro2
+        return False
     c10 = a02 * a21 - a01 * a22
     c11 = a00 * a22 - a02 * a20
     c12 = a01 * a20 - a00 * a21
@@ -128,7 +128,7 @@ def _solve3(a: Array, b: Array, out: Array) -> tuple[float, float, float]:
     out[0] = (c00 * x + c10 * y + c20 * z) * inv
     out[1] = (c01 * x + c11 * y + c21 * z) * inv
     out[2] = (c02 * x + c12 * y + c22 * z) * inv
-    return 1.0, det, fro2
+    return True
 
 
 @_jit()
@@ -192,8 +192,7 @@ def _kkt(
             for c in range(3):
                 a[t, c] = C[r, c]
             bound[t] = hi[r] if sign[t] > 0.0 else lo[r]
-        ok, _, _ = _solve3(a, bound, x)
-        if ok == 0.0:
+        if not _solve3(a, bound, x):
             return False
         at = np.empty((3, 3))
         rhs = np.empty(3)
@@ -204,8 +203,7 @@ def _kkt(
                 s += H[r, c] * x[c]
             rhs[r] = -s
         mu = np.empty(3)
-        ok, _, _ = _solve3(at, rhs, mu)
-        if ok == 0.0:
+        if not _solve3(at, rhs, mu):
             return False
         for t in range(3):
             if mu[t] * sign[t] < -MULTIPLIER_TOL:
@@ -598,8 +596,7 @@ def s2_solve(
     for r in range(3):
         bz[r] = nav[r] - a2v[r]
     z = np.empty(3)
-    ok, _, _ = _solve3(az, bz, z)
-    if ok == 0.0:
+    if not _solve3(az, bz, z):
         return 4, w_out, u_out, 0.0, 0.0, False
     kkt_hit = False
     if act_idx.shape[0] > 0:
@@ -708,6 +705,21 @@ def s2_solve(
     return OK, w_out, u_out, math.sqrt(r1), math.sqrt(r2), kkt_hit
 
 
+class Tick(NamedTuple):
+    """:func:`geometry`'s answer for one tick, and the tick's obstacle points.
+
+    The obstacle points are those the kernels read (made C-contiguous and writable once, by
+    :meth:`FastS2.geometry`), so that :meth:`FastS2.solve` works on the same ones.
+    """
+
+    points: Array
+    cs: Array
+    unit: Array
+    ferr: Array
+    info: Array
+    obstacles: Array
+
+
 class FastS2:
     """The compiled S2 path of one Controller: its tasks' constants, packed once.
 
@@ -745,7 +757,6 @@ class FastS2:
         upper: Array,
     ) -> None:
         n = len(offset)
-        self.n = n
         if kind not in (DISTANCES, FRAME):
             raise ValueError(f"kind must be DISTANCES or FRAME, got {kind!r}")
         self.kind = kind
@@ -771,24 +782,28 @@ class FastS2:
         self._no_idx = np.zeros(0, dtype=np.int64)
         self._no_sign = np.zeros(0)
 
-    def geometry(self, poses: Array, obstacles: Array) -> tuple[Array, Array, Array, Array, Array]:
+    def geometry(self, poses: Array, obstacles: Array) -> Tick:
         """:func:`geometry` of ``poses`` ``(n, 3)`` and ``obstacles`` ``(k, 2)`` [m, rad]."""
-        return geometry(
+        obs = _plain(obstacles)
+        points, cs, unit, ferr, info = geometry(
             _plain(poses), self.offset, self.kind, self.edges, self.d_star, self.shape,
-            self.heading_offset, self.weights, _plain(obstacles), self.team_range,
+            self.heading_offset, self.weights, obs, self.team_range,
         )
+        return Tick(points, cs, unit, ferr, info, obs)
 
     def solve(
         self,
-        geo: tuple[Array, Array, Array, Array, Array],
-        obstacles: Array,
+        tick: Tick,
         rates: tuple[float, float, float],
         active: tuple[Any, Any] | None,
-    ) -> tuple[int, Array, Array, float, float, bool]:
-        """:func:`s2_solve` at the tick of ``geo``.
+    ) -> tuple[str | None, Array, Array, float, float, bool]:
+        """:func:`s2_solve` at ``tick``.
 
         ``rates``: the navigation rates of eq. 16 [m/s, m/s, rad/s]; ``active``: the previous
-        level-2 active set ``(rows, signs)``, or None.
+        level-2 active set ``(rows, signs)``, or None. Returns ``(reason, w, u, ||A1 v - b1||,
+        ||A2 v - b2||, kkt_hit)``: ``reason`` None when the answer is the HQP's optimum, else
+        why the generic path must answer this tick (:data:`REASONS`; the rest is then
+        meaningless).
         """
         nav = self._nav
         nav[0], nav[1], nav[2] = rates
@@ -797,12 +812,11 @@ class FastS2:
         else:
             idx = np.ascontiguousarray(active[0], dtype=np.int64)
             sign = np.ascontiguousarray(active[1], dtype=np.float64)
-        points, cs, unit, ferr, info = geo
-        return s2_solve(
-            points, cs, unit, ferr, info, _plain(obstacles), self.kind, self.edges, self.shape,
-            self.robot,
-            self.weights, self.params, nav, idx, sign,
+        code, w, u, r1, r2, hit = s2_solve(
+            tick.points, tick.cs, tick.unit, tick.ferr, tick.info, tick.obstacles, self.kind,
+            self.edges, self.shape, self.robot, self.weights, self.params, nav, idx, sign,
         )
+        return (None if code == OK else REASONS[code]), w, u, r1, r2, hit
 
 
 def _plain(a: Array) -> Array:

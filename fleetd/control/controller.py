@@ -377,21 +377,19 @@ class Controller:
         fast = self._fast
         state: FleetState | None = None
         if fast is not None:
-            geo = fast.geometry(p, obs)
-            ferr, info = geo[3], geo[4]
+            tick = fast.geometry(p, obs)
+            ferr, info = tick.ferr, tick.info
             cx, cy, fnorm, k_team, hx, hy = info.tolist()[:6]
-            if self.formation_task == "frame":
-                ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
             heading = self.navigation.heading_of(hx, hy)
             centroid = info[:2]
         else:
             state = FleetState.from_poses(p, self.offset, obs)
             ferr = self.formation.compute_error(state)
             fnorm = math.sqrt(float(ferr.dot(ferr)))
-            if self.formation_task == "frame":
-                ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
             heading = self.navigation.team_heading(state)  # first: it leaves the centroid cached
             centroid = state.centroid
+        if self.formation_task == "frame":
+            ferr = np.hypot(ferr[0::2], ferr[1::2])  # ||e_i|| per robot [m]
 
         if stage is None:
             if not m.set_goal(waypoints):
@@ -411,7 +409,7 @@ class Controller:
             self._soft_start(active if stage is None else None)
             sol = None
             if fast is not None and active == st.S2:
-                sol = self._compiled_s2(fast, geo, obs, cx, cy, heading, int(k_team))
+                sol = self._compiled_s2(fast, tick, cx, cy, heading, int(k_team))
             if sol is None:
                 if state is None:
                     state = FleetState.from_poses(p, self.offset, obs)
@@ -454,7 +452,7 @@ class Controller:
         )
 
     def _compiled_s2(
-        self, fast: Any, geo: Any, obs: Array, cx: float, cy: float, heading: float, k_team: int
+        self, fast: Any, tick: Any, cx: float, cy: float, heading: float, k_team: int
     ) -> HQPSolution | None:
         """The S2 answer of the compiled path, or None: the generic path answers this tick."""
         solver = self.solver
@@ -462,14 +460,11 @@ class Controller:
             self.hierarchies[st.S2]
         ) != self._s2_levels:
             return None
-        from fleetd.control import compiled
-
         rates = self.navigation.rates(cx, cy, heading)
         active = solver.previous_active(objective_key(1, 3, 2 * self.n + k_team))
-        code, w, u, r1, r2, hit = fast.solve(geo, obs, rates, active)
+        reason, w, u, r1, r2, hit = fast.solve(tick, rates, active)
         stats = self.compiled_stats
-        if code != compiled.OK:
-            reason = compiled.REASONS[code]
+        if reason is not None:
             stats[reason] = stats.get(reason, 0) + 1
             return None
         stats["ticks"] += 1

@@ -425,8 +425,8 @@ class _Pool:
         return x
 
     def _degenerate(
-        self, H: Array, g: Array, rows: _Rows, idx: NDArray[Any], z: Array, x0: Array
-    ) -> tuple[tuple[NDArray[Any], NDArray[Any]], Array | None]:
+        self, H: Array, g: Array, rows: _Rows, act: tuple[NDArray[Any], NDArray[Any]], x0: Array
+    ) -> tuple[tuple[NDArray[Any], NDArray[Any]], Array] | None:
         """The optimum at a degenerate point: more rows with multipliers than variables.
 
         When several rows meet at the optimum (e.g. every wheel of a fleet driving straight
@@ -434,10 +434,10 @@ class _Pool:
         so the KKT system of all those rows is over-determined. By Caratheodory's theorem some
         multipliers of the right signs use at most ``n`` of them: a basic non-negative solution
         of the stationarity condition at proxsuite's point ``x0`` (:func:`_nnls`) names them,
-        and :meth:`_kkt` then checks that subset exactly. Returns the subset and its point, or
-        ``(the rows, None)``.
+        and :meth:`_kkt` then checks that subset exactly. ``act``: the rows with multipliers and
+        their signs. Returns the subset and its point, or None.
         """
-        sign = np.where(z > 0.0, 1.0, -1.0)
+        idx, sign = act
         normals = rows.C[idx] * sign[:, None]  # outward normals of the rows
         target = -(H.dot(x0) + g)
         support = _nnls(normals.T, target)
@@ -447,7 +447,14 @@ class _Pool:
             if x is not None:
                 self.degenerate += 1
                 return sub, x
-        return (idx, sign), None
+        return None
+
+    def _keep(self, key: tuple[Any, ...], qp: Any) -> None:
+        """Keep ``qp`` as the warm-start workspace of ``key`` (the 64 most recent keys)."""
+        self.qps.pop(key, None)
+        self.qps[key] = qp
+        while len(self.qps) > 64:
+            self.qps.pop(next(iter(self.qps)))
 
     def has_active(self, key: tuple[Any, ...]) -> bool:
         """Whether the last solve of ``key`` = ``(level, role, n, n_in, box)`` had active rows."""
@@ -476,7 +483,9 @@ class _Pool:
         act = (idx, np.where(z[idx] > 0.0, 1.0, -1.0))
         x = self._kkt(H, g, rows, act)
         if x is None and len(idx) > len(g):
-            act, x = self._degenerate(H, g, rows, idx, z[idx], np.asarray(qp.results.x))
+            found = self._degenerate(H, g, rows, act, np.asarray(qp.results.x))
+            if found is not None:
+                act, x = found
         if x is not None:
             self.active[key] = act
             while len(self.active) > 64:
@@ -543,10 +552,7 @@ class _Pool:
             status = qp.results.info.status
             finite = bool(np.isfinite(qp.results.x).all())
             if status == _SOLVED and finite:
-                self.qps.pop(key, None)
-                self.qps[key] = qp
-                while len(self.qps) > 64:
-                    self.qps.pop(next(iter(self.qps)))
+                self._keep(key, qp)
                 x = self._polish(key, H, g, rows, qp)
                 if x is not None:
                     return x
@@ -560,8 +566,7 @@ class _Pool:
                 x = self._polish(key, H, g, rows, qp)
                 if x is not None:
                     self.certified += 1
-                    self.qps.pop(key, None)
-                    self.qps[key] = qp
+                    self._keep(key, qp)
                     return x
         if _origin_is_optimal(H, g, rows):
             self.origin_certified += 1
