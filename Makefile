@@ -14,8 +14,7 @@ venv: $(STAMP)
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --upgrade pip >/dev/null
-	$(BIN)/python -m pip install --constraint constraints.txt -e '.[dev]'
+	$(BIN)/python -m pip install --disable-pip-version-check --constraint constraints.txt -e '.[dev]'
 	$(BIN)/python -c "import fleetd.control.compiled"
 	touch $(STAMP)
 
@@ -24,9 +23,13 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 # The compiled S2 tick is loaded (compiled after a change) once, before the suite's processes.
+# Two phases: everything on $(TEST_WORKERS) pytest-xdist workers, then the `serial` tests alone
+# (timing-sensitive under load: an e-stop's latency under a flood, a late-tick share).
+TEST_WORKERS ?= 2
 test: lint
 	$(BIN)/python -c "import fleetd.control.compiled"
-	$(BIN)/pytest -q -m "not slow and not hardware"
+	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) --dist worksteal
+	$(BIN)/pytest -q -m "serial and not slow and not hardware"
 
 # Everything but the hardware checks, slow ones included, with hypothesis drawing new examples.
 test-slow: lint

@@ -14,10 +14,14 @@ import threading
 import time
 from collections.abc import Callable
 
+import pytest
 import zenoh
 
 from tests.faults.conftest import RUN_S, SHORT_GOAL, Fleet, is_zero
 from tests.zenoh_util import client_conf
+
+# The e-stop latency under a flood is a timing figure: measured alone, after the parallel phase.
+pytestmark = pytest.mark.serial
 
 RATE = 5000.0
 """Flood rate [messages/s]."""
