@@ -270,6 +270,22 @@ class FakeConfig(_Model):
     lidar: bool = True
     """Simulate the ideal lidar against the configured obstacles; false = publish no obstacle
     points, like a backend without a sensor (CAN, serial): a stand-in for hardware in tests."""
+    lidar_fail_after_m: NonNegative | None = None
+    """Fault injection: the lidar goes silent (no new scan, the last one keeps its stamp) once
+    the robot has truly travelled this far [m]; None = never."""
+    lidar_fail_after_s: NonNegative | None = None
+    """Fault injection: the lidar goes silent this long after the backend's first step [s];
+    None = never."""
+
+
+class RobotSensing(_Model):
+    """A robot's own sensing requirement (``robots[i].sensing``)."""
+
+    required: bool = False
+    """The robot must sense: with a backend that has no sensor of its own (CAN, serial,
+    ``fake.lidar: false``) the driver watches ``robot/<id>/obstacles`` of a separate sensor
+    process and reports ``sensor_stale`` when its points are older than ``sensing.max_age_ms``
+    or never came. A ROS 2 ``scan_topic`` or the fake lidar make a robot sensing without it."""
 
 
 class RobotEntry(_Model):
@@ -288,6 +304,8 @@ class RobotEntry(_Model):
     localization: LocalizationConfig | None = None
     ros2: Ros2Config | None = None
     """This robot's ROS 2 settings; fields given here override the fleet's ``ros2:``."""
+    sensing: RobotSensing | None = None
+    """This robot's sensing requirement (``required``)."""
 
 
 class FormationConfig(_Model):

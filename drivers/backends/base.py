@@ -13,6 +13,7 @@ names that are available and how to install the rest.
 from __future__ import annotations
 
 import importlib
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -44,6 +45,20 @@ class WheelFeedback:
     right_pos: float | None = None
 
 
+@dataclass(frozen=True)
+class Scan:
+    """One scan of the robot's sensor, as obstacle points.
+
+    Attributes:
+        points: obstacle points in the world frame ``(k, 2)`` [m]; empty = nothing seen.
+        t: when the scan was taken, ``time.monotonic()`` clock of the driver [s] (its own stamp,
+            not the time it was read).
+    """
+
+    points: np.ndarray
+    t: float
+
+
 @dataclass
 class BackendStatus:
     """Health of a backend.
@@ -55,12 +70,16 @@ class BackendStatus:
             the driver's ``state`` as ``hardware_estop`` (the daemon holds the fleet).
         warnings: standing conditions an operator must know that do not stop the robot
             (published in ``state.warnings``).
+        hold: None, or why the robot must not move right now, for a reason that clears by
+            itself (e.g. a ROS 2 robot's odometry went silent): the driver commands zero while
+            it is set, without latching, and lists it in ``state.warnings``.
     """
 
     fault: str | None = None
     counters: dict[str, int] = field(default_factory=dict)
     estop: str | None = None
     warnings: list[str] = field(default_factory=list)
+    hold: str | None = None
 
 
 class MotorBackend(ABC):
@@ -118,8 +137,29 @@ class MotorBackend(ABC):
         None (the default) when the backend has no sensor: the driver then publishes nothing on
         ``robot/<id>/obstacles``, which leaves the key to a separate sensor process (and the
         daemon adds the configured obstacles itself). An empty array means "nothing seen".
+        A backend whose scans carry their own stamp overrides :meth:`read_scan` and
+        :meth:`sensor` instead.
         """
         return None
+
+    def sensor(self) -> str | None:
+        """What the robot's sensor is, for reasons (``"scan topic /r1/scan"``); None: no sensor.
+
+        The default names the backend when it overrides :meth:`scan`.
+        """
+        return None if type(self).scan is MotorBackend.scan else f"{self.name} backend scan"
+
+    def read_scan(self) -> Scan | None:
+        """The newest scan with its own stamp; None without a sensor or before the first scan.
+
+        The driver publishes a scan once, stamped with :attr:`Scan.t`, and none while the newest
+        one is older than ``sensing.max_age_ms``. The default wraps :meth:`scan`, stamped when
+        it is read.
+        """
+        pts = self.scan()
+        if pts is None:
+            return None
+        return Scan(np.asarray(pts, dtype=float).reshape(-1, 2), time.monotonic())
 
     def status(self) -> BackendStatus:
         """Fault state and counters."""

@@ -203,6 +203,17 @@ class DriverStateMsg(_Stamped):
     warnings: list[str] = []
     """Standing conditions that do not stop the robot but that an operator must know (e.g. a
     drive without its host watchdog)."""
+    sensing: bool = False
+    """This robot is configured to sense: ROS 2 ``scan_topic``, ``fake.lidar: true``, or its
+    ``robots[i].sensing.required``."""
+    sensor_stale: bool = False
+    """Configured to sense, and its newest scan is older than ``sensing.max_age_ms`` or none was
+    ever heard: the driver publishes no obstacle points meanwhile."""
+    sensor: str | None = None
+    """What the sensor is, for reasons (``"scan topic /r1/scan"``, ``"fake lidar"``)."""
+    sensor_age_ms: float | None = None
+    """Age of the newest scan [ms] (its own stamp against the driver's clock); None when none
+    was ever heard or the robot does not sense."""
 
 
 class GoalPose(_Msg):
