@@ -61,12 +61,30 @@ class LocalizedPose:
     t: float
 
 
-def compose(pose: tuple[float, float, float], inc: tuple[float, float, float]) -> np.ndarray:
-    """``pose (+) inc``: apply a robot-frame increment ``(dx [m], dy [m], dtheta [rad])``."""
-    x, y, th = pose
-    dx, dy, dth = inc
+Pose = tuple[float, float, float]
+"""An SE(2) pose or increment ``(x [m], y [m], theta [rad])``."""
+
+
+def compose(a: Pose, b: Pose) -> Pose:
+    """``a (+) b`` in SE(2): pose (or robot-frame increment) ``b`` given in frame ``a``.
+
+    The one SE(2) composition of the drivers (odometry, external fixes, the ROS 2 backend).
+    """
+    x, y, th = a
+    dx, dy, dth = b
     c, s = math.cos(th), math.sin(th)
-    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, float(wrap_angle(th + dth))])
+    return (x + c * dx - s * dy, y + s * dx + c * dy, float(wrap_angle(th + dth)))
+
+
+def inverse(a: Pose) -> Pose:
+    """Invert ``a`` [m, m, rad] in SE(2): composed with ``a`` it gives the identity."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2])))
+
+
+def between(a: Pose, b: Pose) -> Pose:
+    """Return the increment from ``a`` to ``b`` in ``a``'s frame: ``compose(a, it) == b``."""
+    return compose(inverse(a), b)
 
 
 JUMP_FACTOR = 2.0
@@ -74,6 +92,128 @@ JUMP_FACTOR = 2.0
 jump (no wheel turns twice as fast as its limit) [-]."""
 JUMP_MARGIN_RAD = 0.5
 """Slack of the jump test for encoder quantisation and time-stamp jitter [rad]."""
+ORIGIN_TOL = 1e-6
+"""An odometry pose within this of ``(0, 0, 0)`` in ``x, y`` [m] and ``theta`` [rad] is at its
+frame's origin, where a restarted odometry starts again."""
+MAX_STAMP_DT_S = 1.0
+"""A step between two odometry stamps longer than this is not trusted to widen the jump
+bound (a clock that stepped forward) [s]."""
+
+
+def jump_limit(wheel_speed_max: float, dt: float) -> float:
+    """The largest wheel angle step [rad] that is motion, not a jump, over ``dt`` [s].
+
+    ``JUMP_FACTOR x |wheel_speed_max| x dt + JUMP_MARGIN_RAD``, ``wheel_speed_max`` [rad/s]:
+    the one jump bound of every odometry (wheel angles and odometry poses).
+    """
+    return JUMP_FACTOR * abs(wheel_speed_max) * max(0.0, dt) + JUMP_MARGIN_RAD
+
+
+def wheel_angles(inc: Pose, wheel_radius: float, track: float) -> tuple[float, float]:
+    """Wheel angles ``(left, right)`` [rad] of a robot-frame increment ``inc`` [m, m, rad].
+
+    Eq. 21 applied to the step: the travelled distance (the chord, signed by ``dx``) and the
+    turn; a sideways step, which no differential drive makes, counts as travel.
+    """
+    s = math.copysign(math.hypot(inc[0], inc[1]), inc[0])
+    half = 0.5 * track * inc[2]
+    return ((s - half) / wheel_radius, (s + half) / wheel_radius)
+
+
+def _at_origin(p: Pose) -> bool:
+    return abs(p[0]) <= ORIGIN_TOL and abs(p[1]) <= ORIGIN_TOL and abs(p[2]) <= ORIGIN_TOL
+
+
+class ReanchoredOdometry:
+    """A robot's own odometry poses (its odom frame), made continuous across restarts and jumps.
+
+    A robot base that reports its pose (a ROS 2 ``nav_msgs/Odometry``) starts its odom frame
+    again at the origin when its node restarts, and an EKF can jump. :meth:`update` returns the
+    pose in one continuous frame (the frame of the first sample) and re-anchors, as
+    :class:`Odometry` does with wheel angles, on a sample that
+
+    - lands on the origin (``ORIGIN_TOL``) when the one before did not: a **restart**
+      (:attr:`restarts`);
+    - or steps further than any wheel could turn (:func:`wheel_angles` of the step beyond
+      :func:`jump_limit`, with ``dt`` the time between the samples' receipt, or between their
+      stamps when that is longer and below ``MAX_STAMP_DT_S``): a **restart** when the sample
+      is itself within that bound of the origin (a restarted odometry that moved on already),
+      else a **jump** (:attr:`jumps`).
+
+    The bound is the robot's wheel limit, not the commands it was sent: a joystick override
+    moves the robot without them, and the wheel limit still bounds that motion. The step of a
+    re-anchored sample is dropped (the pose stays where it was; the next step is measured from
+    the new sample), so one sample's motion is lost per event.
+
+    Args:
+        wheel_radius: ``r`` [m].
+        track: ``b`` [m].
+        wheel_speed_max: the largest wheel speed the robot can reach [rad/s]; None = only the
+            restart test.
+
+    """
+
+    def __init__(
+        self, wheel_radius: float, track: float, wheel_speed_max: float | None = None
+    ) -> None:
+        self.r = wheel_radius
+        self.b = track
+        self.wheel_speed_max = wheel_speed_max
+        self.anchor: Pose = (0.0, 0.0, 0.0)
+        """Where the robot's current odom frame lies in the continuous frame [m, m, rad]."""
+        self.pose: Pose | None = None
+        """The continuous pose after the last sample, None before the first [m, m, rad]."""
+        self.restarts = 0
+        """Samples back at the origin of the odom frame (a restarted odometry), re-anchored."""
+        self.jumps = 0
+        """Samples further than any wheel could turn since the last one, re-anchored."""
+        self._last: tuple[float, float | None, Pose] | None = None  # (received, stamp, raw)
+
+    def _wheel_step(self, inc: Pose) -> float:
+        dl, dr = wheel_angles(inc, self.r, self.b)
+        return max(abs(dl), abs(dr))
+
+    def update(self, raw: Pose, received: float, stamp: float | None = None) -> Pose:
+        """Take one odometry pose; return the continuous pose [m, m, rad].
+
+        Args:
+            raw: the pose in the robot's odom frame [m, m, rad].
+            received: when it arrived, ``time.monotonic()`` [s].
+            stamp: its own stamp [s] (the robot's clock), None when it has none.
+
+        """
+        last, self._last = self._last, (received, stamp, raw)
+        if last is None or self.pose is None:
+            self.pose = compose(self.anchor, raw)
+            return self.pose
+        t0, s0, prev = last
+        event = None
+        if _at_origin(raw) and not _at_origin(prev):
+            event = "restart"
+        elif self.wheel_speed_max is not None:
+            dt = received - t0
+            if stamp is not None and s0 is not None and 0.0 < stamp - s0 <= MAX_STAMP_DT_S:
+                dt = max(dt, stamp - s0)
+            limit = jump_limit(self.wheel_speed_max, dt)
+            if self._wheel_step(between(prev, raw)) > limit:
+                # a restart whose first sample already moved on from the origin, or a jump
+                event = "restart" if self._wheel_step(raw) <= limit else "jump"
+        if event is not None:
+            self.anchor = compose(self.pose, inverse(raw))
+            if event == "restart":
+                self.restarts += 1
+            else:
+                self.jumps += 1
+            log.warning(
+                "odometry %s: (%.3f, %.3f, %.3f) -> (%.3f, %.3f, %.3f) in the odom frame: "
+                "re-anchored, the pose goes on from (%.3f, %.3f, %.3f)",
+                event,
+                *prev,
+                *raw,
+                *self.pose,
+            )
+        self.pose = compose(self.anchor, raw)
+        return self.pose
 
 
 class Odometry:
@@ -137,7 +277,7 @@ class Odometry:
         ):
             dl, dr = fb.left_pos - last.left_pos, fb.right_pos - last.right_pos  # [rad]
             if self.wheel_speed_max is not None:
-                limit = JUMP_FACTOR * abs(self.wheel_speed_max) * dt + JUMP_MARGIN_RAD
+                limit = jump_limit(self.wheel_speed_max, dt)
                 if max(abs(dl), abs(dr)) > limit:
                     self.jumps += 1
                     log.warning(
@@ -157,7 +297,7 @@ class Odometry:
         u = from_wheels(np.array([[wl, wr]]), self.r, self.b)  # (1, 2) [m/s, rad/s]
         inc = integrate_unicycle(np.zeros((1, 3)), u, dt)[0]
         inc_t = (float(inc[0]), float(inc[1]), float(inc[2]))
-        self.pose = compose((self.pose[0], self.pose[1], self.pose[2]), inc_t)
+        self.pose = np.array(compose((self.pose[0], self.pose[1], self.pose[2]), inc_t))
         return inc_t
 
     def reset(self, pose: np.ndarray) -> None:
@@ -345,7 +485,7 @@ class ExternalPoseSource(PoseSource):
             pose = np.array([fix.x, fix.y, float(wrap_angle(fix.theta))])
             for t_inc, d in self._history:
                 if t_inc > fix.t:
-                    pose = compose((pose[0], pose[1], pose[2]), d)
+                    pose = np.array(compose((pose[0], pose[1], pose[2]), d))
             self.odometry.reset(pose)
             self._has_fix = True
         self._stale = not self._has_fix or last_t is None or wall - last_t > self.stale_s

@@ -21,7 +21,10 @@ from drivers.localization import (
     ExternalPoseSource,
     Odometry,
     OdometrySource,
+    ReanchoredOdometry,
+    between,
     compose,
+    inverse,
     make_pose_source,
 )
 from fleetd.config import FleetConfig, parse_config
@@ -367,3 +370,95 @@ def test_pose_sources_publish_the_jump_counter() -> None:
     assert ext2.odometry.wheel_speed_max == cfg.robot.wheel_speed_max
     ext2.update(nb, None, 1.0, 100.0)
     assert ext2.counters["odometry_jumps"] == 0
+
+
+# --- one SE(2) compose, one re-anchoring odometry (issue 20, point 1) -------------------------
+def test_inverse_and_between_undo_compose() -> None:
+    """compose(a, inverse(a)) is the identity; compose(a, between(a, b)) is b."""
+    a, b = (1.5, -2.0, 2.5), (-0.3, 4.0, -3.0)
+    assert compose(a, inverse(a)) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
+    assert compose(a, between(a, b)) == pytest.approx(b, abs=1e-12)
+
+
+def drive_odom(
+    odo: ReanchoredOdometry,
+    start: tuple[float, float, float],
+    v: float,
+    om: float,
+    n: int,
+    t0: float,
+    dt: float = 0.02,
+    stamps: bool = True,
+) -> tuple[float, float, float]:
+    """Feed ``n`` odometry poses of a unicycle at ``(v, om)`` from ``start`` (odom frame)."""
+    p = start
+    for k in range(1, n + 1):
+        p = compose(p, (v * dt, 0.0, om * dt))
+        t = t0 + k * dt
+        odo.update(p, t, t if stamps else None)
+    return p
+
+
+def test_reanchored_odometry_continues_across_a_restart_at_the_origin() -> None:
+    """The odom frame restarts at (0, 0, 0) mid-motion: counted, the pose goes on from the last."""
+    odo = ReanchoredOdometry(0.165, 0.555, 6.0)
+    odo.update((0.0, 0.0, 0.0), 0.0, 0.0)
+    drive_odom(odo, (0.0, 0.0, 0.0), 0.5, 0.2, 100, 0.0)  # 2 s: 1 m on an arc
+    before = odo.pose
+    assert before is not None and math.hypot(before[0], before[1]) > 0.9
+    odo.update((0.0, 0.0, 0.0), 2.02, 2.02)  # the base node restarted
+    assert odo.restarts == 1 and odo.jumps == 0
+    assert odo.pose == pytest.approx(before)
+    end = drive_odom(odo, (0.0, 0.0, 0.0), 0.5, 0.0, 50, 2.02)  # 1 s on: 0.5 m straight
+    assert odo.pose == pytest.approx(compose(before, end), abs=1e-9)
+    assert odo.restarts == 1 and odo.jumps == 0
+
+
+def test_reanchored_odometry_drops_a_step_no_wheel_could_make() -> None:
+    """An EKF or restart that lands away from the origin: a 0.4 m step in 20 ms is a jump."""
+    odo = ReanchoredOdometry(0.165, 0.555, 6.0)
+    odo.update((0.0, 0.0, 0.0), 0.0, 0.0)
+    p = drive_odom(odo, (0.0, 0.0, 0.0), 0.5, 0.0, 100, 0.0)  # 1 m from the origin
+    before = odo.pose
+    assert before is not None
+    odo.update((p[0] - 0.4, p[1] + 0.1, p[2]), 2.02, 2.02)
+    assert odo.jumps == 1 and odo.restarts == 0
+    assert odo.pose == pytest.approx(before)
+    turned = (p[0] - 0.4, p[1] + 0.1, p[2] + 1.2)  # 1.2 rad of heading in 20 ms: a jump too
+    odo.update(turned, 2.04, 2.04)
+    assert odo.jumps == 2 and odo.pose == pytest.approx(before)
+
+
+def test_reanchored_odometry_a_restart_that_moved_on_already_is_a_restart() -> None:
+    """The first sample after a restart is one step past the origin: a restart, no lost way."""
+    odo = ReanchoredOdometry(0.165, 0.555, 6.0)
+    odo.update((0.0, 0.0, 0.0), 0.0, 0.0)
+    drive_odom(odo, (0.0, 0.0, 0.0), 0.5, 0.1, 50, 0.0)
+    before = odo.pose
+    assert before is not None
+    odo.update((0.01, 0.0, 0.002), 1.02, 1.02)
+    assert odo.restarts == 1 and odo.jumps == 0 and odo.pose == pytest.approx(before)
+
+
+def test_reanchored_odometry_keeps_the_fastest_real_motion() -> None:
+    """At the wheel limit, spinning, with samples bunched on arrival or unstamped: no event."""
+    r, b = 0.165, 0.555
+    odo = ReanchoredOdometry(r, b, 6.0)
+    odo.update((0.0, 0.0, 0.0), 0.0, 0.0)
+    p = drive_odom(odo, (0.0, 0.0, 0.0), 6.0 * r, 0.0, 50, 0.0)  # 1 m/s
+    p = drive_odom(odo, p, 0.0, 2 * 6.0 * r / b, 50, 1.0)  # spinning at the limit
+    # ten samples of 20 ms each arriving within 1 ms (a stalled link): stamps say 20 ms apart
+    for k in range(1, 11):
+        p = compose(p, (6.0 * r * 0.02, 0.0, 0.0))
+        odo.update(p, 2.0 + 0.0001 * k, 2.0 + 0.02 * k)
+    p = drive_odom(odo, p, 6.0 * r, 0.5, 50, 3.0, stamps=False)
+    assert odo.jumps == 0 and odo.restarts == 0
+    assert odo.pose == pytest.approx(p, abs=1e-9)  # the first frame throughout
+
+
+def test_reanchored_odometry_at_rest_on_the_origin_is_no_restart() -> None:
+    """A robot standing at its odom origin reports (0, 0, 0) again and again: nothing happens."""
+    odo = ReanchoredOdometry(0.165, 0.555, 6.0)
+    for k in range(20):
+        odo.update((0.0, 0.0, 0.0), 0.02 * k, 0.0)
+    assert odo.restarts == 0 and odo.jumps == 0 and odo.pose == (0.0, 0.0, 0.0)
