@@ -7,7 +7,7 @@ Usage::
                  [--zenoh-config FILE.json5] [--rate HZ] [--record FILE.jsonl]
                  [--simulate] [--port PORT] [--channel CH] [--interface IF]        (can / serial)
                  [--pose-noise M] [--latency MS] [--loss PCT] [--seed N]
-                 [--pose-latency MS]                                               (fake)
+                 [--pose-latency MS] [--lidar-fail-after-m M] [--lidar-fail-after-s S]  (fake)
                  [--ros2-connect ENDPOINT]                                         (ros2)
     fleet-driver --config C (--robot ID | --robots ... | --all) [--backend can|serial]
                  [--simulate] ... --zero
@@ -50,6 +50,8 @@ FAKE_OPTIONS = {
     "latency_ms": "--latency",
     "loss_pct": "--loss",
     "seed": "--seed",
+    "lidar_fail_after_m": "--lidar-fail-after-m",
+    "lidar_fail_after_s": "--lidar-fail-after-s",
 }
 HARDWARE_OPTIONS = {
     "can": {"channel": "--channel", "interface": "--interface"},
@@ -92,6 +94,18 @@ def build_parser() -> argparse.ArgumentParser:
     fk.add_argument("--loss", type=float, metavar="PCT", help="commands lost at random [%%]")
     fk.add_argument("--seed", type=int, metavar="N", help="random seed of noise and loss")
     fk.add_argument("--pose-latency", type=float, metavar="MS", help="publish poses this late [ms]")
+    fk.add_argument(
+        "--lidar-fail-after-m",
+        type=float,
+        metavar="M",
+        help="fault injection: the lidar goes silent once the robot has travelled this far [m]",
+    )
+    fk.add_argument(
+        "--lidar-fail-after-s",
+        type=float,
+        metavar="S",
+        help="fault injection: the lidar goes silent this long after the first tick [s]",
+    )
     r2 = p.add_argument_group("ros2 backend")
     r2.add_argument(
         "--ros2-connect",
@@ -117,7 +131,7 @@ def backend_options(args: argparse.Namespace, backend: str) -> dict[str, Any]:
         ConfigError: an option given that the chosen backend does not take.
 
     """
-    names = ("pose_noise", "latency_ms", "loss_pct", "seed", "port", "channel", "interface")
+    names = (*FAKE_OPTIONS, "port", "channel", "interface")
     given = {n: getattr(args, _dest(n)) for n in names if getattr(args, _dest(n)) is not None}
     allowed = set(FAKE_OPTIONS) if backend == "fake" else set(HARDWARE_OPTIONS[backend])
     flags = {**FAKE_OPTIONS, **HARDWARE_OPTIONS["can"], **HARDWARE_OPTIONS["serial"]}

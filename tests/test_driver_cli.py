@@ -199,6 +199,8 @@ def write_config(tmp_path: Path, **changes: Any) -> Path:
         "unknown robot in --robots",
         "repeated robot in --robots",
         "device option with --all",
+        "lidar fault with can",
+        "negative lidar fault",
     ],
 )
 def test_bad_input_exits_2_with_one_line(case: str, tmp_path: Path) -> None:
@@ -233,6 +235,10 @@ def test_bad_input_exits_2_with_one_line(case: str, tmp_path: Path) -> None:
     elif case == "device option with --all":
         args = ["--config", str(SQUARE4), "--all", "--backend", "can", "--channel", "can0",
                 "--connect", endpoint(port)]  # fmt: skip
+    elif case == "lidar fault with can":
+        args += ["--config", str(SQUARE4), "--backend", "can", "--lidar-fail-after-m", "1"]
+    elif case == "negative lidar fault":
+        args += ["--config", str(SQUARE4), "--backend", "fake", "--lidar-fail-after-s", "-1"]
     elif case == "bad zenoh config":
         p = tmp_path / "z.json5"
         p.write_text("{mode: 'client', connect: {endpoints: [")
@@ -282,3 +288,43 @@ def test_all_robots_in_one_process_each_with_its_own_token_record_and_estop(
         lines = records(tmp_path / f"drivers-{r}.jsonl")
         assert lines[-1]["event"] == "shutdown" and lines[-1]["sent"] == [0.0, 0.0]
         assert {ln["robot"] for ln in lines} == {r}
+
+
+def test_lidar_fail_after_s_kills_the_fake_lidar_of_a_running_driver(
+    net: tuple[int, zenoh.Session],
+) -> None:
+    """--lidar-fail-after-s: points, then none; state sensor_stale naming the fake lidar."""
+    port, op = net
+    points: list[float] = []
+    states: list[DriverStateMsg] = []
+    subs = [
+        op.declare_subscriber(KEYS.obstacles("r1"), lambda s: points.append(time.time())),
+        op.declare_subscriber(
+            KEYS.state("r1"), lambda s: states.append(parse(DriverStateMsg, s.payload.to_bytes()))
+        ),
+    ]
+    proc = start_driver(
+        "--config", str(SQUARE4), "--robot", "r1", "--backend", "fake",
+        "--connect", endpoint(port), "--lidar-fail-after-s", "1.0",
+    )  # fmt: skip
+    try:
+
+        def died() -> DriverStateMsg | None:  # (before its first tick it has no scan yet)
+            return next((st for st in states if st.sensor_stale and st.sensor_age_ms), None)
+
+        assert wait_until(lambda: died() is not None), proc.stderr
+        stale = died()
+        assert stale is not None
+        assert stale.sensing and stale.sensor == "fake lidar"
+        assert stale.sensor_age_ms is not None and stale.sensor_age_ms > 500.0
+        assert len(points) > 10  # it scanned before
+        n = len(points)
+        time.sleep(0.5)
+        assert len(points) == n  # and publishes nothing since
+        code, err = stop(proc, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for sub in subs:
+            sub.undeclare()
+    assert code == 0, err

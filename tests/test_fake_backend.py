@@ -240,7 +240,14 @@ def test_options_from_config_and_override() -> None:
 
 @pytest.mark.parametrize(
     "opts",
-    [{"loss_pct": 120.0}, {"latency_ms": -1}, {"pose_noise": float("nan")}, {"latency_ms": "x"}],
+    [
+        {"loss_pct": 120.0},
+        {"latency_ms": -1},
+        {"pose_noise": float("nan")},
+        {"latency_ms": "x"},
+        {"lidar_fail_after_m": -0.5},
+        {"lidar_fail_after_s": "soon"},
+    ],
 )
 def test_bad_options_rejected(opts: dict[str, Any]) -> None:
     """An out-of-range or non-numeric option raises ConfigError."""
@@ -294,6 +301,63 @@ def test_lidar_off_is_a_backend_without_a_sensor() -> None:
         obstacles=[{"circle": {"center": [3.35, 0.2], "radius": 0.3}}], fake={"lidar": False}
     )
     b, _ = fake(cfg, 0)
-    assert b.scan() is None
+    assert b.scan() is None and b.read_scan() is None and b.sensor() is None
     on, _ = fake(make_config(obstacles=[{"circle": {"center": [3.35, 0.2], "radius": 0.3}}]), 0)
     assert on.scan() is not None and len(on.scan()) == 1
+    assert on.sensor() == "fake lidar"
+
+
+# --- a lidar that dies on purpose (issue 20, point 2) -----------------------------------------
+NEAR = [{"circle": {"center": [3.35, 0.2], "radius": 0.3}}]  # 0.8 m from r1's start
+
+
+def test_scans_are_stamped_with_the_step_they_were_taken_at() -> None:
+    """read_scan(): the points at the true pose and t = the last step's time."""
+    b, clock = fake(make_config(obstacles=NEAR))
+    advance(b, clock, 0.1)
+    sc = b.read_scan()
+    assert sc is not None and sc.t == clock.now and len(sc.points) == 1
+
+
+def test_fail_lidar_keeps_the_last_scan_with_its_old_stamp_until_restored() -> None:
+    """fail_lidar(): no new scan (same t however long it runs); restore_lidar(): fresh again."""
+    b, clock = fake(make_config(obstacles=NEAR))
+    first = b.read_scan()
+    assert first is not None and not b.lidar_failed
+    b.fail_lidar()
+    b.set_wheel_speeds(2.0, 2.0)
+    advance(b, clock, 1.0)
+    again = b.read_scan()
+    assert again is first and b.lidar_failed  # not an empty scan, not a fresh stamp
+    b.restore_lidar()
+    fresh = b.read_scan()
+    assert fresh is not None and fresh.t == clock.now and fresh.t > first.t
+
+
+def test_lidar_fails_after_the_configured_distance() -> None:
+    """fake.lidar_fail_after_m: fresh scans until the robot truly travelled that far."""
+    cfg = make_config(obstacles=NEAR, fake={"lidar_fail_after_m": 0.2})
+    b, clock = fake(cfg)
+    start = b.true_pose[:2]
+    b.set_wheel_speeds(2.0, 2.0)  # 0.33 m/s
+    last = None
+    while math.dist(b.true_pose[:2], start) < 0.19:
+        advance(b, clock, 0.02)
+        sc = b.read_scan()
+        assert sc is not None and sc.t == clock.now  # still scanning
+        last = sc
+    advance(b, clock, 0.1)
+    gone = b.read_scan()
+    assert b.lidar_failed and gone is not None and gone.t < clock.now
+    assert last is not None and gone.t - last.t <= 0.1
+
+
+def test_lidar_fails_after_the_configured_time_option_over_config() -> None:
+    """lidar_fail_after_s (keyword option over fake.lidar_fail_after_s) counts from step 1."""
+    cfg = make_config(obstacles=NEAR, fake={"lidar_fail_after_s": 100.0})
+    b, clock = fake(cfg, lidar_fail_after_s=0.3)
+    advance(b, clock, 0.28)
+    assert b.read_scan() is not None and not b.lidar_failed
+    advance(b, clock, 0.04)
+    sc = b.read_scan()
+    assert b.lidar_failed and sc is not None and sc.t < clock.now

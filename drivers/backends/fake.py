@@ -16,6 +16,11 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 - ``seed``: seed of the noise and loss generator (None: from the OS).
 - ``lidar`` (config only): false = no lidar (``scan()`` is None, the driver publishes no
   obstacle points), like a hardware backend.
+- ``lidar_fail_after_m`` [m], ``lidar_fail_after_s`` [s] (fault injection, ``fleet-driver
+  --lidar-fail-after-m`` / ``--lidar-fail-after-s``): the lidar goes silent once the robot has
+  truly travelled this far, or this long after the first step: no new scan, the last one keeps
+  its stamp (the driver then reports ``sensor_stale`` and publishes no points).
+  :meth:`FakeBackend.fail_lidar` and :meth:`FakeBackend.restore_lidar` do it from Python.
 - ``clock``: the clock that stamps commands, ``time.monotonic`` by default; it must be the clock
   of the ``now`` passed to :meth:`~drivers.backends.base.MotorBackend.step`.
 
@@ -34,7 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from drivers.backends.base import BackendStatus, MotorBackend, WheelFeedback, register_backend
+from drivers.backends.base import (
+    BackendStatus,
+    MotorBackend,
+    Scan,
+    WheelFeedback,
+    register_backend,
+)
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError
 from fleetd.geometry import sense
@@ -67,7 +78,8 @@ class FakeBackend(MotorBackend):
         config: the fleet config; the robot needs a ``start`` pose.
         robot_index: index of the robot in ``config.robots``.
         **options: ``pose_noise`` [m], ``latency_ms`` [ms], ``loss_pct`` [%], ``seed``,
-            ``clock`` (see the module docstring); unknown options are ignored.
+            ``clock``, ``lidar_fail_after_m`` [m], ``lidar_fail_after_s`` [s] (see the module
+            docstring); unknown options are ignored.
 
     Raises:
         ConfigError: the robot has no start pose, or an option is out of range.
@@ -99,6 +111,12 @@ class FakeBackend(MotorBackend):
         self._obstacles = config.obstacle_shapes()
         self._lidar = fake.lidar
         self._range = config.safety.sensing_range
+        self._fail_after_m = _optional(options, "lidar_fail_after_m", fake.lidar_fail_after_m)
+        self._fail_after_s = _optional(options, "lidar_fail_after_s", fake.lidar_fail_after_s)
+        self._travelled = 0.0  # true distance travelled [m]
+        self._first_step: float | None = None  # time of the first step [s]
+        self._lidar_failed = False
+        self._last_scan: Scan | None = None
 
     # --- hooks --------------------------------------------------------------------------
     def _open_internal(self) -> None:
@@ -140,6 +158,7 @@ class FakeBackend(MotorBackend):
         with self._lock:
             if self._now is None:
                 self._now = now
+                self._first_step = now
                 self._apply_due(now)
                 return
             while self._pending and self._pending[0][0] <= now:
@@ -168,6 +187,7 @@ class FakeBackend(MotorBackend):
         v, om = 0.5 * r * (left + right), r * (right - left) / b  # [m/s, rad/s]
         x, y, th = (float(c) for c in self._pose)
         self._pose = np.array(_arc(x, y, th, v, om, dt), dtype=float)
+        self._travelled += abs(v) * dt
         self._wheel_pos[0] += self._wheels[0] * dt
         self._wheel_pos[1] += self._wheels[1] * dt
 
@@ -198,15 +218,59 @@ class FakeBackend(MotorBackend):
             x, y = x + float(dx), y + float(dy)
         return (x, y, th)
 
-    def scan(self) -> np.ndarray | None:
-        """Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``.
+    def sensor(self) -> str | None:
+        """``"fake lidar"``; None with ``fake.lidar: false``."""
+        return "fake lidar" if self._lidar else None
 
+    def read_scan(self) -> Scan | None:
+        """A scan of the ideal lidar at the true pose, stamped with the last step's time.
+
+        Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``
+        [m]. Once the lidar failed (:meth:`fail_lidar`, ``lidar_fail_after_m``,
+        ``lidar_fail_after_s``) the last scan, with its old stamp (None if there was none).
         None with ``fake.lidar: false`` (no sensor, like a hardware backend).
         """
         if not self._lidar:
             return None
-        x, y, _ = self.true_pose
-        return sense(self._obstacles, np.array([[x, y]]), self._range)
+        with self._lock:
+            t = self._now if self._now is not None else self.clock()
+            if not self._lidar_failed:
+                by_m = self._fail_after_m is not None and self._travelled >= self._fail_after_m
+                by_s = (
+                    self._fail_after_s is not None
+                    and self._first_step is not None
+                    and t - self._first_step >= self._fail_after_s
+                )
+                self._lidar_failed = by_m or by_s
+            if self._lidar_failed:
+                return self._last_scan
+            x, y = float(self._pose[0]), float(self._pose[1])
+        scan = Scan(points=sense(self._obstacles, np.array([[x, y]]), self._range), t=t)
+        with self._lock:
+            self._last_scan = scan
+        return scan
+
+    def scan(self) -> np.ndarray | None:
+        """The points of :meth:`read_scan` ``(k, 2)`` [m]; None without a lidar (or no scan)."""
+        sc = self.read_scan()
+        return None if sc is None else sc.points
+
+    def fail_lidar(self) -> None:
+        """The lidar goes silent: no new scan from now on (the last one keeps its stamp)."""
+        with self._lock:
+            self._lidar_failed = True
+
+    def restore_lidar(self) -> None:
+        """The lidar scans again (and the ``lidar_fail_after_*`` triggers are spent)."""
+        with self._lock:
+            self._lidar_failed = False
+            self._fail_after_m = self._fail_after_s = None
+
+    @property
+    def lidar_failed(self) -> bool:
+        """True once the lidar went silent."""
+        with self._lock:
+            return self._lidar_failed
 
     def lose_command(self) -> bool:
         """Whether a received command is lost (probability ``loss_pct`` / 100); counts both."""
@@ -251,3 +315,12 @@ def _option(
         bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
         raise ConfigError(f"fake backend option {name} must be {bound}, got {value!r}")
     return v
+
+
+def _optional(options: dict[str, Any], name: str, default: float | None) -> float | None:
+    value = options.get(name)
+    if value is None:
+        value = default
+    if value is None:
+        return None
+    return _option({name: value}, name, 0.0, 0.0, None)
