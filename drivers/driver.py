@@ -8,8 +8,9 @@ wheel speeds; everything that keeps the robot safe lives here:
   clamped to ``[wheel_speed_min, wheel_speed_max]`` [rad/s]; the message's ``left, right`` are
   not used for motion (the driver trusts its own wheel geometry). A payload that does not parse,
   is older than ``driver.cmd_timeout_ms``, is stamped more than ``watchdog.future_tolerance_ms``
-  in the future, or is older than the command in force is dropped and counted; it never moves
-  the robot. The command in force is sent to the backend at every tick.
+  in the future, or is older than the command in force (one that has not expired: after a
+  wall-clock step an expired command never blocks a new one) is dropped and counted; it never
+  moves the robot. The command in force is sent to the backend at every tick.
 - **Deadman**: no valid command for ``driver.cmd_timeout_ms`` (default 300 ms, counted from the
   command's ``t``) -> wheel speeds 0 from the next tick on, until a fresh command arrives.
 - **E-stop**: any sample on ``fleet/<fleet>/estop`` zeroes the wheels at once, in the subscriber
@@ -18,11 +19,21 @@ wheel speeds; everything that keeps the robot safe lives here:
 - **Backend faults** (:attr:`BackendStatus.fault`, or a :class:`~fleetd.errors.DriverError`
   from a backend call): wheels 0, the fault is published in ``state`` and latched; a put on
   ``resume`` calls :meth:`MotorBackend.clear_fault`, and the robot moves again only when that
-  succeeded and a fresh command arrives.
+  succeeded and a fresh command arrives. :attr:`BackendStatus.hold` (e.g. a ROS 2 robot's
+  odometry went silent) and :attr:`BackendStatus.estop` zero the wheels while they are set,
+  without latching.
+- **Sensing**: a robot senses when its backend has a sensor (:meth:`MotorBackend.sensor`: a
+  ROS 2 ``scan_topic``, the fake lidar) or its ``robots[i].sensing.required`` is set. Each new
+  scan (:meth:`MotorBackend.read_scan`) is published once on ``robot/<id>/obstacles`` with
+  ``t`` = the scan's own stamp, never the publish time, and none while the newest scan is older
+  than ``sensing.max_age_ms`` (or none was heard): ``state.sensor_stale`` then says so, with
+  ``sensor`` and ``sensor_age_ms``. A required sensor without one in the backend is a separate
+  sensor process: the driver watches its points on ``robot/<id>/obstacles`` (their ``t``,
+  bounded by their receipt) and reports their age the same way.
 - **Publishing** every tick: ``robot/<id>/pose`` (the localized pose, ``t`` = when it was
   measured, see :mod:`drivers.localization`), ``robot/<id>/wheels`` (measured [rad/s]),
-  ``robot/<id>/obstacles`` (world-frame points [m], only from a backend with a sensor: one
-  whose ``scan()`` is not None); ``robot/<id>/state``
+  ``robot/<id>/obstacles`` (world-frame points [m], only from a backend with a sensor, once per
+  fresh scan, above); ``robot/<id>/state``
   (:class:`~fleetd.runtime.keys.DriverStateMsg`) at 5 Hz and on every change; the liveliness
   token ``alive/<id>`` while the driver runs.
 - **Shutdown** (:meth:`Driver.stop`, e.g. from SIGINT): the loop ends within one tick, the wheels
@@ -38,6 +49,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -46,7 +58,7 @@ import numpy as np
 import zenoh
 from threadpoolctl import threadpool_limits
 
-from drivers.backends.base import MotorBackend, WheelFeedback
+from drivers.backends.base import MotorBackend, Scan, WheelFeedback
 from drivers.localization import LocalizedPose, PoseSource, make_pose_source
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError, MessageError
@@ -136,6 +148,7 @@ class Driver:
         pose_latency_ms: publish each pose this long after it was measured (tests) [ms];
             default ``config.fake.pose_latency_ms`` for the fake backend, else 0.
         pose_source: the pose source; default from ``localization`` in the config.
+        wall_clock: the wall clock (``time.time``) [s]: commands' ages, the stamps published.
 
     Raises:
         ConfigError: unknown robot id, or a localization source the robot cannot use.
@@ -154,8 +167,10 @@ class Driver:
         record: str | Path | None = None,
         pose_latency_ms: float | None = None,
         pose_source: PoseSource | None = None,
+        wall_clock: Callable[[], float] | None = None,
     ) -> None:
         self.config = config
+        self._wall: Callable[[], float] = wall_clock or time.time
         self.robot_id = robot_id
         self.index = config.index_of(robot_id)
         self.params = config.robot_params(self.index)
@@ -191,6 +206,18 @@ class Driver:
         self._pose_queue: deque[tuple[float, bytes]] = deque()
         self._last_pose: LocalizedPose | None = None
         self._record: IO[str] | None = None
+        # Sensing: the backend's own sensor, else (sensing.required) a separate sensor process
+        # whose points on robot/<id>/obstacles are watched.
+        entry = config.robots[self.index]
+        required = entry.sensing is not None and entry.sensing.required
+        self._sensor: str | None = backend.sensor()
+        self._own_sensor = self._sensor is not None
+        if self._sensor is None and required:
+            self._sensor = f"points on {self.keys.obstacles(robot_id)}"
+        self.sensing = self._sensor is not None
+        self.sensor_max_age_s = config.sensing.max_age_ms / 1000.0
+        self._scan_mono: float | None = None  # Scan.t of the newest scan read [s]
+        self._scan_wall: float | None = None  # its stamp on the wall clock [s]
 
         backend.open()
         try:
@@ -213,6 +240,8 @@ class Driver:
                 session.declare_subscriber(k.resume, self._on_resume),
                 session.declare_subscriber(k.cmd(rid), self._on_cmd),
             ]
+            if self.sensing and not self._own_sensor:
+                self._subs.append(session.declare_subscriber(k.obstacles(rid), self._on_points))
             self._token = session.liveliness().declare_token(k.alive(rid))
         except BaseException:
             backend.close()  # zeroes the wheels
@@ -233,10 +262,30 @@ class Driver:
             log.exception("unexpected error handling a command")
             self._count("cmd_invalid")
 
+    def _on_points(self, sample: zenoh.Sample) -> None:
+        """A separate sensor process's points (``sensing.required``): only their age is kept."""
+        wall = self._wall()
+        try:
+            msg = parse(ObstaclesMsg, sample.payload.to_bytes())
+        except MessageError:
+            return
+        except Exception:  # never let a payload kill the callback thread
+            log.exception("unexpected error reading a sensor process's points")
+            return
+        t = min(float(msg.t), wall)  # a stamp from the future counts as now
+        with self._lock:
+            if self._scan_wall is None or t > self._scan_wall:
+                self._scan_wall = t
+
     def offer_command(self, payload: bytes | str) -> bool:
-        """Validate a ``cmd`` payload and put it in force; False (and counted) when dropped."""
+        """Validate a ``cmd`` payload and put it in force; False (and counted) when dropped.
+
+        The order check compares with the command in force only while it has not expired, so
+        a wall-clock step back (the sender's stamps go back too) never blocks new commands
+        for longer than the old one's ``cmd_timeout_ms``.
+        """
         recv = time.monotonic()
-        wall = time.time()
+        wall = self._wall()
         if self._closed:
             return False
         lose = getattr(self.backend, "lose_command", None)
@@ -281,7 +330,7 @@ class Driver:
             if self.latch.latched:
                 self.counters["cmd_ignored"] += 1
                 return False
-            if self._cmd is not None and msg.t < self._cmd.t:
+            if self._cmd is not None and recv < self._cmd.expires and msg.t < self._cmd.t:
                 self.counters["cmd_reordered"] += 1
                 return False
             self._cmd = cmd
@@ -301,7 +350,7 @@ class Driver:
             self._deadman = True
             self.counters["estops"] += 1
         self._zero_now()
-        self._write_record("estop", time.monotonic(), time.time())
+        self._write_record("estop", time.monotonic(), self._wall())
         self._publish_state(time.monotonic())
 
     def _on_resume(self, sample: zenoh.Sample) -> None:
@@ -368,17 +417,18 @@ class Driver:
         "deadman", "estopped", "fault", "localization_stale"}``.
         """
         mono = time.monotonic() if now is None else float(now)
-        wall = time.time()
+        wall = self._wall()
         self._count("ticks")
         self._tick_no += 1
         with self._backend_lock:  # the e-stop callback waits at most one tick's backend calls
             if self._closed:
                 return
             hw_estop: str | None = None
+            hold: str | None = None
             try:
                 self.backend.step(mono)
                 bstatus = self.backend.status()
-                status_fault, hw_estop = bstatus.fault, bstatus.estop
+                status_fault, hw_estop, hold = bstatus.fault, bstatus.estop, bstatus.hold
             except Exception as exc:
                 status_fault = f"backend error: {exc}"
             if status_fault is not None:
@@ -388,9 +438,10 @@ class Driver:
             deadman = cmd is None or mono >= cmd.expires
             with self._lock:
                 self._deadman = deadman
-            # The robot's own e-stop: command zero too, so that nothing moves when it is released
+            # The robot's own e-stop (or its unknown state), a backend hold (a ROS 2 robot's
+            # silent odometry): command zero too, so that nothing moves when it is released
             # (the daemon holds the fleet and re-forms once the robot is healthy again).
-            if latched or cmd is None or deadman or hw_estop is not None:
+            if latched or cmd is None or deadman or hw_estop is not None or hold is not None:
                 left, right = 0.0, 0.0
             else:
                 left, right = cmd.left, cmd.right
@@ -438,24 +489,57 @@ class Driver:
             )
             if payload is not None:
                 self._put(self._pub_wheels, payload)
+        if self._own_sensor:
+            self._publish_scan(mono, wall)
+
+    def _publish_scan(self, mono: float, wall: float) -> None:
+        """Publish a new scan once, stamped with its own time, unless it is already stale."""
         try:
-            scan = self.backend.scan()  # None: no sensor, the key is left to a sensor process
-            pts = None if scan is None else np.asarray(scan, dtype=float).reshape(-1, 2)
-            pts = None if pts is None else pts[:MAX_POINTS]
+            scan: Scan | None = self.backend.read_scan()
         except Exception as exc:
             log.warning("scan failed: %s", exc)
-            pts = None
-        if pts is not None:
-            if len(pts):  # (an empty scan, the common case, needs no filtering)
-                pts = pts[np.all(np.isfinite(pts), axis=1)]
-            payload = self._encode(
-                ObstaclesMsg,
-                t=wall,
-                seq=self._next("obstacles"),
-                points=[(float(x), float(y)) for x, y in pts.tolist()],
-            )
-            if payload is not None:
-                self._put(self._pub_obstacles, payload)
+            scan = None
+        if scan is None or not math.isfinite(scan.t):
+            return
+        if self._scan_mono is not None and scan.t <= self._scan_mono:
+            return  # the same scan as before: published already (or too old then)
+        t_scan = wall - max(0.0, mono - scan.t)  # its stamp, on the wall clock [s]
+        with self._lock:
+            self._scan_mono = scan.t
+            if self._scan_wall is None or t_scan > self._scan_wall:
+                self._scan_wall = t_scan
+        if wall - t_scan > self.sensor_max_age_s:
+            return  # an old scan is no picture of the room now
+        try:
+            pts = np.asarray(scan.points, dtype=float).reshape(-1, 2)[:MAX_POINTS]
+        except Exception as exc:
+            log.warning("scan failed: %s", exc)
+            return
+        if len(pts):  # (an empty scan, the common case, needs no filtering)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+        payload = self._encode(
+            ObstaclesMsg,
+            t=float(t_scan),
+            seq=self._next("obstacles"),
+            points=[(float(x), float(y)) for x, y in pts.tolist()],
+        )
+        if payload is not None:
+            self._put(self._pub_obstacles, payload)
+
+    def sensor_age(self, wall: float | None = None) -> float | None:
+        """Age of the newest scan [s] at ``wall`` (default now); None when none was heard."""
+        with self._lock:
+            t = self._scan_wall
+        if t is None:
+            return None
+        return max(0.0, (self._wall() if wall is None else wall) - t)
+
+    def sensor_stale(self, wall: float | None = None) -> bool:
+        """True for a sensing robot whose newest scan is older than ``sensing.max_age_ms``."""
+        if not self.sensing:
+            return False
+        age = self.sensor_age(wall)
+        return age is None or age > self.sensor_max_age_s
 
     def _next(self, what: str) -> int:
         with self._lock:
@@ -514,11 +598,15 @@ class Driver:
             bstatus = self.backend.status()
             counters.update({f"backend_{k}": int(v) for k, v in bstatus.counters.items()})
             hw_estop, warnings = bstatus.estop, list(bstatus.warnings)
+            if bstatus.hold is not None and bstatus.hold not in warnings:
+                warnings.append(bstatus.hold)
         except Exception:
             pass
         counters.update({f"localization_{k}": int(v) for k, v in self.pose_source.counters.items()})
+        wall = self._wall()
+        age = self.sensor_age(wall) if self.sensing else None
         return DriverStateMsg(
-            t=time.time(),
+            t=wall,
             seq=self._seq["state"],
             backend=self.backend.name,
             fault=fault,
@@ -528,6 +616,10 @@ class Driver:
             counters=counters,
             hardware_estop=hw_estop,
             warnings=warnings,
+            sensing=self.sensing,
+            sensor_stale=self.sensor_stale(wall),
+            sensor=self._sensor,
+            sensor_age_ms=None if age is None else age * 1000.0,
         )
 
     def _state_key(self) -> tuple[Any, ...]:
@@ -539,9 +631,12 @@ class Driver:
         try:
             bstatus = self.backend.status()
             hw_estop, warnings = bstatus.estop, tuple(bstatus.warnings)
+            if bstatus.hold is not None and bstatus.hold not in warnings:
+                warnings += (bstatus.hold,)
         except Exception:
             pass
-        return (fault, deadman, estopped, self.pose_source.stale, hw_estop, warnings)
+        stale = self.sensor_stale()
+        return (fault, deadman, estopped, self.pose_source.stale, hw_estop, warnings, stale)
 
     def _publish_state(self, mono: float, force: bool = False) -> None:
         if not force:  # most ticks: nothing changed and the period is not over
@@ -557,6 +652,7 @@ class Driver:
             st.localization_stale,
             st.hardware_estop,
             tuple(st.warnings),
+            st.sensor_stale,
         )
         with self._lock:
             due = force or key != self._last_state or mono - self._last_state_mono >= STATE_PERIOD_S
@@ -646,7 +742,7 @@ class Driver:
                 self.backend.step(time.monotonic())
             except Exception:
                 pass
-            self._write_record("shutdown", time.monotonic(), time.time())
+            self._write_record("shutdown", time.monotonic(), self._wall())
             try:
                 self._publish_state(time.monotonic(), force=True)
             except Exception:

@@ -17,6 +17,7 @@ import pytest
 import yaml
 import zenoh
 
+from drivers.backends.base import BackendStatus, Scan
 from drivers.backends.fake import FakeBackend
 from drivers.driver import Driver, run_drivers
 from fleetd.config import FleetConfig, parse_config
@@ -650,3 +651,185 @@ def test_several_drivers_in_one_loop_a_faulted_robot_stops_alone(
         th.join(5.0)
     assert not th.is_alive()
     assert b1.closed and b2.closed and b1.calls[-1][:2] == (0.0, 0.0)
+
+
+# --- nothing fails silently (issue 20) --------------------------------------------------------
+class WallClock:
+    """A settable wall clock [s] for the driver (commands' ages, published stamps)."""
+
+    def __init__(self) -> None:
+        self.now = time.time()
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_a_wall_clock_step_back_never_blocks_new_commands(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """Clocks step back 60 s: once the last command expired, the new (older-stamped) one moves."""
+    s, op = net
+    wall = WallClock()
+    backend = SpyBackend(CFG, 0)
+    driver = Driver(CFG, "r1", backend, s, wall_clock=wall)
+    assert put_cmd(driver, op, cmd(0.5, 0.0, t=wall.now))
+    in_force = driver._cmd
+    assert in_force is not None
+    driver.tick(in_force.expires - 0.01)
+    assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.5, 0.0))
+    # chrony steps both machines' clocks back by 60 s: the daemon's stamps go back with them
+    wall.now -= 60.0
+    op.put(KEYS.cmd("r1"), cmd(0.2, 0.0, t=wall.now))  # the last one is still in force
+    assert wait_until(lambda: driver.counters["cmd_reordered"] == 1)
+    while time.monotonic() < in_force.expires:  # the last command expires (300 ms)
+        time.sleep(0.01)
+    assert put_cmd(driver, op, cmd(0.2, 0.0, t=wall.now))
+    driver.tick()
+    assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.2, 0.0))
+    assert driver.counters["cmd_reordered"] == 1
+    driver.shutdown()
+
+
+NEAR = [{"circle": {"center": [3.35, 0.2], "radius": 0.3}}]  # 0.8 m from r1's start
+
+
+def test_a_dead_fake_lidar_publishes_no_points_and_reports_sensor_stale(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """fail_lidar(): no obstacle points after it, state sensor_stale with sensor and its age."""
+    s, op = net
+    cfg = make_config(obstacles=NEAR)
+    wall = WallClock()
+    backend = FakeBackend(cfg, 0)
+    obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
+    driver = Driver(cfg, "r1", backend, s, wall_clock=wall)
+    connected(driver, op)
+    mono = time.monotonic()
+    for _ in range(5):
+        mono += 0.02
+        wall.now += 0.02
+        driver.tick(mono)
+    st = driver.state()
+    assert (st.sensing, st.sensor_stale, st.sensor) == (True, False, "fake lidar")
+    assert st.sensor_age_ms == pytest.approx(0.0, abs=1e-3)
+    assert wait_until(lambda: len(obstacles.msgs) == 5)
+    assert [m.t for m in obstacles.msgs] == pytest.approx(
+        [wall.now - 0.02 * k for k in range(4, -1, -1)], rel=0.0, abs=1e-5
+    )
+    backend.fail_lidar()
+    t_fail = wall.now
+    for _ in range(30):  # 0.6 s of ticks without a scan
+        mono += 0.02
+        wall.now += 0.02
+        driver.tick(mono)
+    st = driver.state()
+    assert st.sensor_stale and st.sensor == "fake lidar"
+    assert st.sensor_age_ms == pytest.approx(600.0, abs=1e-3)
+    time.sleep(0.3)
+    assert all(m.t <= t_fail for m in obstacles.msgs) and len(obstacles.msgs) == 5
+    backend.restore_lidar()
+    mono += 0.02
+    wall.now += 0.02
+    driver.tick(mono)
+    assert not driver.state().sensor_stale
+    assert wait_until(lambda: len(obstacles.msgs) == 6)
+    driver.shutdown()
+
+
+class LateScanBackend(FakeBackend):
+    """The fake, its lidar's scans reaching the backend 150 ms after they were taken."""
+
+    def read_scan(self) -> Scan | None:
+        sc = super().read_scan()
+        return None if sc is None else Scan(points=sc.points, t=sc.t - 0.15)
+
+
+def test_obstacle_points_carry_the_stamp_of_their_scan(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """A scan taken 150 ms before the tick: its points are stamped then, not at publishing."""
+    s, op = net
+    cfg = make_config(obstacles=NEAR)
+    wall = WallClock()
+    obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
+    driver = Driver(cfg, "r1", LateScanBackend(cfg, 0), s, wall_clock=wall)
+    connected(driver, op)
+    mono = time.monotonic()
+    published = []
+    for _ in range(3):
+        mono += 0.02
+        wall.now += 0.02
+        driver.tick(mono)
+        published.append(wall.now)
+    assert wait_until(lambda: len(obstacles.msgs) == 3)
+    assert [m.t for m in obstacles.msgs] == pytest.approx(
+        [w - 0.15 for w in published], rel=0.0, abs=1e-5
+    )
+    assert driver.state().sensor_age_ms == pytest.approx(150.0, abs=1e-3)
+    driver.shutdown()
+
+
+def test_a_required_sensor_without_one_in_the_backend_is_watched_on_the_obstacles_key(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """sensing.required, no lidar: stale until a sensor process's points come, stale again after."""
+    s, op = net
+    data = yaml.safe_load(SQUARE4.read_text())
+    data["fake"] = {"lidar": False}
+    data["robots"][0]["sensing"] = {"required": True}
+    cfg = parse_config(data)
+    wall = WallClock()
+    d1 = Driver(cfg, "r1", FakeBackend(cfg, 0), s, wall_clock=wall)
+    d2 = Driver(cfg, "r2", FakeBackend(cfg, 1), s, wall_clock=wall)
+    st = d1.state()
+    assert (st.sensing, st.sensor_stale, st.sensor_age_ms) == (True, True, None)
+    assert st.sensor == f"points on {KEYS.obstacles('r1')}"
+    st2 = d2.state()  # neither required nor a lidar: not sensing
+    assert (st2.sensing, st2.sensor_stale, st2.sensor, st2.sensor_age_ms) == (
+        False,
+        False,
+        None,
+        None,
+    )
+    msg = {"t": wall.now - 0.1, "seq": 0, "points": [[5.0, 1.0]]}
+    assert wait_until(
+        lambda: (op.put(KEYS.obstacles("r1"), json.dumps(msg)), not d1.state().sensor_stale)[1]
+    )
+    assert d1.state().sensor_age_ms == pytest.approx(100.0, abs=1e-3)
+    wall.now += 0.45  # 550 ms after the sensor process's last points
+    st = d1.state()
+    assert st.sensor_stale and st.sensor_age_ms == pytest.approx(550.0, abs=1e-3)
+    for d in (d1, d2):
+        d.shutdown()
+
+
+def test_a_backend_hold_zeroes_the_wheels_without_latching(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """BackendStatus.hold: zero while it is set, named in state.warnings; then moves, no resume."""
+    s, _ = net
+
+    class Holding(SpyBackend):
+        hold: str | None = None
+
+        def status(self) -> BackendStatus:
+            st = super().status()
+            st.hold = self.hold
+            return st
+
+    backend = Holding(CFG, 0)
+    driver = Driver(CFG, "r1", backend, s)
+    assert driver.offer_command(cmd(0.5, 0.0))
+    driver.tick()
+    assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.5, 0.0))
+    backend.hold = "odometry silent"
+    driver.tick()
+    assert backend.calls[-1][:2] == (0.0, 0.0)
+    st = driver.state()
+    assert "odometry silent" in st.warnings and st.fault is None and not st.estopped
+    backend.hold = None
+    assert driver.offer_command(cmd(0.5, 0.0))
+    driver.tick()
+    assert backend.calls[-1][:2] == pytest.approx(wheels_of(0.5, 0.0))
+    assert driver.state().warnings == []
+    driver.shutdown()
