@@ -12,7 +12,12 @@ backend (it imports nothing of ``drivers``): its own key building, its own attac
 - Integrates the unicycle exactly at ``rate_hz`` from its own origin; like Clearpath's
   diff_drive_controller it stops when no command arrived for ``cmd_timeout_s`` (0.5 s).
 - Publishes ``nav_msgs/msg/Odometry`` on the odometry key, with rmw_zenoh attachments (its own
-  sequence from 1 and GID) or none (bridge).
+  sequence from 1 and GID) or none (bridge); optionally a ``sensor_msgs/msg/LaserScan`` (a fixed
+  pattern of ranges) and a ``std_msgs/msg/Bool`` e-stop state, every ``aux_every`` ticks.
+- Faults on purpose: :meth:`StandInRobot.restart_odometry` (its base node restarted: the odometry
+  starts again at the origin while the robot goes on), ``odom_on`` / ``scan_on`` (silent topics),
+  ``odom_stamp`` (``"zero"`` stamps) and ``stamp_offset_s`` (a clock stepped back or a lidar
+  pipeline running late).
 """
 
 from __future__ import annotations
@@ -37,6 +42,12 @@ HASHES = {  # rosidl RIHS01 of the Jazzy definitions (checked against hash_rihs0
     ),
     "nav_msgs/msg/Odometry": (
         "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
+    ),
+    "sensor_msgs/msg/LaserScan": (
+        "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"
+    ),
+    "std_msgs/msg/Bool": (
+        "RIHS01_feb91e995ff9ebd09c0cb3d2aed18b11077585839fb5db80193b62d74528f6c9"
     ),
 }
 
@@ -86,6 +97,9 @@ class StandInRobot:
         bridge_ns: the bridge's namespace (bridge transport).
         rate_hz: integration and odometry rate [Hz].
         cmd_timeout_s: stop after this long without a command [s].
+        scan_topic: relative topic of a LaserScan, None = no lidar.
+        estop_topic: relative topic of the e-stop state (Bool), None = none.
+        aux_every: publish the scan and the e-stop state every this many ticks.
     """
 
     def __init__(
@@ -99,6 +113,9 @@ class StandInRobot:
         bridge_ns: str | None = None,
         rate_hz: float = 50.0,
         cmd_timeout_s: float = 0.5,
+        scan_topic: str | None = None,
+        estop_topic: str | None = None,
+        aux_every: int = 5,
     ) -> None:
         self.ts = get_typestore(Stores.ROS2_JAZZY)
         self.transport = transport
@@ -107,9 +124,36 @@ class StandInRobot:
         self.odom_key = ros_key(
             transport, domain, f"/{namespace}/{odom_topic}", "nav_msgs/msg/Odometry", bridge_ns
         )
+        self.scan_key = (
+            ros_key(
+                transport,
+                domain,
+                f"/{namespace}/{scan_topic}",
+                "sensor_msgs/msg/LaserScan",
+                bridge_ns,
+            )
+            if scan_topic
+            else None
+        )
+        self.estop_key = (
+            ros_key(
+                transport, domain, f"/{namespace}/{estop_topic}", "std_msgs/msg/Bool", bridge_ns
+            )
+            if estop_topic
+            else None
+        )
         self.dt = 1.0 / rate_hz
         self.cmd_timeout_s = cmd_timeout_s
+        self.aux_every = max(1, int(aux_every))
         self.pose = [0.0, 0.0, 0.0]  # odometry frame: the robot's own origin [m, m, rad]
+        self.frame = (0.0, 0.0, 0.0)  # the current odometry frame in the first one [m, m, rad]
+        self.restarts = 0
+        self.scan_on = True
+        self.scan_ranges = [3.0, 2.0, 3.0]  # [m], beams at -45, 0, +45 deg in the laser frame
+        self.scans_sent = 0
+        self.estop: bool | None = None  # the e-stop state published (None: nothing)
+        self.odom_stamp = "clock"  # "clock" or "zero"
+        self.stamp_offset_s = 0.0  # added to every stamp (odometry and scan) [s]
         self.v = 0.0
         self.omega = 0.0
         self.last_cmd_t = -math.inf
@@ -123,6 +167,9 @@ class StandInRobot:
         self.session = zenoh.open(conf)
         self._sub = self.session.declare_subscriber(self.cmd_key, self._on_cmd)
         self._pub = self.session.declare_publisher(self.odom_key)
+        self._pub_scan = self.session.declare_publisher(self.scan_key) if self.scan_key else None
+        self._pub_estop = self.session.declare_publisher(self.estop_key) if self.estop_key else None
+        self._tick = 0
         self._thread = threading.Thread(target=self._run, name=f"robot-{namespace}", daemon=True)
         self._thread.start()
 
@@ -158,15 +205,40 @@ class StandInRobot:
                 )
             )
 
+    def _header(self, now_ns: int, frame: str) -> object:
+        T = self.ts.types
+        ns = max(0, now_ns + int(self.stamp_offset_s * 1e9))
+        return T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](
+                sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000
+            ),
+            frame_id=frame,
+        )
+
+    def _scan(self, now_ns: int) -> bytes:
+        T = self.ts.types
+        msg = T["sensor_msgs/msg/LaserScan"](
+            header=self._header(now_ns, "laser"),
+            angle_min=-math.pi / 4,
+            angle_max=math.pi / 4,
+            angle_increment=math.pi / 4,
+            time_increment=0.0,
+            scan_time=self.dt * self.aux_every,
+            range_min=0.1,
+            range_max=30.0,
+            ranges=np.array(self.scan_ranges, dtype=np.float32),
+            intensities=np.zeros(len(self.scan_ranges), dtype=np.float32),
+        )
+        return bytes(self.ts.serialize_cdr(msg, "sensor_msgs/msg/LaserScan"))
+
+    def _estop(self, value: bool) -> bytes:
+        msg = self.ts.types["std_msgs/msg/Bool"](data=value)
+        return bytes(self.ts.serialize_cdr(msg, "std_msgs/msg/Bool"))
+
     def _odometry(self, now_ns: int) -> bytes:
         T = self.ts.types
         x, y, th = self.pose
-        hdr = T["std_msgs/msg/Header"](
-            stamp=T["builtin_interfaces/msg/Time"](
-                sec=now_ns // 1_000_000_000, nanosec=now_ns % 1_000_000_000
-            ),
-            frame_id="odom",
-        )
+        hdr = self._header(0 if self.odom_stamp == "zero" else now_ns, "odom")
         vec = T["geometry_msgs/msg/Vector3"]
         pose = T["geometry_msgs/msg/PoseWithCovariance"](
             pose=T["geometry_msgs/msg/Pose"](
@@ -206,7 +278,8 @@ class StandInRobot:
                 th = math.atan2(math.sin(th + om * self.dt), math.cos(th + om * self.dt))
                 self.pose = [x, y, th]
                 publish = self.odom_on
-                payload = self._odometry(time.time_ns()) if publish else b""
+                now_ns = time.time_ns()
+                payload = self._odometry(now_ns) if publish else b""
                 if publish and self.transport == "rmw_zenoh":
                     self._seq += 1
                     att: bytes | None = (
@@ -214,15 +287,41 @@ class StandInRobot:
                     )
                 else:
                     att = None
+                self._tick += 1
+                aux = self._tick % self.aux_every == 0
+                scan = self._scan(now_ns) if aux and self.scan_on and self._pub_scan else None
+                if scan is not None:
+                    self.scans_sent += 1
+                estop = self._estop(self.estop) if aux and self.estop is not None else None
             if publish:
-                try:
-                    if att is not None:
-                        self._pub.put(payload, attachment=att)
-                    else:
-                        self._pub.put(payload)
-                except Exception:
-                    pass
+                self._put(self._pub, payload, att)
+            if scan is not None and self._pub_scan is not None:
+                self._put(self._pub_scan, scan, self._attachment())
+            if estop is not None and self._pub_estop is not None:
+                self._put(self._pub_estop, estop, self._attachment())
             self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def _attachment(self) -> bytes | None:
+        if self.transport != "rmw_zenoh":
+            return None
+        return struct.pack("<qqB", 1, time.time_ns(), 16) + self._gid
+
+    @staticmethod
+    def _put(pub: zenoh.Publisher, payload: bytes, att: bytes | None) -> None:
+        try:
+            if att is not None:
+                pub.put(payload, attachment=att)
+            else:
+                pub.put(payload)
+        except Exception:
+            pass
+
+    def restart_odometry(self) -> None:
+        """The base node restarts: its odometry starts again at the origin, the robot goes on."""
+        with self._lock:
+            self.frame = _compose(self.frame, (self.pose[0], self.pose[1], self.pose[2]))
+            self.pose = [0.0, 0.0, 0.0]
+            self.restarts += 1
 
     def commands(self) -> list[Received]:
         """The commands accepted so far."""
@@ -230,7 +329,15 @@ class StandInRobot:
             return list(self.received)
 
     def true_pose(self) -> tuple[float, float, float]:
-        """The odometry-frame pose ``(x [m], y [m], theta [rad])``."""
+        """The true pose in the first odometry frame ``(x [m], y [m], theta [rad])``.
+
+        The same as the odometry until :meth:`restart_odometry`, continuous across restarts.
+        """
+        with self._lock:
+            return _compose(self.frame, (self.pose[0], self.pose[1], self.pose[2]))
+
+    def odom_pose(self) -> tuple[float, float, float]:
+        """The pose the odometry reports, in its current frame ``(x [m], y [m], theta [rad])``."""
         with self._lock:
             return (self.pose[0], self.pose[1], self.pose[2])
 
@@ -238,7 +345,9 @@ class StandInRobot:
         """Stop the loop and close the session."""
         self._stop.set()
         self._thread.join(2.0)
-        for ent in (self._sub, self._pub):
+        for ent in (self._sub, self._pub, self._pub_scan, self._pub_estop):
+            if ent is None:
+                continue
             try:
                 ent.undeclare()
             except Exception:
@@ -254,3 +363,12 @@ def world(start: tuple[float, float, float], odom: tuple[float, float, float]) -
         start[1] + s * odom[0] + c * odom[1],
         start[2] + odom[2],
     )
+
+
+def _compose(
+    a: tuple[float, float, float], b: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """``a (+) b`` in SE(2) [m, m, rad], the heading wrapped to ``(-pi, pi]``."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    th = math.atan2(math.sin(a[2] + b[2]), math.cos(a[2] + b[2]))
+    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], th)

@@ -14,6 +14,7 @@ from drivers.backends.options import robot_section
 from fleetd.config import Ros2Config, parse_config
 from fleetd.errors import ConfigError, MessageError
 from tests.conftest import config_data
+from tests.ros2_robot import HASHES
 
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
 HUMBLE = get_typestore(Stores.ROS2_HUMBLE)
@@ -100,6 +101,11 @@ def test_pinned_type_hashes_equal_rosbags_hash_rihs01(msgtype: str) -> None:
     assert wire.RIHS01[msgtype] == JAZZY.hash_rihs01(msgtype)
     assert wire.type_hash(msgtype, "jazzy") == wire.RIHS01[msgtype]
     assert wire.type_hash(msgtype, "humble") == "TypeHashNotSupported"
+
+
+def test_the_stand_in_robots_hashes_equal_rosbags_hash_rihs01() -> None:
+    """tests/ros2_robot.py builds its keys with its own hashes: each equals hash_rihs01."""
+    assert HASHES and all(h == JAZZY.hash_rihs01(t) for t, h in HASHES.items())
 
 
 def test_rmw_zenoh_key_of_the_issue_example() -> None:

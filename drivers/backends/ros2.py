@@ -47,32 +47,28 @@ import numpy as np
 import zenoh
 
 from drivers import ros2_wire as wire
-from drivers.backends.base import BackendStatus, MotorBackend, WheelFeedback, register_backend
+from drivers.backends.base import (
+    BackendStatus,
+    MotorBackend,
+    Scan,
+    WheelFeedback,
+    register_backend,
+)
 from drivers.backends.options import robot_section
+from drivers.localization import ReanchoredOdometry, compose, inverse
 from fleetd.config import FleetConfig, Ros2Config
 from fleetd.errors import ConfigError, DriverError, MessageError
-from fleetd.kinematics import from_wheels, to_wheels, wrap_angle
+from fleetd.kinematics import from_wheels, to_wheels
 
 log = logging.getLogger(__name__)
 
 HISTORY_S = 2.0
-"""Odometry poses kept to place a scan at the pose of its stamp [s]."""
-SCAN_STALE_S = 1.0
-"""A scan older than this is not used [s]."""
+"""Odometry poses kept to place a scan at the pose of its stamp, by receipt time [s]."""
+HISTORY_MAX = 1000
+"""At most this many odometry poses kept, whatever the robot's stamps (zero stamps, a clock
+stepping back): 2 s at 500 Hz."""
 
 Pose = tuple[float, float, float]
-
-
-def compose(a: Pose, b: Pose) -> Pose:
-    """``a (+) b`` in SE(2): pose ``b`` [m, m, rad] given in frame ``a``, expressed in a's frame."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], float(wrap_angle(a[2] + b[2])))
-
-
-def inverse(a: Pose) -> Pose:
-    """The SE(2) inverse of ``a`` [m, m, rad]."""
-    c, s = math.cos(a[2]), math.sin(a[2])
-    return (-c * a[0] - s * a[1], s * a[0] - c * a[1], float(wrap_angle(-a[2])))
 
 
 def yaw(q: Any) -> float:
@@ -175,15 +171,30 @@ class Ros2Backend(MotorBackend):
             )
         self.start: Pose = entry.start.as_tuple() if entry.start is not None else (0.0, 0.0, 0.0)
         self._lock = threading.Lock()
-        self._odom: tuple[float, Pose, float, float] | None = None  # (mono, pose, v, omega)
+        # (mono, continuous odometry pose, v, omega): the odometry re-anchored across restarts
+        self._odom: tuple[float, Pose, float, float] | None = None
+        vmax = max(abs(self.params.wheel_speed_max), abs(self.params.wheel_speed_min))
+        self._odometry = ReanchoredOdometry(self.params.wheel_radius, self.params.track, vmax)
         # pose_topic: (mono, world pose, the odometry pose at the fix's stamp or None)
         self._world: tuple[float, Pose, Pose | None] | None = None
-        self._history: deque[tuple[float, Pose]] = deque()  # (odom stamp [s], odom pose)
-        self._scan: tuple[float, Any] | None = None  # (mono, LaserScan)
-        self._estop = False  # the robot's own e-stop, last reported
+        # (receipt mono [s], odom stamp [s], continuous odometry pose), bounded in count and age
+        self._history: deque[tuple[float, float, Pose]] = deque(maxlen=HISTORY_MAX)
+        self._scan: tuple[float, float, Any] | None = None  # (receipt mono, taken mono, LaserScan)
+        self._placed: tuple[Any, Scan] | None = None  # the last LaserScan placed in the world
+        self._estop: bool | None = None  # the robot's own e-stop, last reported (None: unheard)
         self._pub_info = wire.Publication(self.rc.distro)
         self._counters = dict.fromkeys(
-            ("cmd_sent", "odom", "odom_invalid", "pose", "pose_invalid", "scans", "scan_invalid"),
+            (
+                "cmd_sent",
+                "odom",
+                "odom_invalid",
+                "odom_restarts",
+                "odom_jumps",
+                "pose",
+                "pose_invalid",
+                "scans",
+                "scan_invalid",
+            ),
             0,
         )
         self._session: zenoh.Session | None = None
@@ -191,6 +202,7 @@ class Ros2Backend(MotorBackend):
         self._entities: list[Any] = []
         self._first_odom = threading.Event()
         self._first_pose = threading.Event()
+        self._first_scan = threading.Event()
         self._types = wire.types(self.rc.distro)
 
     # --- session ------------------------------------------------------------------------
@@ -205,8 +217,9 @@ class Ros2Backend(MotorBackend):
         """Open the robot session, declare the command publisher and subscribers, wait for data.
 
         Raises:
-            DriverError: the robot's router cannot be reached, or no odometry (pose) arrived
-                within ``ros2.odom_timeout_ms`` (the message names the key listened on).
+            DriverError: the robot's router cannot be reached, or no odometry (pose, scan)
+                arrived within ``ros2.odom_timeout_ms`` (the message names the key listened on,
+                and the topic of a missing scan).
         """
         endpoints = ", ".join(self.rc.connect)
         try:
@@ -245,6 +258,10 @@ class Ros2Backend(MotorBackend):
         waits = [(self._first_odom, "odometry", self.keys.odom)]
         if self.keys.pose is not None:
             waits.append((self._first_pose, "pose", self.keys.pose))
+        if self.keys.scan is not None:  # a configured sensor that is silent is no free space
+            waits.append(
+                (self._first_scan, f"scan (scan topic {self.keys.scan_topic})", self.keys.scan)
+            )
         for event, what, wait_key in waits:
             if event.wait(max(0.0, deadline - time.monotonic())):
                 continue
@@ -297,9 +314,12 @@ class Ros2Backend(MotorBackend):
         t = stamp_s(msg.header)
         with self._lock:
             self._counters["odom"] += 1
+            pose = self._odometry.update(pose, now, t if t > 0.0 else None)
+            self._counters["odom_restarts"] = self._odometry.restarts
+            self._counters["odom_jumps"] = self._odometry.jumps
             self._odom = (now, pose, v, om)
-            self._history.append((t, pose))
-            while self._history and self._history[0][0] < t - HISTORY_S:
+            self._history.append((now, t, pose))  # bounded (HISTORY_MAX), pruned by receipt
+            while self._history and self._history[0][0] < now - HISTORY_S:
                 self._history.popleft()
             if self._world is not None and self._world[2] is None:
                 self._world = (self._world[0], self._world[1], pose)  # a fix before odometry
@@ -319,8 +339,7 @@ class Ros2Backend(MotorBackend):
         t = stamp_s(msg.header)
         with self._lock:
             self._counters["pose"] += 1
-            hist = list(self._history)
-            anchor = min(hist, key=lambda h: abs(h[0] - t))[1] if hist and t > 0.0 else None
+            anchor = self._odom_at(t)
             if anchor is None and self._odom is not None:
                 anchor = self._odom[1]  # unstamped fix: the latest odometry
             self._world = (time.monotonic(), pose, anchor)
@@ -333,9 +352,15 @@ class Ros2Backend(MotorBackend):
             log.debug("dropped scan: %s", exc)
             self._count("scan_invalid")
             return
+        now, wall = time.monotonic(), time.time()
+        stamp = stamp_s(msg.header)
+        # Taken when its stamp says, on synchronized clocks (never after it arrived); else when
+        # it arrived. A robot clock far behind makes its scans old: the driver then says so.
+        age = wall - stamp if stamp > 0.0 and self.config.timing.clocks_synced else 0.0
         with self._lock:
             self._counters["scans"] += 1
-            self._scan = (time.monotonic(), msg)
+            self._scan = (now, now - max(0.0, age), msg)
+        self._first_scan.set()
 
     def _on_estop(self, sample: zenoh.Sample) -> None:
         try:
@@ -389,13 +414,26 @@ class Ros2Backend(MotorBackend):
     def _fresh(self, mono: float | None) -> bool:
         return mono is not None and time.monotonic() - mono <= self.rc.odom_stale_ms / 1000.0
 
+    def _odom_at(self, t: float) -> Pose | None:
+        """The odometry pose nearest robot stamp ``t`` [s]; the latest for an unstamped ``t``.
+
+        Call with the lock held.
+        """
+        if not self._history:
+            return None
+        if t <= 0.0:
+            return self._history[-1][2]
+        return min(self._history, key=lambda h: abs(h[1] - t))[2]
+
     def pose(self) -> tuple[float, float, float] | None:
         """World pose ``(x [m], y [m], theta [rad])``; None when none arrived or it is stale.
 
-        Odometry: ``start (+) odom``, stale after ``odom_stale_ms``. Pose topic: the last fix
-        moved on by the odometry since its stamp (a localizer such as AMCL publishes only after
-        the robot moved), stale when the odometry is, or the fix older than ``pose_stale_ms``; a
-        robot without odometry uses the fix alone, stale after ``odom_stale_ms``.
+        Odometry: ``start (+) odom``, with the odometry re-anchored across restarts and jumps
+        (:class:`~drivers.localization.ReanchoredOdometry`), stale after ``odom_stale_ms``. Pose
+        topic: the last fix moved on by the odometry since its stamp (a localizer such as AMCL
+        publishes only after the robot moved), stale when the odometry is, or the fix older than
+        ``pose_stale_ms``; a robot without odometry uses the fix alone, stale after
+        ``odom_stale_ms``.
         """
         with self._lock:
             odom, world = self._odom, self._world
@@ -416,30 +454,38 @@ class Ros2Backend(MotorBackend):
         """World pose at robot stamp ``t`` [s]: now's pose moved back by the odometry since."""
         now = self.pose()
         with self._lock:
-            hist = list(self._history)
-        if now is None or not hist:
+            odom_now = self._history[-1][2] if self._history else None
+            odom_t = self._odom_at(t)
+        if now is None or odom_now is None or odom_t is None:
             return now
-        odom_now = hist[-1][1]
-        if t <= 0.0:  # unstamped scan: the latest pose
-            return now
-        odom_t = min(hist, key=lambda h: abs(h[0] - t))[1]
         return compose(now, compose(inverse(odom_now), odom_t))
 
-    def scan(self) -> np.ndarray | None:
-        """The nearest scan returns, world frame ``(k, 2)`` [m], at most ``max_scan_points``.
+    def sensor(self) -> str | None:
+        """``"scan topic /<ns>/<scan_topic>"``, or None without a ``scan_topic``."""
+        return f"scan topic {self.keys.scan_topic}" if self.keys.scan_topic else None
 
-        None without a ``scan_topic`` (no sensor: the driver publishes no obstacle points).
+    def read_scan(self) -> Scan | None:
+        """The newest LaserScan as world points, stamped when it was taken; None before one.
+
+        The nearest ``max_scan_points`` returns within ``safety.sensing_range``, placed with the
+        pose at the scan's stamp (odometry history), the laser at ``scan_pose``. Its ``t`` is
+        the scan's stamp on this machine's monotonic clock (the receipt time when the stamp is
+        zero, later than the receipt or the clocks are not synchronized). However old it is, it
+        is returned as it is: the driver decides that it is stale (never an empty scan). None
+        also while the robot's pose is unknown (the points cannot be placed).
         """
         if self.keys.scan is None:
             return None
         with self._lock:
-            scan = self._scan
-        if scan is None or time.monotonic() - scan[0] > SCAN_STALE_S:
-            return np.zeros((0, 2))
-        msg = scan[1]
+            scan, placed = self._scan, self._placed
+        if scan is None:
+            return None
+        _, taken, msg = scan
+        if placed is not None and placed[0] is msg:
+            return placed[1]  # placed once per scan, not at every driver tick
         pose = self._pose_at(stamp_s(msg.header))
         if pose is None:
-            return np.zeros((0, 2))
+            return None
         r = np.asarray(msg.ranges, dtype=float)
         a = float(msg.angle_min) + float(msg.angle_increment) * np.arange(r.size)
         far = min(float(msg.range_max), self.config.safety.sensing_range)
@@ -450,17 +496,56 @@ class Ros2Backend(MotorBackend):
         sensor = compose(pose, self.rc.scan_pose.as_tuple())
         c, s = math.cos(sensor[2]), math.sin(sensor[2])
         lx, ly = r * np.cos(a), r * np.sin(a)
-        return np.column_stack([sensor[0] + c * lx - s * ly, sensor[1] + s * lx + c * ly])
+        pts = np.column_stack([sensor[0] + c * lx - s * ly, sensor[1] + s * lx + c * ly])
+        out = Scan(points=pts, t=taken)
+        with self._lock:
+            self._placed = (msg, out)
+        return out
+
+    def scan(self) -> np.ndarray | None:
+        """The points of :meth:`read_scan` ``(k, 2)`` [m], whatever their age; None before one.
+
+        None also without a ``scan_topic`` (no sensor: the driver publishes no obstacle points).
+        """
+        sc = self.read_scan()
+        return None if sc is None else sc.points
+
+    @property
+    def history_len(self) -> int:
+        """Odometry poses kept for placing scans (at most ``HISTORY_MAX``)."""
+        with self._lock:
+            return len(self._history)
 
     def status(self) -> BackendStatus:
-        """Counters; a warning while the odometry (pose) is stale; the robot's own e-stop."""
+        """Counters; warnings while stale; a hold while the odometry is silent; the e-stop.
+
+        - ``hold`` (the driver commands zero at its next tick, not latched): no odometry for
+          ``odom_stale_ms``.
+        - ``estop``: the robot's e-stop is engaged, or, with an ``estop_topic``, nothing was
+          heard on it yet (unknown is not released).
+        """
         with self._lock:
             counters = dict(self._counters)
-            estop = self._estop
+            estop, odom = self._estop, self._odom
         counters["cmd_seq"] = self._pub_info.seq
         warnings: list[str] = []
         if self._open and self.pose() is None:
             keys = [k for k in (self.keys.pose, self.keys.odom) if k is not None]
             warnings.append(f"ros2 pose stale: no fresh data on {' / '.join(keys)}")
-        held = f"robot e-stop engaged ({self.keys.estop_topic})" if estop else None
-        return BackendStatus(counters=counters, warnings=warnings, estop=held)
+        hold = None
+        if self._open and (odom is None or not self._fresh(odom[0])):
+            age = "" if odom is None else f" for {(time.monotonic() - odom[0]) * 1e3:.0f} ms"
+            hold = (
+                f"ros2 odometry silent: nothing on {self.keys.odom_topic}{age} "
+                f"(ros2.odom_stale_ms {self.rc.odom_stale_ms:g}): commanding zero"
+            )
+        held = None
+        if self.keys.estop_topic is not None:
+            if estop is None:
+                held = (
+                    f"robot e-stop state unknown: nothing heard on {self.keys.estop_topic} yet "
+                    "(not moving until it is)"
+                )
+            elif estop:
+                held = f"robot e-stop engaged ({self.keys.estop_topic})"
+        return BackendStatus(counters=counters, warnings=warnings, estop=held, hold=hold)
