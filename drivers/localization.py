@@ -16,6 +16,11 @@
 
 Every source returns a :class:`LocalizedPose` whose ``t`` is the wall-clock time the pose was
 measured (``time.time()``) [s].
+
+One SE(2) composition for the drivers (:func:`compose`, :func:`inverse`, :func:`between`) and
+one rule for restarts and jumps (:func:`jump_limit`): :class:`Odometry` drops a wheel angle step
+no wheel could make, :class:`ReanchoredOdometry` re-anchors a robot's own odometry poses (a ROS 2
+``nav_msgs/Odometry``) when they restart at the origin or jump.
 """
 
 from __future__ import annotations

@@ -522,7 +522,13 @@ def test_silent_odometry_zeroes_cmd_vel_at_once_and_motion_resumes_when_it_is_ba
                 warnings = driver.state().warnings
                 assert any("odometry silent" in w and robot.odom_key not in w for w in warnings)
                 k = robot.commands().index(zero)
-                wait_for(lambda: len(robot.commands()) > k + 25, 10.0)
+                states: list[float] = []
+                sub = op.declare_subscriber(KEYS.state("r1"), lambda smp: states.append(1.0))
+                t0 = time.monotonic()
+                wait_for(lambda: len(robot.commands()) > k + 50, 10.0)  # 50 driver ticks
+                sub.undeclare()
+                # 5 Hz, not once a tick (its warnings hold still): 50 ticks would be 50 states
+                assert len(states) <= 5.0 * (time.monotonic() - t0) + 4
                 assert not moving(robot, k)  # the daemon still commands: every cmd_vel is zero
                 assert driver.state().fault is None  # not latched
                 robot.odom_on = True

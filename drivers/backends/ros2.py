@@ -14,21 +14,27 @@ e-stop and clamping; this backend only translates:
   :meth:`~drivers.backends.base.MotorBackend.close`. With rmw_zenoh each sample carries the
   attachment a ROS 2 subscriber requires (sequence from 1, source timestamp, a random GID).
 - **Pose**: ``start`` composed with the odometry (``nav_msgs/msg/Odometry`` on ``odom_topic``,
-  which starts at the robot's own origin), or, when ``pose_topic`` is set, its last fix
+  which starts at the robot's own origin; re-anchored when it restarts there or jumps,
+  :class:`~drivers.localization.ReanchoredOdometry`, counted as ``odom_restarts`` /
+  ``odom_jumps``), or, when ``pose_topic`` is set, its last fix
   (``geometry_msgs/msg/PoseWithCovarianceStamped``, already in the world frame) moved on by the
   odometry since.
   :meth:`Ros2Backend.open` waits up to ``ros2.odom_timeout_ms`` for the first odometry (and
   pose), so the driver uses this pose (``localization.source: backend``);
   :meth:`Ros2Backend.pose` returns None once it is stale (``ros2.odom_stale_ms``,
   ``ros2.pose_stale_ms``): the driver then publishes no pose and the daemon's watchdog holds
-  the fleet.
+  the fleet. No odometry for ``odom_stale_ms`` is a :attr:`BackendStatus.hold`: the driver
+  sends zero ``cmd_vel`` at its next tick, whatever the daemon commands.
 - **Wheel speeds**: from the odometry's twist (:func:`fleetd.kinematics.to_wheels`).
 - **The robot's e-stop**: ``std_msgs/msg/Bool`` on ``estop_topic`` when set, true while engaged:
   :attr:`~drivers.backends.base.BackendStatus.estop` (the driver commands zero and reports
-  ``hardware_estop``; the daemon holds the fleet).
+  ``hardware_estop``; the daemon holds the fleet). Never heard is unknown, and held the same way.
 - **Obstacles**: ``sensor_msgs/msg/LaserScan`` on ``scan_topic``: the nearest
   ``max_scan_points`` returns within ``safety.sensing_range``, placed in the world with the pose at
-  the scan's stamp (odometry history), the laser at ``scan_pose`` on the robot.
+  the scan's stamp (odometry history, bounded whatever the stamps), the laser at ``scan_pose`` on
+  the robot; :meth:`Ros2Backend.read_scan` keeps the scan's stamp (the driver publishes nothing
+  once it is older than ``sensing.max_age_ms``), and :meth:`Ros2Backend.open` waits for the
+  first scan too.
 
 Keys, wire format and the bring-up on a real robot: ``docs/ros2.md``.
 """
@@ -534,10 +540,10 @@ class Ros2Backend(MotorBackend):
             warnings.append(f"ros2 pose stale: no fresh data on {' / '.join(keys)}")
         hold = None
         if self._open and (odom is None or not self._fresh(odom[0])):
-            age = "" if odom is None else f" for {(time.monotonic() - odom[0]) * 1e3:.0f} ms"
+            # (a steady text: state is republished on every change of its warnings)
             hold = (
-                f"ros2 odometry silent: nothing on {self.keys.odom_topic}{age} "
-                f"(ros2.odom_stale_ms {self.rc.odom_stale_ms:g}): commanding zero"
+                f"ros2 odometry silent: nothing on {self.keys.odom_topic} for more than "
+                f"{self.rc.odom_stale_ms:g} ms (ros2.odom_stale_ms): commanding zero"
             )
         held = None
         if self.keys.estop_topic is not None:
