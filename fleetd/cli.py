@@ -46,6 +46,20 @@ def add_foxglove(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_foxglove_operator(p: argparse.ArgumentParser) -> None:
+    """Add ``--foxglove-operator`` (goals and cancel/resume/confirm from Foxglove) to a parser.
+
+    Used by ``fleetd run`` and ``fleetd demo``.
+    """
+    p.add_argument(
+        "--foxglove-operator",
+        action="store_true",
+        help="with --foxglove: a client may publish goals on /fleet/goal (json, schema "
+        "fleetd.Goal) and call the cancel, resume and confirm services; anyone who reaches the "
+        "port may then move the fleet (docs/view.md)",
+    )
+
+
 def add_connect(p: argparse.ArgumentParser) -> None:
     """Add a client's ``--connect ENDPOINT`` (repeatable; overrides ``zenoh.connect``).
 
@@ -90,6 +104,7 @@ def add_run(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "view's channels (an existing file is kept: a new name is chosen)",
     )
     add_foxglove(p)
+    add_foxglove_operator(p)
     add_connect(p)
     add_zenoh_config(p)
     p.add_argument(
@@ -110,6 +125,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     config = load_config(args.config)
     live = None
+    operator = bool(getattr(args, "foxglove_operator", False))
+    if operator and not args.foxglove:
+        raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
     if args.foxglove:
         from fleetd.view.foxglove import parse_hostport, require_foxglove
 
@@ -125,12 +143,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         record, sinks = args.record, []
         if live is not None:
-            record, sinks = None, [_live_sink(config, session, live, args.record)]
+            record, sinks = None, [_live_sink(config, session, live, args.record, operator)]
             if args.record and not str(args.record).lower().endswith(".mcap"):
                 record = args.record
         daemon = Daemon(
             config, session, record=record, state_file=args.state_file, sinks=sinks
         )
+        log_actions = getattr(daemon.recorder, "log_actions", None)
+        if log_actions is not None:  # an MCAP record: the actions on /fleet/log
+            from fleetd.runtime import keys as K
+
+            log_actions(session, K.Keys(config.fleet))
         daemon.run(stop)
     finally:
         if stop.is_set():
@@ -139,28 +162,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _live_sink(config: Any, session: Any, server: tuple[str, int], record: str | None) -> Any:
+def _live_sink(
+    config: Any,
+    session: Any,
+    server: tuple[str, int],
+    record: str | None,
+    operator: bool = False,
+) -> Any:
     """The Foxglove server of ``fleetd run --foxglove`` (and the MCAP record, if ``.mcap``).
 
-    Its ``estop`` service puts on the fleet's estop key through the daemon's session, exactly
-    like ``zenoh put fleet/<fleet>/estop``.
+    Its services put on the fleet's keys through the daemon's session, exactly like ``zenoh
+    put``: ``estop`` always; with ``operator`` (``--foxglove-operator``) also goals from
+    ``/fleet/goal`` and ``cancel``, ``resume``, ``confirm``. Every put on those keys, from
+    anyone, goes to ``/fleet/log`` with who sent it.
     """
     import time
 
     from fleetd.runtime import keys as K
     from fleetd.runtime.record import free_path
-    from fleetd.view.foxglove import FoxgloveSink
+    from fleetd.view.actions import attachment
+    from fleetd.view.foxglove import FoxgloveOperator, FoxgloveSink
 
     keys = K.Keys(config.fleet)
 
+    def put(leaf: str, payload: bytes, att: bytes) -> str:
+        key = f"{keys.prefix}/{leaf}"
+        session.put(key, payload, attachment=att)
+        return key
+
     def estop() -> str:
-        session.put(keys.estop, K.encode({"t": time.time(), "source": "foxglove"}))
-        return keys.estop
+        payload = K.encode({"t": time.time(), "source": "foxglove"})
+        return put("estop", payload, attachment("foxglove"))
 
     mcap = None
     if record and str(record).lower().endswith(".mcap"):
         mcap = free_path(record)
-    return FoxgloveSink(config, mcap=mcap, server=server, estop=estop, source="daemon")
+    sink = FoxgloveSink(
+        config,
+        mcap=mcap,
+        server=server,
+        estop=estop,
+        operator=FoxgloveOperator(put) if operator else None,
+        source="daemon",
+    )
+    sink.log_actions(session, keys)
+    return sink
 
 
 # ---------------------------------------------------------------------------- fleetd router

@@ -102,3 +102,21 @@ class ProtocolError(DriverError, ValueError):
     a missing STX byte, a truncated frame, a payload of the wrong length for its message type.
     Stream parsers skip and count such frames; the strict decoders raise this error.
     """
+
+
+class AccessError(FleetError):
+    """A request to the operator's console (``fleetd view``'s HTTP API) is refused.
+
+    Examples: a ``POST`` from another site's origin or without a JSON body (403), no operator
+    session (401), a wrong token (401), a body over 16 kB (413), too many failed logins (429).
+    Nothing is done; the reason goes back to the client and to the view's log.
+
+    Attributes:
+        status: the HTTP status code of the answer.
+        headers: extra response headers, ``[(name, value), ...]`` (e.g. ``Retry-After``).
+    """
+
+    def __init__(self, status: int, message: str, headers: list[tuple[str, str]] | None = None):
+        super().__init__(message)
+        self.status = int(status)
+        self.headers: list[tuple[str, str]] = list(headers or [])

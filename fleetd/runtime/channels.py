@@ -24,6 +24,14 @@ topic                     schema (encoding)          what
                           (protobuf)                 faults and e-stops, as they happen
 ========================  =========================  ============================================
 
+With ``--foxglove-operator`` a client may also publish one channel to the server, and call three
+more services (:mod:`fleetd.view.foxglove`):
+
+========================  =========================  ============================================
+``/fleet/goal``           ``fleetd.Goal``            client -> server: a goal, exactly the
+(client channel)          (json, JSON Schema)        payload of ``fleet/<fleet>/goal``
+========================  =========================  ============================================
+
 This module only names things (no foxglove import): :mod:`fleetd.view.foxglove` builds and
 writes the messages.
 """
@@ -51,6 +59,15 @@ HEADER_METADATA = "fleetd.header"
 """Name of the MCAP metadata record holding the record header (key ``json``)."""
 ESTOP_SERVICE = "estop"
 """Foxglove service: a call puts on the fleet's ``estop`` key (any request payload)."""
+GOAL = "/fleet/goal"
+"""Client channel (``--foxglove-operator``): each message is put on the fleet's ``goal`` key."""
+CLIENT_TOPICS = (GOAL,)
+"""Topics a client may publish (``--foxglove-operator`` only)."""
+GOAL_SCHEMA_NAME = "fleetd.Goal"
+"""Schema name a client's ``/fleet/goal`` channel must advertise (encoding ``json``)."""
+OPERATOR_SERVICES = ("cancel", "resume", "confirm")
+"""Foxglove services of ``--foxglove-operator``: a put of ``{"cancel": true}`` on ``goal``, a put on
+``resume``, a put on ``confirm`` (any request payload)."""
 TELEMETRY_TITLE = "fleetd.Telemetry"
 """Title (and schema name) of the telemetry channel's JSON Schema."""
 STATUS_TITLE = "fleetd.Status"
@@ -156,6 +173,36 @@ STATUS_SCHEMA: dict[str, Any] = {
     "required": ["stage"],
 }
 """JSON Schema of ``/fleet/status``."""
+
+_GOAL_POSE: dict[str, Any] = {
+    "type": "object",
+    "properties": {
+        "x": {"type": "number", "description": "centroid x in the map frame [m]"},
+        "y": {"type": "number", "description": "centroid y in the map frame [m]"},
+        "theta_deg": {"type": "number", "description": "team heading [deg] (default 0)"},
+    },
+    "required": ["x", "y"],
+    "additionalProperties": False,
+}
+
+GOAL_SCHEMA: dict[str, Any] = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "title": GOAL_SCHEMA_NAME,
+    "description": "A goal for the fleet, exactly the payload of fleet/<fleet>/goal: one pose "
+    '{"x", "y", "theta_deg"}, {"waypoints": [pose, ...]} (at most 1000), or {"cancel": true}.',
+    "type": "object",
+    "properties": {
+        **_GOAL_POSE["properties"],
+        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1, "maxItems": 1000,
+                      "description": "poses passed in order; the last one is the goal"},
+        "cancel": {"const": True, "description": "cancel the goal"},
+        "t": {"type": "number", "description": "sender's wall clock [s] (optional)"},
+        "seq": {"type": "integer", "minimum": 0, "description": "sender's counter (optional)"},
+    },
+    "oneOf": [{"required": ["x", "y"]}, {"required": ["waypoints"]}, {"required": ["cancel"]}],
+    "additionalProperties": False,
+}
+"""JSON Schema of the ``/fleet/goal`` client channel (the goal payload, ``docs/runtime.md``)."""
 
 SERVICE_REQUEST_SCHEMA: dict[str, Any] = {
     "title": "fleetd.EstopRequest",

@@ -77,9 +77,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="the daemon's record (default <out>/record.jsonl; .mcap: MCAP with the live view's "
         "channels)",
     )
-    from fleetd.cli import add_foxglove
+    from fleetd.cli import add_foxglove, add_foxglove_operator
 
     add_foxglove(p)
+    add_foxglove_operator(p)
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -234,6 +235,8 @@ class Demo:
         record: the daemon's record (None: ``<out>/record.jsonl``; ``.mcap``: MCAP, a free name).
         foxglove: ``[HOST:]PORT`` of the daemon's live Foxglove server (``fleetd run
             --foxglove``), or None.
+        foxglove_operator: the server takes goals and cancel/resume/confirm from its clients
+            (``fleetd run --foxglove-operator``).
 
     """
 
@@ -250,6 +253,7 @@ class Demo:
         drivers: str = "per-robot",
         record: str | Path | None = None,
         foxglove: str | None = None,
+        foxglove_operator: bool = False,
     ) -> None:
         if drivers not in DRIVER_MODES:
             raise ConfigError(f"--drivers must be one of {list(DRIVER_MODES)}, got {drivers!r}")
@@ -284,6 +288,9 @@ class Demo:
             mcap = str(record).lower().endswith(".mcap")
             self.record_path = free_path(record) if mcap else Path(record)
         self.foxglove = foxglove
+        self.foxglove_operator = bool(foxglove_operator)
+        if self.foxglove_operator and foxglove is None:
+            raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
         if foxglove is not None:
             from fleetd.view.foxglove import parse_hostport, require_foxglove
 
@@ -404,6 +411,7 @@ class Demo:
                     ),
                 )
             live = ["--foxglove", self.foxglove] if self.foxglove else []
+            live += ["--foxglove-operator"] if self.foxglove_operator else []
             self._spawn(
                 "daemon",
                 python_cmd(
@@ -555,5 +563,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
         drivers=args.drivers,
         record=args.record,
         foxglove=args.foxglove,
+        foxglove_operator=args.foxglove_operator,
     )
     return demo.run()

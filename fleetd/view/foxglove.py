@@ -11,8 +11,13 @@ foxglove-sdk context, to which an MCAP writer (``--record FILE.mcap``) and a Web
   process loses at most that; the record header is the metadata record ``fleetd.header``.
 * The server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``; the SDK refuses the
   older name ``foxglove.websocket.v1``) offers the ``estop`` service when the host gives an e-stop
-  function: a call does exactly what a put on the fleet's ``estop`` key does. The protocol has no
-  authentication: the server binds 127.0.0.1 unless a host is given.
+  function: a call does exactly what a put on the fleet's ``estop`` key does. With an operator
+  (:class:`FoxgloveOperator`, ``--foxglove-operator``) it also offers client publish on
+  ``/fleet/goal`` (each message becomes a put on the fleet's ``goal`` key) and the ``cancel``,
+  ``resume`` and ``confirm`` services; without one a client can publish nothing. The protocol has
+  no authentication: the server binds 127.0.0.1 unless a host is given, and warns beyond it.
+* :meth:`FoxgloveSink.log_actions`: every put on the fleet's ``goal``, ``resume``, ``confirm`` and
+  ``estop`` keys goes to ``/fleet/log`` with who sent it (:mod:`fleetd.view.actions`).
 
 Needs ``foxglove-sdk`` (the ``view`` extra); without it :class:`FoxgloveSink` raises a
 :class:`~fleetd.errors.FleetError` that says how to install it.
@@ -23,7 +28,9 @@ from __future__ import annotations
 import json
 import logging
 import math
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
@@ -33,6 +40,8 @@ from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError, FleetError
 from fleetd.runtime import channels as C
 from fleetd.runtime.record import encode_line, fleetd_version, jsonable
+from fleetd.view.actions import LEAVES, attachment, describe_action
+from fleetd.view.webserver import exposure_warnings
 
 log = logging.getLogger("fleetd.view")
 
@@ -41,6 +50,11 @@ FLUSH_S = 1.0
 SCENE_HZ = 10.0
 """Rate of ``/fleet/scene`` [Hz] (a scene holds every entity; the rest is sent every tick)."""
 INSTALL_HINT = "pip install 'fleetd[view]'"
+MAX_CLIENT_CHANNELS = 64
+"""Most client ``/fleet/goal`` channels held at once (all clients together); one more ends the
+oldest."""
+Put = Callable[[str, bytes, bytes], str]
+"""``put(leaf, payload, attachment) -> key``: a put on ``fleet/<fleet>/<leaf>``."""
 SCENE_FIELDS = (
     "t", "wall", "stage", "reason", "poses", "formation_error", "centroid", "goal", "final_goal",
 )
@@ -78,6 +92,137 @@ def parse_hostport(text: str, default_host: str = "127.0.0.1") -> tuple[str, int
     return host, num
 
 
+def _service_schema(name: str, request: str) -> Any:
+    from foxglove import MessageSchema, Schema
+    from foxglove.websocket import ServiceSchema
+
+    def msg(title: str, schema: dict[str, Any]) -> Any:
+        return MessageSchema(
+            encoding="json",
+            schema=Schema(name=title, encoding="jsonschema",
+                          data=json.dumps({**schema, "title": title}).encode()),
+        )
+
+    return ServiceSchema(
+        name,
+        request=msg(f"{name}Request", {**C.SERVICE_REQUEST_SCHEMA, "description": request}),
+        response=msg(f"{name}Response", C.SERVICE_RESPONSE_SCHEMA),
+    )
+
+
+class FoxgloveOperator:
+    """``--foxglove-operator``: goals from clients on ``/fleet/goal``, and three services.
+
+    A client channel counts when its topic is ``/fleet/goal``, its encoding ``json`` and its
+    schema name ``fleetd.Goal`` (others are logged and ignored); each message on it is put, as
+    it came, on the fleet's ``goal`` key, so the daemon parses and checks it as any other goal
+    (a bad one is rejected with the reason in ``last_rejected``). The services ``cancel``,
+    ``resume`` and ``confirm`` put ``{"cancel": true}`` on ``goal``, and on ``resume`` and
+    ``confirm``. Every put carries the attachment ``{"via": "foxglove", "client": <id>}``.
+
+    Args:
+        put: ``put(leaf, payload, attachment) -> key`` (the daemon's session).
+        max_channels: most client goal channels held at once.
+
+    Attributes:
+        goals: goal messages put.
+        calls: service calls answered.
+        ignored: client messages and channels ignored.
+    """
+
+    def __init__(self, put: Put, max_channels: int = MAX_CLIENT_CHANNELS) -> None:
+        self.put = put
+        self.max_channels = int(max_channels)
+        self._channels: OrderedDict[tuple[int, int], None] = OrderedDict()
+        self._lock = threading.Lock()
+        self.goals = 0
+        self.calls = 0
+        self.ignored = 0
+
+    # ServerListener (the SDK calls these from its threads)
+    def on_client_advertise(self, client: Any, channel: Any) -> None:
+        """Hold a client's ``/fleet/goal`` channel (json, ``fleetd.Goal``); ignore others."""
+        topic, enc, name = channel.topic, channel.encoding, channel.schema_name
+        if topic != C.GOAL or enc != "json" or name != C.GOAL_SCHEMA_NAME:
+            self.ignored += 1
+            log.warning(
+                "Foxglove client %s advertised %r (encoding %r, schema %r): ignored; goals go on "
+                "%s, encoding json, schema %s", client.id, str(topic)[:100], str(enc)[:40],
+                str(name)[:60], C.GOAL, C.GOAL_SCHEMA_NAME,
+            )
+            return
+        with self._lock:
+            self._channels[(int(client.id), int(channel.id))] = None
+            while len(self._channels) > self.max_channels:
+                self._channels.popitem(last=False)
+        log.info("Foxglove client %s may publish goals on %s", client.id, C.GOAL)
+
+    def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
+        """Forget a client channel."""
+        with self._lock:
+            self._channels.pop((int(client.id), int(client_channel_id)), None)
+
+    def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
+        """A message on a held goal channel becomes a put on the fleet's ``goal`` key."""
+        with self._lock:
+            held = (int(client.id), int(client_channel_id)) in self._channels
+        if not held:
+            self.ignored += 1
+            return
+        key = self.put("goal", bytes(data), attachment("foxglove", client=int(client.id)))
+        self.goals += 1
+        log.warning("goal from Foxglove client %s put on %s", client.id, key)
+
+    def services(self) -> list[Any]:
+        """The ``cancel``, ``resume`` and ``confirm`` services."""
+        from foxglove.websocket import Service
+
+        what = {
+            "cancel": ("goal", b'{"cancel":true}', "cancels the goal"),
+            "resume": ("resume", b"{}", "releases an e-stop or a restart hold"),
+            "confirm": ("confirm", b"{}", "the payload is mounted"),
+        }
+        out = []
+        for name in C.OPERATOR_SERVICES:
+            leaf, payload, doc = what[name]
+            out.append(Service(
+                name,
+                schema=_service_schema(f"fleetd.{name.capitalize()}", f"Any JSON object: {doc}."),
+                handler=self._handler(name, leaf, payload),
+            ))
+        return out
+
+    def _handler(self, name: str, leaf: str, payload: bytes) -> Callable[[Any], bytes]:
+        def call(request: Any) -> bytes:
+            client = int(getattr(request, "client_id", -1))
+            key = self.put(leaf, payload, attachment("foxglove", client=client))
+            self.calls += 1
+            log.warning("%s from Foxglove client %s put on %s", name, client, key)
+            return json.dumps({"ok": True, "key": key}).encode()
+
+        return call
+
+
+def _listener(operator: FoxgloveOperator) -> Any:
+    """A foxglove ServerListener that hands client channels and messages to ``operator``."""
+    from foxglove.websocket import ServerListener
+
+    class Listener(ServerListener):
+        def on_client_advertise(self, client: Any, channel: Any) -> None:
+            operator.on_client_advertise(client, channel)
+
+        def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
+            operator.on_client_unadvertise(client, client_channel_id)
+
+        def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
+            try:
+                operator.on_message_data(client, client_channel_id, data)
+            except Exception:  # never into the SDK's thread
+                log.exception("a Foxglove client's goal could not be put")
+
+    return Listener()
+
+
 class FoxgloveSink:
     """Writes the fleet's channels to an MCAP file and/or a live Foxglove WebSocket server.
 
@@ -86,6 +231,8 @@ class FoxgloveSink:
         mcap: the MCAP file to write (it must not exist unless ``overwrite``), or None.
         server: ``(host, port)`` of the WebSocket server (port 0: a free one), or None.
         estop: called by the ``estop`` service; returns the key it put on (None: no service).
+        operator: goals from clients and the ``cancel``, ``resume``, ``confirm`` services
+            (``--foxglove-operator``), or None: clients can publish nothing.
         source: who writes (``daemon``, ``sim``, ...), kept in the header.
         extra: more header fields.
         flush_s: MCAP flush period [s].
@@ -112,6 +259,7 @@ class FoxgloveSink:
         mcap: str | Path | None = None,
         server: tuple[str, int] | None = None,
         estop: Callable[[], str] | None = None,
+        operator: FoxgloveOperator | None = None,
         source: str = "daemon",
         extra: dict[str, Any] | None = None,
         flush_s: float = FLUSH_S,
@@ -130,6 +278,8 @@ class FoxgloveSink:
         self.overwrite = overwrite
         self.scene_every = 1.0 / float(scene_hz)
         self.estop = estop
+        self.operator = operator
+        self._action_subs: list[Any] = []
         self.ticks = 0
         self.flushed = 0
         self.calls = 0
@@ -187,8 +337,14 @@ class FoxgloveSink:
         host, port = server
         services = []
         caps = []
+        listener = None
+        if self.operator is not None:
+            caps += [Capability.ClientPublish, Capability.Services]
+            services += self.operator.services()
+            listener = _listener(self.operator)
         if self.estop is not None:
-            caps.append(Capability.Services)
+            if Capability.Services not in caps:
+                caps.append(Capability.Services)
             services.append(
                 Service(
                     C.ESTOP_SERVICE,
@@ -214,6 +370,7 @@ class FoxgloveSink:
                 host=host,
                 port=port,
                 capabilities=caps,
+                server_listener=listener,
                 supported_encodings=["json"],
                 services=services,
                 context=self.ctx,
@@ -221,6 +378,8 @@ class FoxgloveSink:
         except Exception as exc:
             raise FleetError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
         self.port = int(self.server.port)
+        for w in exposure_warnings("the Foxglove server", host, self.port, None):
+            log.warning("%s (the protocol has no authentication)", w)
         log.info(
             "Foxglove server on ws://%s:%d (open it in Foxglove or Lichtblick; layout "
             "config/foxglove/fleetd-layout.json)",
@@ -326,6 +485,39 @@ class FoxgloveSink:
                         self._log(LogLevel.Info, f"robot {rid}: healthy again", t, ns)
                     problems[rid] = problem
 
+    def note(self, text: str, level: str = "Warning") -> None:
+        """Write one line to ``/fleet/log`` now (any thread), stamped with the wall clock."""
+        from foxglove.messages import LogLevel
+
+        t = time.time()
+        self._log(getattr(LogLevel, level), text, t, int(t * 1e9))
+
+    def log_actions(self, session: Any, keys: Any) -> None:
+        """Write every put on ``goal``, ``resume``, ``confirm`` and ``estop`` to ``/fleet/log``.
+
+        Each line says what was put and who sent it (the put's attachment,
+        :func:`fleetd.view.actions.describe_action`), e.g. ``goal (5, -2, 0 deg) by operator
+        alice (fleetd view)``. ``session`` is the host's Zenoh session, ``keys`` its
+        :class:`~fleetd.runtime.keys.Keys`.
+        """
+        for leaf in LEAVES:
+            self._action_subs.append(
+                session.declare_subscriber(f"{keys.prefix}/{leaf}", self._action_cb(leaf))
+            )
+
+    def _action_cb(self, leaf: str) -> Callable[[Any], None]:
+        def cb(sample: Any) -> None:
+            try:
+                att = sample.attachment
+                text = describe_action(
+                    leaf, sample.payload.to_bytes(), None if att is None else att.to_bytes()
+                )
+                self.note(text, "Error" if leaf == "estop" else "Warning")
+            except Exception:  # a callback must never raise into zenoh
+                log.exception("cannot log an action on /fleet/log")
+
+        return cb
+
     def flush(self) -> None:
         """Finish the MCAP chunk and flush the file now."""
         if self.writer is not None:
@@ -335,6 +527,12 @@ class FoxgloveSink:
 
     def close(self) -> None:
         """Stop the server and finish the MCAP file (safe to call twice)."""
+        subs, self._action_subs = self._action_subs, []
+        for sub in subs:
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
         if self.server is not None:
             try:
                 self.server.stop()
