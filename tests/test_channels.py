@@ -18,6 +18,7 @@ import pytest
 from fleetd.config import load_config
 from fleetd.errors import ConfigError
 from fleetd.runtime import channels as C
+from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Daemon
 from tests.conftest import ROOT, Loopback, child_env, wait_for
 
@@ -101,11 +102,14 @@ def decode(msg: Any) -> Any:
 
 
 def test_the_layout_opens_the_fleet_channels() -> None:
-    """config/foxglove/fleetd-layout.json: the 3D panel, two plots, the stage, the log."""
+    """config/foxglove/fleetd-layout.json: the 3D panel, two plots, the stage, the log, Publish."""
     data = json.loads(LAYOUT.read_text())
     panels = data["configById"]
     kinds = sorted(k.split("!")[0] for k in panels)
-    assert kinds == ["3D", "Plot", "Plot", "RawMessages", "RosOut", "StateTransitions"]
+    assert kinds == ["3D", "Plot", "Plot", "Publish", "RawMessages", "RosOut", "StateTransitions"]
+    pub = panels["Publish!goal"]  # goals from Foxglove (fleetd run --foxglove-operator)
+    assert (pub["topicName"], pub["datatype"]) == (C.GOAL, C.GOAL_SCHEMA_NAME)
+    K.parse(K.GoalMsg, pub["value"])  # the panel's template is a valid goal
     three = panels["3D!fleet"]
     assert three["followTf"] == C.MAP_FRAME and three["cameraState"]["perspective"] is False
     assert set(three["topics"]) <= set(C.TOPICS)
@@ -193,3 +197,15 @@ def test_sim_with_a_live_server_is_paced_to_real_time() -> None:
     wait_for(lambda: got and got[-1] == 74, 5.0, what="the ticks on the client")
     assert len(set(got)) >= 0.8 * 75 and got == sorted(got)
     assert math.isfinite(res.wall_s)
+
+
+def test_the_goal_channels_schema_is_the_goal_payload() -> None:
+    """/fleet/goal's JSON Schema names exactly GoalMsg's fields and its three kinds."""
+    sch = C.GOAL_SCHEMA
+    assert sch["title"] == C.GOAL_SCHEMA_NAME and sch["additionalProperties"] is False
+    assert set(sch["properties"]) == set(K.GoalMsg.model_fields)
+    pose = sch["properties"]["waypoints"]["items"]
+    assert set(pose["properties"]) == set(K.GoalPose.model_fields)
+    assert sch["properties"]["waypoints"]["maxItems"] == K.MAX_WAYPOINTS
+    assert [k["required"] for k in sch["oneOf"]] == [["x", "y"], ["waypoints"], ["cancel"]]
+    json.dumps(sch)

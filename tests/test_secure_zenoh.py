@@ -21,12 +21,12 @@ MAKE_CERTS = ROOT / "tools" / "make_certs.sh"
 
 
 def test_identities_are_the_daemon_each_driver_and_the_roles() -> None:
-    """One identity per robot, named after its id, plus the daemon and the three roles."""
+    """One identity per robot, named after its id, plus the daemon and the four roles."""
     cfg = load_config(PENTAGON6)
     names = sz.identities(cfg)
     assert names[0] == "fleetd"
     assert names[1 : 1 + len(cfg.robots)] == [f"driver-{r}" for r in cfg.robot_ids()]
-    assert names[1 + len(cfg.robots) :] == ["operator", "viewer", "localizer"]
+    assert names[1 + len(cfg.robots) :] == ["operator", "viewer", "localizer", "console"]
 
 
 @pytest.mark.parametrize(
@@ -268,3 +268,29 @@ def test_all_drivers_identity_has_every_drivers_rights_in_one_fleet() -> None:
         cfg, sz.Roles(all_drivers=("drivers",))
     )
     assert "drivers" not in sz.identities(cfg)  # none by default
+
+
+def test_a_console_may_put_goals_and_read_everything_but_command_nothing() -> None:
+    """The console identity (fleetd view's session): goal/confirm/resume and reads; no cmd."""
+    cfg = load_config(SQUARE4)
+    acl = sz.access_control(cfg, "usrpwd", sz.Roles(consoles=("page", "wall-screen")))
+    rules = {r["id"]: r for r in acl["rules"]}
+    pol = {p["id"]: p for p in acl["policies"]}
+    assert pol["consoles"]["subjects"] == ["page", "wall-screen"]
+    assert pol["consoles"]["rules"] == ["operators-put-goals"]
+    assert rules["operators-put-goals"]["key_exprs"] == [
+        "fleet/demo/goal", "fleet/demo/confirm", "fleet/demo/resume"
+    ]
+    assert {"page", "wall-screen"} <= set(pol["observers"]["subjects"])
+    held = {p["id"] for p in acl["policies"] if "page" in p["subjects"]}
+    assert held == {"everyone", "observers", "consoles"}  # no cmd, no pose, no token
+    assert "console" in sz.identities(cfg) and "console" not in sz.identities(
+        cfg, sz.Roles(consoles=())
+    )
+    assert "consoles" not in {p["id"] for p in sz.access_control(
+        cfg, "usrpwd", sz.Roles(consoles=()))["policies"]}
+    # on a site: one console per team, with that team's rights only
+    cfgs = [_team("alpha"), _team("beta")]
+    names = sz.site_identities(cfgs, sz.Roles(consoles=("alpha.page",)))
+    assert "alpha.page" in names and "beta.page" not in names
+    assert sz.main(["names", "--config", str(SQUARE4), "--console", "page"]) == 0

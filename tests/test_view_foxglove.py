@@ -4,7 +4,13 @@ A real router, four fake drivers and the daemon as processes over loopback Zenoh
 ``websockets`` on the subprotocol ``foxglove.sdk.v1``: it reads the advertisements, subscribes,
 decodes the binary Message Data frames, and calls the ``estop`` service with a binary Service
 Call Request (opcode 0x02: service id, call id, encoding length, encoding, payload; all
-little-endian).
+little-endian). A client publishes with a JSON ``advertise`` of its channel, then binary Client
+Message Data frames (opcode 0x01: channel id, payload).
+
+``--foxglove-operator`` is also checked with Foxglove's own client library,
+``@foxglove/ws-protocol`` run by node (``tests/js``; ``npm ci --prefix tests/js``, which
+``.ci/run`` does); those checks are skipped, with the reason, where node or the package is
+missing.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import shutil
 import struct
 import subprocess
 import sys
@@ -31,6 +38,9 @@ websockets = pytest.importorskip("websockets", reason="websockets (dev extra) is
 
 IDS = ["r1", "r2", "r3", "r4"]
 SUBPROTOCOL = "foxglove.sdk.v1"
+JS = ROOT / "tests" / "js"
+GOAL_CHANNEL = {"id": 1, "topic": "/fleet/goal", "encoding": "json", "schemaName": "fleetd.Goal"}
+"""The client channel of a goal (``--foxglove-operator``)."""
 WINDOW_S = 4.0  # how long the client counts ticks [s]
 
 
@@ -77,6 +87,9 @@ async def _session(ws_port: int) -> dict[str, Any]:
                 out["status"].append((log_time, json.loads(payload)))
             else:
                 out["scene"] += 1
+        # no client publish offered: a client's goal changes nothing (checked by the caller)
+        await ws.send(json.dumps({"op": "advertise", "channels": [GOAL_CHANNEL]}))
+        await ws.send(struct.pack("<BI", 0x01, 1) + json.dumps({"x": 5.0, "y": -2.0}).encode())
         # the e-stop service: binary Service Call Request
         sid, call_id, enc, req = services["estop"]["id"], 42, b"json", b"{}"
         await ws.send(struct.pack("<BIII", 0x02, sid, call_id, len(enc)) + enc + req)
@@ -118,6 +131,8 @@ def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
 
         assert out["subprotocol"] == SUBPROTOCOL
         assert "services" in out["info"]["capabilities"]
+        assert "clientPublish" not in out["info"]["capabilities"]  # no --foxglove-operator
+        assert set(out["services"]) == {"estop"}
         tel = out["adv"]["/fleet/telemetry"]
         assert tel["encoding"] == "json" and tel["schemaName"] == "fleetd.Telemetry"
         assert json.loads(tel["schema"])["title"] == "fleetd.Telemetry"
@@ -150,9 +165,169 @@ def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
         wait_for(lambda: status.get("stage") == "STOPPED" and status.get("estop"), 10.0,
                  what="the fleet STOPPED")
         assert status["counters"]["estops"] >= 1
+        # the goal published before the e-stop changed nothing
+        seq = status["seq"]
+        wait_for(lambda: status["seq"] > seq + 1, 10.0, what="two statuses more")
+        assert status["goal"] is None and status["counters"]["goals"] == 0
+        assert status["counters"]["rejected_goals"] == 0
+        # Foxglove's own client does no better
+        if _js_client() is None:
+            n = status["counters"]["estops"]
+            res = _node_goal(ws_port, {"x": 5.0, "y": -2.0, "theta_deg": 0.0}, barrier=True)
+            assert "clientPublish" not in res["serverInfo"]["capabilities"]
+            assert res["estop"] == {"ok": True, "key": "fleet/demo/estop"}
+            wait_for(lambda: status["counters"]["estops"] > n, 10.0,
+                     what="the node client's e-stop, after its goal")
+            seq = status["seq"]
+            wait_for(lambda: status["seq"] > seq + 1, 10.0, what="two statuses more")
+            assert status["goal"] is None and status["counters"]["goals"] == 0
     finally:
         session.close()
     assert daemon.stop() == 0, daemon.output()[-2000:]
+
+
+def _js_client() -> str | None:
+    """Why Foxglove's own client cannot run here, or None when it can."""
+    if shutil.which("node") is None:
+        return "node is not installed"
+    if not (JS / "node_modules" / "@foxglove" / "ws-protocol").exists():
+        return "@foxglove/ws-protocol is not installed (npm ci --prefix tests/js)"
+    return None
+
+
+def _node_goal(ws_port: int, goal: Any, barrier: bool) -> dict[str, Any]:
+    """Publish ``goal`` on /fleet/goal with @foxglove/ws-protocol; its events by name."""
+    args = ["node", str(JS / "foxglove_goal.js"), f"ws://127.0.0.1:{ws_port}", json.dumps(goal)]
+    res = subprocess.run([*args, *(["estop"] if barrier else [])], capture_output=True,
+                         text=True, timeout=60, cwd=ROOT)
+    events: dict[str, Any] = {}
+    for line in res.stdout.splitlines():
+        events.update(json.loads(line))
+    assert res.returncode == 0 and "error" not in events, res.stdout + res.stderr
+    return events
+
+
+async def _operator_session(ws_port: int, bad_goal: dict[str, Any]) -> dict[str, Any]:
+    """With --foxglove-operator: read the offer; publish a bad goal; call cancel, resume, confirm.
+
+    Also subscribes to /fleet/log and returns its raw messages.
+    """
+    out: dict[str, Any] = {"log": [], "responses": {}}
+    async with websockets.connect(
+        f"ws://127.0.0.1:{ws_port}", subprotocols=[SUBPROTOCOL], max_size=None
+    ) as ws:
+        channels: dict[str, dict[str, Any]] = {}
+        services: dict[str, dict[str, Any]] = {}
+        info: dict[str, Any] = {}
+        deadline = time.monotonic() + 20.0
+        while not ("/fleet/log" in channels and len(services) == 4 and info):
+            assert time.monotonic() < deadline, f"advertised: {sorted(channels)}, {services}"
+            msg = await asyncio.wait_for(ws.recv(), 20.0)
+            if isinstance(msg, bytes):
+                continue
+            data = json.loads(msg)
+            if data["op"] == "serverInfo":
+                info = data
+            elif data["op"] == "advertise":
+                channels.update({c["topic"]: c for c in data["channels"]})
+            elif data["op"] == "advertiseServices":
+                services.update({s["name"]: s for s in data["services"]})
+        out["info"], out["services"] = info, services
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+            {"id": 9, "channelId": channels["/fleet/log"]["id"]}]}))
+        wrong = {**GOAL_CHANNEL, "id": 2, "schemaName": "geometry_msgs/PoseStamped"}
+        await ws.send(json.dumps({"op": "advertise", "channels": [GOAL_CHANNEL, wrong]}))
+        await ws.send(struct.pack("<BI", 0x01, 2) + json.dumps({"x": 3.0, "y": 0.0}).encode())
+        await ws.send(struct.pack("<BI", 0x01, 1) + json.dumps(bad_goal).encode())
+        for call_id, name in enumerate(("cancel", "resume", "confirm"), 100):
+            sid = services[name]["id"]
+            await ws.send(struct.pack("<BIII", 0x02, sid, call_id, 4) + b"json{}")
+            while name not in out["responses"]:
+                msg = await asyncio.wait_for(ws.recv(), 20.0)
+                if isinstance(msg, bytes) and msg[0] == 0x03:
+                    _sid, r_call, r_len = struct.unpack_from("<III", msg, 1)
+                    assert r_call == call_id
+                    out["responses"][name] = json.loads(msg[13 + r_len :])
+                elif isinstance(msg, bytes) and msg[0] == 0x01:
+                    out["log"].append(msg[13:])
+                elif isinstance(msg, str) and json.loads(msg)["op"] == "serviceCallFailure":
+                    pytest.fail(f"service call failed: {msg}")
+        end = time.monotonic() + 2.0  # the last lines of /fleet/log
+        while time.monotonic() < end:
+            try:
+                msg = await asyncio.wait_for(ws.recv(), 0.5)
+            except TimeoutError:
+                continue
+            if isinstance(msg, bytes) and msg[0] == 0x01:
+                out["log"].append(msg[13:])
+    return out
+
+
+def test_foxglove_operator_takes_goals_and_offers_cancel_resume_confirm(
+    procs: Procs, write_config: Any
+) -> None:
+    """--foxglove-operator: a client's /fleet/goal goal moves the fleet; services act; logged.
+
+    Foxglove's own client publishes the goal; a bad one is rejected as a put would be.
+    """
+    why = _js_client()
+    port, ws_port = free_port(), free_port()
+    cfg = write_config(port)
+    procs.router(port)
+    for rid in IDS:
+        procs.driver(cfg, rid)
+    daemon = procs.daemon(cfg, "--foxglove", f"127.0.0.1:{ws_port}", "--foxglove-operator")
+    session = zenoh.open(client_conf(port))
+    status: dict[str, Any] = {}
+    try:
+        session.declare_subscriber("fleet/demo/status", lambda s: status.update(
+            json.loads(s.payload.to_bytes())))
+        wait_for(lambda: status.get("stage") == "IDLE" or not daemon.alive(), 40.0,
+                 interval=0.2, what="the fleet IDLE")
+        assert daemon.alive(), daemon.output()[-2000:]
+        start = list(status["centroid"])
+        goal = {"x": 5.0, "y": -2.0, "theta_deg": 0.0}
+        if why is None:  # Foxglove's own client library moves the fleet
+            res = _node_goal(ws_port, goal, barrier=False)
+            assert "clientPublish" in res["serverInfo"]["capabilities"]
+        else:  # the plain client, as a fallback
+            async def publish() -> None:
+                async with websockets.connect(f"ws://127.0.0.1:{ws_port}",
+                                              subprotocols=[SUBPROTOCOL]) as ws:
+                    await ws.send(json.dumps({"op": "advertise", "channels": [GOAL_CHANNEL]}))
+                    await ws.send(struct.pack("<BI", 0x01, 1) + json.dumps(goal).encode())
+
+            asyncio.run(publish())
+        wait_for(lambda: status.get("goal") == goal, 20.0, what="the client's goal taken")
+        wait_for(lambda: math.dist(status["centroid"], start) > 0.3, 60.0, interval=0.2,
+                 what="the fleet moving to the client's goal")
+        counts = dict(status["counters"])
+        out = asyncio.run(_operator_session(ws_port, {"x": 100.0, "y": 0.0}))
+        assert {"clientPublish", "services"} <= set(out["info"]["capabilities"])
+        assert set(out["services"]) == {"estop", "cancel", "resume", "confirm"}
+        assert out["responses"]["cancel"] == {"ok": True, "key": "fleet/demo/goal"}
+        assert out["responses"]["resume"] == {"ok": True, "key": "fleet/demo/resume"}
+        assert out["responses"]["confirm"] == {"ok": True, "key": "fleet/demo/confirm"}
+        wait_for(lambda: status["counters"]["confirms"] > counts["confirms"], 10.0,
+                 what="the confirm counted")
+        c = status["counters"]
+        assert status["goal"] is None and c["cancels"] == counts["cancels"] + 1
+        assert c["resumes"] == counts["resumes"] + 1
+        # the bad goal: rejected exactly as a put on the goal key; the wrong schema: ignored
+        assert c["rejected_goals"] == counts["rejected_goals"] + 1
+        assert "outside the workspace" in status["last_rejected"]["reason"]
+        assert c["goals"] == counts["goals"]
+        logs = b"\n".join(out["log"])
+        for line in (b"cancel by foxglove client", b"resume by foxglove client",
+                     b"confirm by foxglove client", b"goal (100, 0, 0 deg) by foxglove client",
+                     b"goal rejected: goal (100, 0) is outside the workspace"):
+            assert line in logs, logs
+    finally:
+        session.close()
+    assert daemon.stop() == 0, daemon.output()[-2000:]
+    assert "advertised '/fleet/goal' (encoding 'json', schema 'geometry_msgs/PoseStamped')" in (
+        daemon.output()
+    )
 
 
 @pytest.mark.slow  # 15 s; fleetd run --foxglove is tested above, MCAP records in test_record_mcap
@@ -175,3 +350,16 @@ def test_demo_records_mcap_and_serves_foxglove(tmp_path: Path) -> None:
     assert any(t["stage"] == "ARRIVED" for t in back.ticks)
     assert f"Foxglove server on ws://127.0.0.1:{ws_port}" in (out / "daemon.log").read_text()
     assert "run-1.mcap" in res.stdout
+
+
+def test_foxglove_operator_without_foxglove_is_bad_input(tmp_path: Path) -> None:
+    """`--foxglove-operator` alone (run and demo): exit 2 with the reason, nothing started."""
+    cfg = str(ROOT / "config" / "square4.yaml")
+    for cmd in (["run", "--config", cfg], ["demo", "--config", cfg, "--out", str(tmp_path)]):
+        res = subprocess.run(
+            [sys.executable, "-m", "fleetd", *cmd, "--foxglove-operator"],
+            cwd=ROOT, capture_output=True, text=True, timeout=60, env=child_env(),
+        )
+        assert res.returncode == 2, res.stdout + res.stderr
+        assert "--foxglove-operator needs --foxglove [HOST:]PORT" in res.stderr
+    assert not (tmp_path / "daemon.log").exists()

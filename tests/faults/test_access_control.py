@@ -287,7 +287,7 @@ def open_net(secrets: Path) -> Iterator[Net]:
 
 
 # ------------------------------------------------------------------------ cmd and goal attacks
-CMD_ATTACKERS = ["operator", "viewer", "localizer", "driver-r2", "driver-r3"]
+CMD_ATTACKERS = ["operator", "viewer", "localizer", "console", "driver-r2", "driver-r3"]
 """Identities that must not command robot r1 (r1's own driver is the subscriber here)."""
 GOAL_ATTACKERS = ["viewer", "localizer", "driver-r1", "driver-r2"]
 """Identities that must not put goals (the operator may; the daemon is the subscriber)."""
@@ -373,6 +373,66 @@ def test_the_same_attack_gets_through_without_access_control(open_net: Net) -> N
     goals = [i for i in a.daemon.other_than(set()) if i[0] == KEYS.goal and i[1].endswith("PUT")]
     assert len(cmds) == a.cmd_attempts
     assert len(goals) == a.goal_attempts
+
+
+# ------------------------------------------------------------------ the page's console (issue 22)
+def _page(fleet: FleetConfig, session: zenoh.Session) -> tuple[Any, Any, str]:
+    """``fleetd view``'s server in this process on ``session``, with operator alice; its URL."""
+    import threading
+
+    from fleetd.view.operators import Sessions
+    from fleetd.view.page import FleetState, make_server
+
+    state = FleetState(fleet, session)
+    server = make_server(state, "127.0.0.1", 0, sessions=Sessions({"alice": "a" * 24}))
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return state, server, f"http://127.0.0.1:{server.server_address[1]}"
+
+
+def _post(url: str, path: str, body: dict[str, Any], cookie: str | None = None) -> Any:
+    import urllib.error
+    import urllib.request
+
+    req = urllib.request.Request(url + path, data=json.dumps(body).encode(), method="POST")
+    req.add_header("Origin", url)
+    req.add_header("Content-Type", "application/json")
+    if cookie:
+        req.add_header("Cookie", cookie)
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return r.status, r.headers.get("Set-Cookie")
+    except urllib.error.HTTPError as exc:
+        return exc.code, None
+
+
+def test_the_pages_goals_pass_the_router_as_the_console_identity_only(
+    pw_net: Net, fleet: FleetConfig
+) -> None:
+    """A page on the console identity puts goals that arrive; on a viewer's, only its e-stop."""
+    daemon = pw_net.open("fleetd")
+    box, _subs = subscribe(daemon, [KEYS.goal, KEYS.resume, KEYS.confirm, KEYS.estop])
+    sent = {}
+    for who in ("viewer", "console"):
+        state, server, url = _page(fleet, pw_net.open(who))
+        try:
+            code, cookie = _post(url, "/api/login", {"token": "a" * 24})
+            assert code == 200, who
+            c = cookie.split(";")[0]
+            goal = {"x": 3.0 + len(sent), "y": -2.0, "theta_deg": 45.0}
+            for path, body in (("/api/goal", goal), ("/api/resume", {}), ("/api/confirm", {})):
+                assert _post(url, path, body, c)[0] == 200, (who, path)
+            assert _post(url, "/api/estop", {})[0] == 200, who  # the barrier: allowed for all
+            wait_for(lambda: sum(k == KEYS.estop for k, _, _ in box.items) == len(sent) + 1,
+                     TIMEOUT, what=f"{who}'s e-stop at the daemon")
+            sent[who] = K.encode(goal)
+        finally:
+            server.shutdown()
+            server.server_close()
+            state.close()
+    goals = [p for k, _, p in box.items if k == KEYS.goal]
+    assert goals == [sent["console"]], "only the console identity's goal may pass"
+    assert [k for k, _, _ in box.items].count(KEYS.resume) == 1
+    assert [k for k, _, _ in box.items].count(KEYS.confirm) == 1
 
 
 # ------------------------------------------------------------------------------- authentication
