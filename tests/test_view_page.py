@@ -64,14 +64,17 @@ def _get(url: str) -> Any:
 
 
 def _view_url(proc: Any) -> str | None:
-    m = re.search(r"serving (http://\S+)", proc.output())
+    m = re.search(r"serving (https?://\S+)", proc.output())
     return m.group(1) if m else None
 
 
 def test_page_in_headless_chromium_follows_the_fleet_and_stops_it(
     procs: Procs, write_config: Any, tmp_path: Path
 ) -> None:
-    """One .robot per robot at its pose, #stage follows the fleet, #estop puts it in STOPPED."""
+    """One .robot per robot at its pose, #stage follows the fleet, #estop puts it in STOPPED.
+
+    Without --operator-token-file the console is not there: no login, no goal control.
+    """
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium; .ci/run installs it)")
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -100,6 +103,8 @@ def test_page_in_headless_chromium_follows_the_fleet_and_stops_it(
                 page = browser.new_page(viewport={"width": 1280, "height": 800})
                 page.goto(url)
                 page.wait_for_function("document.querySelectorAll('.robot').length === 4")
+                sync_api.expect(page.locator("#console")).to_be_hidden()
+                sync_api.expect(page.locator("#login")).to_be_hidden()
                 assert sorted(page.eval_on_selector_all(
                     ".robot", "els => els.map(e => e.dataset.id)")) == IDS
                 stage = page.locator("#stage")
@@ -561,3 +566,78 @@ def test_console_in_chromium_logs_in_sends_a_clicked_goal_cancels_and_resumes(
     for who in (b"E-STOP", b"resume", b"cancel"):
         line = who + b" by operator alice (fleetd view)"
         assert line in logs, logs[-2000:]
+
+
+def test_a_page_or_foxglove_server_beyond_loopback_warns(
+    loopback: Loopback, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Issue 20.8: bound to 0.0.0.0 both warn that anyone there can e-stop and read the fleet.
+
+    The servers bind every interface for a moment; nothing but this process connects to them.
+    """
+    import logging
+
+    from fleetd.view.operators import Sessions
+
+    caplog.set_level(logging.WARNING, logger="fleetd.view")
+    cfg = load_config(SQUARE4)
+    s = loopback.client()
+    state = FleetState(cfg, s)
+    try:
+        for sessions in (None, Sessions({"alice": TOKEN})):
+            caplog.clear()
+            make_server(state, "127.0.0.1", 0, sessions=sessions).server_close()
+            assert not [r for r in caplog.records if "beyond loopback" in r.getMessage()]
+            make_server(state, "0.0.0.0", 0, sessions=sessions).server_close()
+            text = caplog.text
+            assert "fleetd view listens on 0.0.0.0" in text
+            assert "anyone who reaches that address can e-stop the fleet and read its state" in text
+            assert ("operator tokens and session cookies cross the network in clear" in text) is (
+                sessions is not None
+            )
+    finally:
+        state.close()
+        s.close()
+    pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
+    from fleetd.view.foxglove import FoxgloveSink
+
+    caplog.clear()
+    FoxgloveSink(cfg, server=("0.0.0.0", 0)).close()
+    assert "the Foxglove server listens on 0.0.0.0" in caplog.text
+    assert "the protocol has no authentication" in caplog.text
+    caplog.clear()
+    FoxgloveSink(cfg, server=("127.0.0.1", 0)).close()
+    assert "beyond loopback" not in caplog.text
+
+
+@pytest.mark.skipif(not Path("/usr/bin/openssl").exists(), reason="openssl is not installed")
+def test_fleetd_view_serves_https_with_a_secure_cookie(loopback: Loopback, tmp_path: Path,
+                                                       write_config: Any, procs: Procs) -> None:
+    """--tls-cert/--tls-key: https:// only, the session cookie marked Secure."""
+    import ssl
+
+    from tests.test_view_webserver import self_signed
+
+    cert, key = self_signed(tmp_path)
+    tokens = tmp_path / "ops.txt"
+    tokens.write_text(f"alice:{TOKEN}\n")
+    os.chmod(tokens, 0o600)
+    http_port = free_port()
+    view = procs.start("view", [
+        "-m", "fleetd", "view", "--config", str(write_config(loopback.port)), "--listen",
+        f"127.0.0.1:{http_port}", "--operator-token-file", str(tokens), "--tls-cert", str(cert),
+        "--tls-key", str(key)])
+    url = wait_for(lambda: _view_url(view) or (not view.alive() and "dead"), 30.0,
+                   what="fleetd view serving")
+    assert url == f"https://127.0.0.1:{http_port}/", view.output()
+    ctx = ssl.create_default_context(cafile=str(cert))
+    req = urllib.request.Request(url + "api/login", data=json.dumps({"token": TOKEN}).encode(),
+                                 headers={"Origin": url.rstrip("/"),
+                                          "Content-Type": "application/json"})
+    with urllib.request.urlopen(req, context=ctx, timeout=10) as r:
+        assert r.status == 200
+        assert "Secure" in [a.strip() for a in r.headers["Set-Cookie"].split(";")]
+    with pytest.raises(OSError):
+        urllib.request.urlopen(f"http://127.0.0.1:{http_port}/api/state", timeout=10).read()
+    assert view.stop() == 0, view.output()[-2000:]
+    assert "beyond loopback" not in view.output()

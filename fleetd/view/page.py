@@ -42,7 +42,7 @@ from fleetd.geometry import Circle
 from fleetd.runtime import keys as K
 from fleetd.view.actions import ActionWatch, attachment
 from fleetd.view.operators import Session, Sessions
-from fleetd.view.webserver import PAGE_CSP, BoundedServer, GuardedHandler
+from fleetd.view.webserver import PAGE_CSP, BoundedServer, GuardedHandler, exposure_warnings
 
 log = logging.getLogger("fleetd.view")
 
@@ -382,6 +382,9 @@ def make_server(
 ) -> BoundedServer:
     """The page's HTTP(S) server on ``host:port`` (port 0: a free one); serve it with serve_forever.
 
+    Beyond loopback it logs that anyone there can e-stop and read the fleet, and, with operators
+    but without TLS, that their tokens cross the network in clear.
+
     Args:
         fleet: the Zenoh side.
         host: the address to bind.
@@ -427,6 +430,9 @@ def make_server(
                            origin_hosts=origin_hosts)
     cookie = f"{COOKIE}_{server.server_address[1]}"
     console = Console(fleet, sessions, cookie=cookie, secure_cookie=tls is not None)
+    tokens = None if sessions is None else tls is not None
+    for w in exposure_warnings("fleetd view", host, server.server_address[1], tokens):
+        log.warning("%s", w)
     return server
 
 
@@ -476,7 +482,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     from fleetd.runtime.signals import ignore_signals, stop_on_signals
     from fleetd.view.foxglove import parse_hostport
     from fleetd.view.operators import load_operators
-    from fleetd.view.webserver import exposure_warnings, parse_origins, tls_context
+    from fleetd.view.webserver import parse_origins, tls_context
 
     stop = stop_on_signals()
     config = load_config(args.config)
@@ -502,9 +508,6 @@ def cmd_view(args: argparse.Namespace) -> int:
             print(f"fleetd view: cannot listen on {host}:{port}: {exc.strerror}", file=sys.stderr)
             return 1
         bound = server.server_address[1]
-        tokens = None if sessions is None else tls is not None
-        for w in exposure_warnings("fleetd view", host, bound, tokens):
-            log.warning("%s", w)
         thread = threading.Thread(target=server.serve_forever, name="fleetd-view", daemon=True)
         thread.start()
         shown = f"[{host}]" if ":" in host else host

@@ -58,12 +58,14 @@ SECURITY_HEADERS = (
 """Sent with every response: nothing cached, no sniffing, never inside another site's frame
 (a framed E-STOP or goal button could be clicked by a user who does not see it)."""
 PAGE_CSP = (
-    "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
-    "img-src 'self' data:; connect-src 'self'; frame-ancestors 'none'; base-uri 'none'; "
-    "form-action 'none'"
+    "default-src 'self'; script-src 'self' 'unsafe-inline' 'unsafe-eval'; "
+    "style-src 'self' 'unsafe-inline'; img-src 'self' data:; connect-src 'self'; "
+    "frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
 )
-"""Content-Security-Policy of the page (its script and style are inline, nothing is fetched from
-elsewhere)."""
+"""Content-Security-Policy of the page: nothing from elsewhere, never inside another site's frame.
+Its script and style are inline; ``'unsafe-eval'`` lets tools that read the page through the DOM
+contract evaluate expressions in it (Playwright's string predicates: the page's own script
+evaluates no strings, and writes fleet data as text, never as HTML)."""
 
 
 def is_loopback(host: str) -> bool:

@@ -435,6 +435,22 @@ def test_the_pages_goals_pass_the_router_as_the_console_identity_only(
     assert [k for k, _, _ in box.items].count(KEYS.confirm) == 1
 
 
+def test_a_foxglove_goal_put_by_the_daemon_reaches_the_daemon_only(pw_net: Net) -> None:
+    """A daemon's own put of a Foxglove client's goal reaches itself, and no other identity.
+
+    That is --foxglove-operator behind the secure router: the router denies the fleetd
+    identity's goal put, and the daemon's subscriber gets it in its own process.
+    """
+    daemon, op = pw_net.open("fleetd"), pw_net.open("operator")
+    own, _s1 = subscribe(daemon, [KEYS.goal, KEYS.estop])
+    other, _s2 = subscribe(op, [KEYS.goal, KEYS.estop])
+    goal = goal_payload(7.0)
+    daemon.put(KEYS.goal, goal, congestion_control=BLOCK)
+    own.wait(KEYS.goal, goal, "the daemon's own goal in its process")
+    barrier(daemon, "fleetd", [own, other])
+    assert other.other_than(set()) == [], "the daemon's goal put passed the router"
+
+
 # ------------------------------------------------------------------------------- authentication
 def _without_auth(data: dict[str, Any]) -> dict[str, Any]:
     data = json.loads(json.dumps(data))
