@@ -332,14 +332,14 @@ def test_foxglove_operator_takes_goals_and_offers_cancel_resume_confirm(
 
 @pytest.mark.slow  # 15 s; fleetd run --foxglove is tested above, MCAP records in test_record_mcap
 def test_demo_records_mcap_and_serves_foxglove(tmp_path: Path) -> None:
-    """`fleetd demo --record run.mcap --foxglove`: the daemon serves and records MCAP to ARRIVED."""
+    """`fleetd demo --record run.mcap --foxglove --foxglove-operator`: serves, records, ARRIVED."""
     ws_port, out = free_port(), tmp_path / "demo"
     rec = tmp_path / "run.mcap"
     rec.write_bytes(b"an earlier run")  # kept: the demo records to run-1.mcap
     res = subprocess.run(
         [sys.executable, "-m", "fleetd", "demo", "--goal", "4", "-2", "0", "--timeout", "90",
          "--out", str(out), "--no-plots", "--record", str(rec), "--foxglove",
-         f"127.0.0.1:{ws_port}"],
+         f"127.0.0.1:{ws_port}", "--foxglove-operator"],
         cwd=ROOT, capture_output=True, text=True, timeout=180, env=child_env(),
     )
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
@@ -348,7 +348,9 @@ def test_demo_records_mcap_and_serves_foxglove(tmp_path: Path) -> None:
     assert not back.torn and back.header["source"] == "daemon"
     assert back.ticks[-1]["stage"] in ("ARRIVED", "STOPPED")
     assert any(t["stage"] == "ARRIVED" for t in back.ticks)
-    assert f"Foxglove server on ws://127.0.0.1:{ws_port}" in (out / "daemon.log").read_text()
+    daemon_log = (out / "daemon.log").read_text()
+    assert f"Foxglove server on ws://127.0.0.1:{ws_port}" in daemon_log
+    assert "Foxglove clients may publish goals on /fleet/goal" in daemon_log  # the demo's flag
     assert "run-1.mcap" in res.stdout
 
 
@@ -363,3 +365,34 @@ def test_foxglove_operator_without_foxglove_is_bad_input(tmp_path: Path) -> None
         assert res.returncode == 2, res.stdout + res.stderr
         assert "--foxglove-operator needs --foxglove [HOST:]PORT" in res.stderr
     assert not (tmp_path / "daemon.log").exists()
+
+
+def test_the_operators_client_channels_are_bounded_and_checked() -> None:
+    """Only /fleet/goal (json, fleetd.Goal) channels are held, at most max_channels of them."""
+    from types import SimpleNamespace as NS
+
+    from fleetd.view.foxglove import FoxgloveOperator
+
+    puts: list[tuple[str, bytes, bytes]] = []
+    op = FoxgloveOperator(lambda leaf, p, a: puts.append((leaf, p, a)) or f"fleet/demo/{leaf}",
+                          max_channels=4)
+
+    def chan(cid: int, topic: str = "/fleet/goal", enc: str = "json",
+             name: str = "fleetd.Goal") -> NS:
+        return NS(id=cid, topic=topic, encoding=enc, schema_name=name)
+
+    client = NS(id=7)
+    for bad in (chan(1, topic="/goal"), chan(2, enc="protobuf"), chan(3, name="x.Goal")):
+        op.on_client_advertise(client, bad)
+        op.on_message_data(client, bad.id, b'{"x": 1, "y": 1}')
+    assert puts == [] and op.ignored == 6
+    for cid in range(10, 20):  # ten goal channels: the six oldest are dropped
+        op.on_client_advertise(client, chan(cid))
+    op.on_message_data(client, 10, b'{"x": 1, "y": 1}')
+    assert puts == []
+    op.on_message_data(client, 19, b'{"x": 1, "y": 1}')
+    assert puts == [("goal", b'{"x": 1, "y": 1}', b'{"via":"foxglove","client":7}')]
+    op.on_client_unadvertise(client, 19)
+    op.on_message_data(client, 19, b'{"x": 2, "y": 2}')
+    op.on_message_data(NS(id=8), 18, b'{"x": 2, "y": 2}')  # another client's channel id
+    assert len(puts) == 1 and op.goals == 1

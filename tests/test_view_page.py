@@ -451,6 +451,21 @@ def _click_world(page: Any, x: float, y: float, shift: bool = False) -> None:
         page.keyboard.up("Shift")
 
 
+def _drag_world(page: Any, a: tuple[float, float], b: tuple[float, float]) -> None:
+    """Press on ``#map`` at world ``a``, move to ``b``, release (a drag sets the heading)."""
+    pts = page.evaluate(
+        """(pts) => { const m = document.getElementById("map"), ctm = m.getScreenCTM();
+             return pts.map(([x, y]) => {
+               const p = m.createSVGPoint(); p.x = x; p.y = -y;
+               const s = p.matrixTransform(ctm); return [s.x, s.y]; }); }""",
+        [list(a), list(b)],
+    )
+    page.mouse.move(*pts[0])
+    page.mouse.down()
+    page.mouse.move(*pts[1], steps=5)
+    page.mouse.up()
+
+
 def _mcap_log(path: Path) -> list[bytes]:
     """The raw ``/fleet/log`` messages of an MCAP record (foxglove.Log, protobuf)."""
     from mcap.reader import make_reader
@@ -464,8 +479,9 @@ def test_console_in_chromium_logs_in_sends_a_clicked_goal_cancels_and_resumes(
 ) -> None:
     """Wrong token refused; click + heading + send: the daemon's goal, the fleet moves, #plan.
 
-    Then E-STOP, #resume leaves STOPPED, #cancel-goal cancels; every action is in the view's log
-    and in the daemon's /fleet/log (MCAP) with the operator's name.
+    A goal on an obstacle shows the daemon's reason; a drag sets the heading. Then E-STOP,
+    #resume leaves STOPPED, #cancel-goal cancels; every action is in the view's log and in the
+    daemon's /fleet/log (MCAP) with the operator's name.
     """
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium; .ci/run installs it)")
@@ -509,9 +525,17 @@ def test_console_in_chromium_logs_in_sends_a_clicked_goal_cancels_and_resumes(
                 page.fill("#token", TOKEN)
                 page.press("#token", "Enter")
                 expect(page.locator("#operator")).to_have_text("alice", timeout=10_000)
-                # a waypoint, then the goal by shift-click, a heading, send
                 page.wait_for_function("document.querySelectorAll('.robot').length === 4")
-                _click_world(page, *WAYPOINT)
+                # a goal on an obstacle: the daemon's reason shows in #goal-result
+                _click_world(page, 7.0, 0.9)
+                page.click("#send-goal")
+                expect(page.locator("#goal-result")).to_contain_text("rejected: goal (7, 0.9)",
+                                                                     timeout=20_000)
+                expect(page.locator("#goal-result")).to_contain_text("safety.team")
+                # a waypoint placed by a drag (north-east: heading 45), then the goal by
+                # shift-click, the heading typed in, send
+                _drag_world(page, WAYPOINT, (WAYPOINT[0] + 1.0, WAYPOINT[1] + 1.0))
+                expect(page.locator("#goal-heading")).to_have_value("45")
                 _click_world(page, CONSOLE_GOAL[0], CONSOLE_GOAL[1], shift=True)
                 page.fill("#goal-heading", str(CONSOLE_GOAL[2]))
                 expect(page.locator("#draft-text")).to_contain_text("1 waypoint")

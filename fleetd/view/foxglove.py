@@ -380,6 +380,12 @@ class FoxgloveSink:
         self.port = int(self.server.port)
         for w in exposure_warnings("the Foxglove server", host, self.port, None):
             log.warning("%s (the protocol has no authentication)", w)
+        if self.operator is not None:
+            log.warning(
+                "Foxglove clients may publish goals on %s and call cancel, resume and confirm "
+                "(--foxglove-operator): anyone who reaches ws://%s:%d may move the fleet",
+                C.GOAL, host, self.port,
+            )
         log.info(
             "Foxglove server on ws://%s:%d (open it in Foxglove or Lichtblick; layout "
             "config/foxglove/fleetd-layout.json)",
