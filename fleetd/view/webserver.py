@@ -277,8 +277,8 @@ class BoundedServer(ThreadingHTTPServer):
                 late = [s for t0, s in self._open.values() if now - t0 > self.deadline_s]
             for s in late:
                 self.deadline_closed += 1
-                try:
-                    s.shutdown(socket.SHUT_RDWR)  # the thread's read or write fails at once
+                try:  # the thread's read or write fails at once (a TLS socket's state untouched)
+                    socket.socket.shutdown(s, socket.SHUT_RDWR)
                 except OSError:
                     pass
 
