@@ -535,7 +535,9 @@ def test_console_in_chromium_logs_in_sends_a_clicked_goal_cancels_and_resumes(
                 # a waypoint placed by a drag (north-east: heading 45), then the goal by
                 # shift-click, the heading typed in, send
                 _drag_world(page, WAYPOINT, (WAYPOINT[0] + 1.0, WAYPOINT[1] + 1.0))
-                expect(page.locator("#goal-heading")).to_have_value("45")
+                expect(page.locator("#goal-heading")).not_to_have_value("0")
+                dragged = float(page.input_value("#goal-heading"))
+                assert abs(dragged - 45.0) <= 3.0, dragged  # whole pixels: about a degree
                 _click_world(page, CONSOLE_GOAL[0], CONSOLE_GOAL[1], shift=True)
                 page.fill("#goal-heading", str(CONSOLE_GOAL[2]))
                 expect(page.locator("#draft-text")).to_contain_text("1 waypoint")
