@@ -566,5 +566,7 @@ class IndependentDrive:
             if changed or due:
                 self._send(pdo.cob_id, payload)
                 self._tpdo_sw[pdo.cob_id] = sw
-                if pdo.event_ms > 0:
-                    self._tpdo_due[pdo.cob_id] = now + pdo.event_ms / 1000.0
+                if pdo.event_ms > 0:  # a hardware timer: no drift from this loop's 2 ms tick
+                    period = pdo.event_ms / 1000.0
+                    due_at = self._tpdo_due.get(pdo.cob_id, now)
+                    self._tpdo_due[pdo.cob_id] = max(due_at + period, now)

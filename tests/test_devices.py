@@ -17,6 +17,7 @@ import can.interfaces.virtual
 import canopen
 import pytest
 import serial
+from canopen.sdo import SdoAbortedError
 
 from drivers.backends import horizon as hz
 from drivers.devices import cia402_od as od402
@@ -456,6 +457,103 @@ def test_object_dictionary_has_the_402_objects() -> None:
     assert obj[0x1400][1].default == 0x203
     assert obj[0x1A00][1].default == (0x6041 << 16) | 16
     assert obj[0x1802][1].default & od402.PDO_DISABLED
+
+
+def test_drive_answers_node_guarding_with_state_and_toggle_and_guards_its_life(
+    drive: tuple[Cia402Drive, Master],
+) -> None:
+    """RTRs (0x1017 = 0) get state + alternating toggle; no RTR for the life time: a trip."""
+    d, m = drive
+    m.node.sdo[od402.HEARTBEAT_TIME].raw = 0
+    time.sleep(0.15)
+    n0 = len(m.messages(0x700))
+    for _ in range(4):
+        m.net.send_message(0x705, b"", remote=True)
+        time.sleep(0.02)
+    replies = m.messages(0x700)[n0:]
+    assert replies == [b"\x7f", b"\xff", b"\x7f", b"\xff"]  # PRE-OPERATIONAL, toggle 0, 1, ...
+    m.node.sdo[od402.GUARD_TIME].raw = 50
+    m.node.sdo[od402.LIFE_TIME_FACTOR].raw = 3
+    m.node.sdo[od402.ABORT_CONNECTION].raw = 1
+    enable(m)
+    deadline = time.monotonic() + 0.5
+    while time.monotonic() < deadline:  # guarded every 50 ms: no trip
+        m.net.send_message(0x705, b"", remote=True)
+        time.sleep(0.05)
+    assert d.trips == [] and d.state == State.OPERATION_ENABLED
+    assert wait_until(lambda: d.trips, 2.0)
+    assert d.host_signal_t is not None  # the last RTR, on the drive's clock
+    assert 0.15 <= d.trips[0] - d.host_signal_t <= 0.15 + 0.25  # life time 150 ms (generous)
+    assert d.state == State.FAULT and d.counters["watchdog_trips"] == 1
+
+
+def test_drive_with_a_heartbeat_producer_does_not_answer_guarding(
+    drive: tuple[Cia402Drive, Master],
+) -> None:
+    """CiA 301: with 0x1017 != 0 the drive produces heartbeats and ignores guarding RTRs."""
+    d, m = drive
+    time.sleep(0.05)
+    for _ in range(3):
+        m.net.send_message(0x705, b"", remote=True)
+        time.sleep(0.02)
+    assert d.counters["guard_replies"] == 0
+
+
+def test_drive_tpdo_waits_for_its_inhibit_time(drive: tuple[Cia402Drive, Master]) -> None:
+    """Event timer 10 ms, inhibit 30 ms (300 x 100 us): TPDO1 comes every ~30 ms, not 10."""
+    d, m = drive
+    m.node.sdo[0x1800][1].raw = 0x80000185
+    m.node.sdo[0x1800][3].raw = 300
+    m.node.sdo[0x1800][1].raw = 0x185
+    enable(m)
+    time.sleep(0.1)
+    n0 = len(d.tpdo_times.get(0x185, ()))
+    time.sleep(0.6)
+    times = list(d.tpdo_times[0x185])[n0:]
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert gaps and min(gaps) >= 0.030 - 1e-3
+    assert 12 <= len(times) <= 21  # ~20 at 30 ms (loaded machine: fewer)
+
+
+def test_drive_refuses_what_its_dictionary_lacks_or_forbids(request: pytest.FixtureRequest) -> None:
+    """An EDS without 0x1800:05, with limits: aborts as firmware (absent, range, read-only).
+
+    PDO changes follow CiA 301: a COB-ID, inhibit time or mapping only while not valid.
+    """
+    channel = f"test-devices-{request.node.name}"
+    obj = od402.make_od(6)
+    del obj[0x1800].subindices[5]
+    obj[0x607F].min, obj[0x607F].max = 0, 25_000
+    master = Master(channel, 6)
+    with Cia402Drive(channel, 6, dictionary=obj) as d:
+        sdo = master.node.sdo
+
+        def abort(index: int, sub: int, value: int | None = None, fmt: str = "<I") -> int:
+            with pytest.raises(SdoAbortedError) as err:
+                if value is None:
+                    sdo.upload(index, sub)
+                else:
+                    sdo.download(index, sub, struct.pack(fmt, value))
+            return int(err.value.code)
+
+        assert abort(0x1800, 5) == 0x06090011  # sub-index does not exist
+        assert abort(0x2345, 0) == 0x06020000  # object does not exist
+        assert abort(0x607F, 0, 25_001) == 0x06090031  # value too high
+        sdo.download(0x607F, 0, struct.pack("<I", 25_000))
+        assert abort(0x1000, 0, 1) == 0x06010002  # read-only
+        assert abort(0x1800, 1, 0x187) == 0x06090030  # a new COB-ID while valid
+        assert abort(0x1800, 3, 50, "<H") == 0x06090030  # the inhibit time while valid
+        assert abort(0x1A00, 0, 0, "<B") == 0x08000022  # the mapping of a valid PDO
+        sdo.download(0x1800, 1, struct.pack("<I", 0x80000186))  # not valid: allowed now
+        assert abort(0x1A00, 1, 0x60410010) == 0x08000022  # an entry while the count is not 0
+        sdo.download(0x1A00, 0, b"\x00")
+        sdo.download(0x1A00, 1, struct.pack("<I", 0x607F0020))
+        assert abort(0x1A00, 0, 1, "<B") == 0x06040041  # 0x607F is not mappable
+        sdo.download(0x1A00, 1, struct.pack("<I", 0x60410010))
+        sdo.download(0x1A00, 0, b"\x01")
+        assert d.value(0x1A00, 0) == 1
+        assert [a[:3] for a in d.sdo_aborts][:2] == [("read", 0x1800, 5), ("read", 0x2345, 0)]
+    master.close()
 
 
 @pytest.mark.parametrize(

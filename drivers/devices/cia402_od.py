@@ -8,6 +8,8 @@ index  sub  name                           type  notes
 ====== ==== ============================== ===== ==================================
 0x1000 0    Device type                    u32   0x00020192 (CiA 402, servo drive)
 0x1001 0    Error register                 u8
+0x100C 0    Guard time                     u16   [ms]; node guarding (0 = off)
+0x100D 0    Life time factor               u8    life time = guard time x factor
 0x1016 0    Consumer heartbeat time: count u8    1
 0x1016 1    Consumer heartbeat time 1      u32   (node id << 16) | time [ms]; 0 = off
 0x1017 0    Producer heartbeat time        u16   [ms]
@@ -51,12 +53,21 @@ VELOCITY_ACTUAL = 0x606C
 TARGET_VELOCITY = 0x60FF
 ERROR_CODE = 0x603F
 ERROR_REGISTER = 0x1001
+SYNC_COB_ID = 0x1005
+GUARD_TIME = 0x100C
+LIFE_TIME_FACTOR = 0x100D
 HEARTBEAT_TIME = 0x1017
 CONSUMER_HEARTBEAT = 0x1016
 ABORT_CONNECTION = 0x6007
+QUICK_STOP_OPTION = 0x605A
 MAX_PROFILE_VELOCITY = 0x607F
+SUPPORTED_DRIVE_MODES = 0x6502
+RPDO_COM, RPDO_MAP, TPDO_COM, TPDO_MAP = 0x1400, 0x1600, 0x1800, 0x1A00
+"""First communication / mapping parameter index of the RPDOs and TPDOs (CiA 301)."""
 ABORT_QUICK_STOP = 3
 """0x6007 value: quick stop on a connection (heartbeat) loss."""
+ABORT_REACTIONS = {1: "fault", 2: "disable voltage", 3: "quick stop"}
+"""0x6007 values that stop the motor, and what each does (CiA 402); 0 is "no action"."""
 EMCY_HEARTBEAT = 0x8130
 """EMCY code of a life guard / heartbeat consumer timeout (CiA 301)."""
 PROFILE_VELOCITY_MODE = 3
@@ -79,6 +90,8 @@ SW_FAULT = 0x0008
 
 PDO_DISABLED = 0x80000000
 """COB-ID bit 31: the PDO is not valid."""
+PDO_NO_RTR = 0x40000000
+"""COB-ID bit 30: no RTR allowed on this PDO (kept as the drive has it)."""
 DEVICE_TYPE_402 = 0x00020192
 
 
@@ -188,6 +201,8 @@ def make_od(node_id: int) -> od.ObjectDictionary:
     obj.node_id = node_id
     obj.add_object(_var("Device type", 0x1000, 0, od.UNSIGNED32, "ro", DEVICE_TYPE_402))
     obj.add_object(_var("Error register", ERROR_REGISTER, 0, od.UNSIGNED8, "ro", 0, True))
+    obj.add_object(_var("Guard time", GUARD_TIME, 0, od.UNSIGNED16, "rw", 0))
+    obj.add_object(_var("Life time factor", LIFE_TIME_FACTOR, 0, od.UNSIGNED8, "rw", 0))
     obj.add_object(_var("Producer heartbeat time", HEARTBEAT_TIME, 0, od.UNSIGNED16, "rw", 100))
     consumer = ODRecord("Consumer heartbeat time", CONSUMER_HEARTBEAT)
     consumer.add_member(
@@ -241,3 +256,99 @@ def make_od(node_id: int) -> od.ObjectDictionary:
         )
     )
     return obj
+
+
+_NAMES = {
+    0x1000: "device type",
+    0x1001: "error register",
+    SYNC_COB_ID: "COB-ID SYNC",
+    GUARD_TIME: "guard time",
+    LIFE_TIME_FACTOR: "life time factor",
+    HEARTBEAT_TIME: "producer heartbeat time",
+    ERROR_CODE: "error code",
+    CONTROLWORD: "controlword",
+    STATUSWORD: "statusword",
+    ABORT_CONNECTION: "abort connection option code",
+    QUICK_STOP_OPTION: "quick stop option code",
+    MODES_OF_OPERATION: "modes of operation",
+    MODES_DISPLAY: "modes of operation display",
+    POSITION_ACTUAL: "position actual value",
+    VELOCITY_ACTUAL: "velocity actual value",
+    MAX_PROFILE_VELOCITY: "max profile velocity",
+    TARGET_VELOCITY: "target velocity",
+    SUPPORTED_DRIVE_MODES: "supported drive modes",
+}
+_PDO_COM_SUBS = {
+    0: "highest sub-index",
+    1: "COB-ID",
+    2: "transmission type",
+    3: "inhibit time",
+    5: "event timer",
+    6: "SYNC start value",
+}
+
+
+def pdo_name(com_index: int) -> str:
+    """``RPDO1`` for 0x1400 / 0x1600, ``TPDO2`` for 0x1801 / 0x1A01, ..."""
+    if RPDO_MAP <= com_index < RPDO_MAP + 0x200 or TPDO_MAP <= com_index < TPDO_MAP + 0x200:
+        com_index -= 0x200  # a mapping record: its communication record's number
+    kind = "R" if com_index < TPDO_COM else "T"
+    return f"{kind}PDO{com_index - (RPDO_COM if kind == 'R' else TPDO_COM) + 1}"
+
+
+def object_name(index: int, subindex: int = 0) -> str:
+    """What an object is, in words (``TPDO1 event timer``); "" for one this module does not know."""
+    if index in _NAMES and subindex == 0:
+        return _NAMES[index]
+    if index == CONSUMER_HEARTBEAT:
+        return (
+            "consumer heartbeat entries" if subindex == 0 else f"consumer heartbeat time {subindex}"
+        )
+    if RPDO_COM <= index < RPDO_COM + 0x200 or TPDO_COM <= index < TPDO_COM + 0x200:
+        return f"{pdo_name(index)} {_PDO_COM_SUBS.get(subindex, f'sub-index {subindex}')}"
+    if RPDO_MAP <= index < RPDO_MAP + 0x200 or TPDO_MAP <= index < TPDO_MAP + 0x200:
+        what = "number of mapped objects" if subindex == 0 else f"mapping entry {subindex}"
+        return f"{pdo_name(index)} {what}"
+    return ""
+
+
+ABORT_TEXTS = {
+    0x05030000: "toggle bit not alternated",
+    0x05040000: "SDO protocol timed out",
+    0x05040001: "command specifier not valid or unknown",
+    0x05040005: "out of memory",
+    0x06010000: "unsupported access to an object",
+    0x06010001: "attempt to read a write-only object",
+    0x06010002: "attempt to write a read-only object",
+    0x06020000: "object does not exist",
+    0x06040041: "object cannot be mapped to the PDO",
+    0x06040042: "the mapped objects would exceed the PDO length",
+    0x06040043: "general parameter incompatibility",
+    0x06040047: "general internal incompatibility in the device",
+    0x06060000: "access failed due to a hardware error",
+    0x06070010: "data type does not match (length of the value)",
+    0x06070012: "data type does not match (value too long)",
+    0x06070013: "data type does not match (value too short)",
+    0x06090011: "sub-index does not exist",
+    0x06090030: "invalid value",
+    0x06090031: "value too high",
+    0x06090032: "value too low",
+    0x06090036: "maximum value is less than minimum value",
+    0x060A0023: "resource not available",
+    0x08000000: "general error",
+    0x08000020: "data cannot be transferred or stored",
+    0x08000021: "data cannot be transferred or stored (local control)",
+    0x08000022: "data cannot be transferred or stored in the present device state",
+    0x08000023: "no object dictionary",
+    0x08000024: "no data available",
+}
+"""SDO abort codes (CiA 301) and what each says."""
+ABSENT_CODES = (0x06020000, 0x06090011)
+"""Abort codes that say the object (or sub-index) does not exist."""
+RANGE_CODES = (0x06090030, 0x06090031, 0x06090032)
+"""Abort codes that refuse the value written."""
+
+
+def abort_text(code: int) -> str:
+    """The words of an SDO abort code (``sub-index does not exist``), with the code if unknown."""
+    return ABORT_TEXTS.get(code, f"abort code 0x{code:08X}")

@@ -1,33 +1,52 @@
 """A simulated CiA 402 motor drive: a :class:`canopen.LocalNode` on a python-can bus.
 
-One :class:`Cia402Drive` is one wheel's drive, with the object dictionary of
-:mod:`.cia402_od`. It runs in the calling process (python-can's ``virtual`` interface connects
-buses of one process by channel name), on its own :class:`canopen.Network`, and implements:
+One :class:`Cia402Drive` is one wheel's drive. Its object dictionary is the project's
+(:func:`.cia402_od.make_od`, the default) or any drive's EDS / DCF (``dictionary=``): its SDO
+server answers from that dictionary only, so an object or sub-index the drive lacks is aborted
+(0x06020000 / 0x06090011) as its firmware would, a value outside the EDS's ``LowLimit`` /
+``HighLimit`` is refused (0x06090032 / 0x06090031), a read-only object is refused (0x06010002).
+It runs in the calling process (python-can's ``virtual`` interface connects buses of one
+process by channel name), on its own :class:`canopen.Network`, and implements:
 
 - **NMT**: boot-up message, PRE-OPERATIONAL, start / stop / reset commands; heartbeat producer
   at the period of 0x1017 [ms] (written by SDO); PDOs only in OPERATIONAL.
-- **SDO server** (canopen's) for every object.
+- **SDO server** (canopen's) for every object of the dictionary.
 - **PDOs** from the communication and mapping parameters in its dictionary (0x1400-0x1BFF,
-  predefined COB-IDs ``0x200/0x300/0x400/0x500 + id`` for RPDOs): RPDOs of transmission type
-  254/255 apply at once, synchronous ones at the next SYNC; TPDOs of type 1-240 go out every
-  n-th SYNC, asynchronous ones (254/255) on their event timer [ms] and when the statusword
-  changes.
+  predefined COB-IDs ``0x200/0x300/0x400/0x500 + id`` for RPDOs), with the CiA 301 rules for
+  changing them: a COB-ID or inhibit time only while the PDO is not valid (COB-ID bit 31), a
+  mapping only while the PDO is not valid and its sub-index 0 is 0, only mappable objects within
+  64 bits. RPDOs of transmission type 254/255 apply at once, synchronous ones at the next SYNC;
+  TPDOs of type 1-240 go out every n-th SYNC, asynchronous ones (254/255) on their event timer
+  (sub-index 5, where the dictionary has one) and when a mapped statusword changes, never
+  sooner than their inhibit time (sub-index 3, [100 us]) after the previous one.
 - **The 402 state machine** on controlword writes (SDO or RPDO): SWITCH ON DISABLED -> 0x06 ->
   READY TO SWITCH ON -> 0x07 -> SWITCHED ON -> 0x0F -> OPERATION ENABLED, 0x02 quick stop, 0x00
   disable voltage, a rising edge of bit 7 resets a fault.
-- **Host watchdog** (CiA 301 consumer heartbeat): once 0x1016:01 = ``(node << 16) | ms`` is
-  set and a first heartbeat of that node has arrived, a gap longer than ``ms`` sends EMCY
-  0x8130 and applies 0x6007 (0 none, 1 FAULT, 2 disable voltage, 3 quick stop, the default of
-  the backend); monitoring starts again with the next heartbeat. ``watchdog_trips`` counts.
+- **Host watchdog**, both CiA 301 kinds. Consumer heartbeat: once an entry of 0x1016 is
+  ``(node << 16) | ms`` and a first heartbeat of that node has arrived, a gap longer than ``ms``
+  is a heartbeat event. Node guarding (only while 0x1017 = 0, as CiA 301 has it): every remote
+  frame on ``0x700 + id`` is answered with the NMT state and a toggle bit (0 first after a boot,
+  then alternating); once 0x100C guard time [ms] x 0x100D life time factor is non-zero and a
+  first remote frame has arrived, a gap longer than that life time is a life guarding event.
+  Either event sends EMCY 0x8130 and applies 0x6007 (0 none, 1 FAULT, 2 disable voltage, 3 quick
+  stop); a dictionary without 0x6007 reacts with ``no_abort_option`` (default 1, FAULT: what the
+  firmware of such a drive does is its own). Monitoring starts again with the next frame.
+  ``watchdog_trips`` counts, :attr:`Cia402Drive.trips` has the times.
 - **Motion**: only in OPERATION ENABLED with 0x6060 = 3 (profile velocity) does the velocity
-  actual (0x606C) follow the target velocity (0x60FF, bounded by 0x607F), with first-order
-  dynamics (``tau`` [s]); otherwise it decays to 0. Position actual (0x6064) [counts] integrates
-  ``velocity / velocity_units_per_count``.
+  actual (0x606C) follow the target velocity (0x60FF, bounded by 0x607F where the dictionary
+  has it), with first-order dynamics (``tau`` [s]); otherwise it decays to 0. Position actual
+  (0x6064) [counts] integrates ``velocity / velocity_units_per_count``.
 
 Faults to inject: :meth:`Cia402Drive.inject_fault` (statusword fault bit, EMCY, error code; a
 ``persistent`` fault survives a fault reset until :meth:`clear_fault_condition`),
-:meth:`set_heartbeat` (heartbeat loss) and :meth:`set_silent` (the drive sends nothing: no
-heartbeat, no SDO answers, no PDOs, no EMCY).
+:meth:`set_heartbeat` (heartbeat and guarding replies lost), :meth:`set_silent` (the drive sends
+nothing: no heartbeat, no SDO answers, no guarding replies, no PDOs, no EMCY),
+:meth:`mute_tpdos` (its TPDOs stop, the rest goes on), :meth:`repeat_guard_toggle` (a guarding
+reply with the toggle bit unchanged). :attr:`sdo_aborts` records every transfer it refused.
+
+Everything is time-stamped on the drive's ``time.monotonic()``: :attr:`history` (402 states),
+:attr:`host_signal_t` (the host's last heartbeat or guarding frame), :attr:`trips`,
+:attr:`stopped_t`, :attr:`tpdo_times` (each TPDO's transmissions).
 """
 
 from __future__ import annotations
@@ -40,7 +59,10 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+import can
 import canopen
+from canopen import objectdictionary as cod
+from canopen.objectdictionary import ODVariable
 from canopen.sdo import SdoAbortedError
 
 from drivers.devices import cia402_od as od402
@@ -48,6 +70,7 @@ from drivers.devices.cia402_od import State
 
 NOTIFIER_CYCLE_S = 0.05
 """Wake-up period of the receive thread, which bounds how long ``stop()`` takes [s]."""
+_NMT_CODES = {"INITIALISING": 0, "STOPPED": 4, "OPERATIONAL": 5, "PRE-OPERATIONAL": 127}
 
 
 def _wrap32(counts: float) -> int:
@@ -57,14 +80,28 @@ def _wrap32(counts: float) -> int:
 
 @dataclass
 class _Pdo:
-    """A parsed PDO: COB-ID, transmission type, event timer [ms], mapping [(index, sub, bits)]."""
+    """A parsed PDO: COB-ID, transmission type, inhibit [s], event timer [ms], mapping."""
 
     cob_id: int
     enabled: bool
     trans_type: int
     event_timer: int
+    inhibit_s: float = 0.0
     mapping: list[tuple[int, int, int]] = field(default_factory=list)
     next_due: float = 0.0
+    last_tx: float = -math.inf
+    pending: bool = False
+
+
+class _RemoteFrames(can.Listener):
+    """Hands the remote frames that canopen's listener drops to the drive (node guarding)."""
+
+    def __init__(self, on_remote: Any) -> None:
+        self._on_remote = on_remote
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_remote_frame:
+            self._on_remote(msg.arbitration_id)
 
 
 class Cia402Drive:
@@ -78,6 +115,10 @@ class Cia402Drive:
         velocity_units_per_count: drive velocity unit per count/s [-] (position integration).
         rate_hz: simulation step rate [Hz].
         start_position: initial position actual [counts].
+        dictionary: the drive's object dictionary, or the path of its EDS / DCF; None = the
+            project's (:func:`.cia402_od.make_od`).
+        no_abort_option: the reaction to a watchdog event of a dictionary without 0x6007 (the
+            0x6007 values: 1 fault, 2 disable voltage, 3 quick stop, 0 none).
     """
 
     def __init__(
@@ -90,6 +131,8 @@ class Cia402Drive:
         velocity_units_per_count: float = 1.0,
         rate_hz: float = 200.0,
         start_position: int = 0,
+        dictionary: cod.ObjectDictionary | str | None = None,
+        no_abort_option: int = 1,
     ) -> None:
         if not 1 <= node_id <= 127:
             raise ValueError(f"node id must be in [1, 127], got {node_id}")
@@ -101,6 +144,12 @@ class Cia402Drive:
         self.tau = tau
         self.vupc = velocity_units_per_count
         self.dt = 1.0 / rate_hz
+        if dictionary is None:
+            dictionary = od402.make_od(node_id)
+        elif isinstance(dictionary, str):
+            dictionary = cod.import_od(dictionary, node_id)
+        self.dictionary: cod.ObjectDictionary = dictionary
+        self.no_abort_option = no_abort_option
         self._lock = threading.RLock()
         self._state = State.SWITCH_ON_DISABLED
         self._controlword = 0
@@ -124,8 +173,26 @@ class Cia402Drive:
             "sync": 0,
             "emcy": 0,
             "watchdog_trips": 0,
+            "guard_replies": 0,
         }
-        self._host_hb_t: float | None = None  # last heartbeat of the watched node [s]
+        self.history: list[tuple[float, State]] = []
+        """(time [s], 402 state entered), on the drive's clock."""
+        self.trips: list[float] = []
+        """Times of the watchdog events (heartbeat or life guarding) [s]."""
+        self.host_signal_t: float | None = None
+        """When the host's last heartbeat or guarding frame arrived [s]."""
+        self.stopped_t: float | None = None
+        """When the velocity actual last reached 0 after a trip [s]."""
+        self.tpdo_times: dict[int, deque[float]] = {}
+        """Transmission times of each TPDO (by COB-ID) [s]."""
+        self.sdo_aborts: list[tuple[str, int, int, int]] = []
+        """SDO transfers the drive aborted: ``("read" | "write", index, sub-index, code)``."""
+        self._sdo_request: tuple[str, int, int] = ("read", 0, 0)
+        self._tpdos_muted = False
+        self._watch: tuple[dict[int, float], float] | None = None  # consumers, life time
+        self._hb_seen: dict[int, float] = {}  # watched node -> its last heartbeat [s]
+        self._rtr_t: float | None = None  # the last guarding RTR, None = not guarding [s]
+        self._toggle = 0
         self.network: canopen.Network | None = None
         self.node: canopen.LocalNode | None = None
         self._thread: threading.Thread | None = None
@@ -139,7 +206,7 @@ class Cia402Drive:
         net = canopen.Network()
         net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
         net.connect(interface=self.interface, channel=self.channel, receive_own_messages=False)
-        node = canopen.LocalNode(self.node_id, od402.make_od(self.node_id))
+        node = canopen.LocalNode(self.node_id, self.dictionary)
         net.add_node(node)
         # Gate the SDO server and NMT slave so that a silent drive answers nothing.
         net.unsubscribe(node.sdo.rx_cobid, node.sdo.on_request)
@@ -152,7 +219,16 @@ class Cia402Drive:
         for other in range(1, 128):
             if other != self.node_id:
                 net.subscribe(0x700 + other, self._on_heartbeat)
+        assert net.notifier is not None
+        net.notifier.add_listener(_RemoteFrames(self._on_remote))
         node.add_write_callback(self._on_write)
+        send_abort = node.sdo.abort
+
+        def abort(abort_code: int = 0x08000000) -> None:
+            self.sdo_aborts.append((*self._sdo_request, abort_code))
+            send_abort(abort_code)
+
+        node.sdo.abort = abort  # type: ignore[method-assign]  # record what firmware refuses
         self.network, self.node = net, node
         self._boot()
         self._stop.clear()
@@ -194,12 +270,26 @@ class Cia402Drive:
         assert self.node is not None
         return self.node.nmt.state
 
+    def has(self, index: int, subindex: int = 0) -> bool:
+        """The drive's dictionary has ``index:subindex``."""
+        if index not in self.dictionary:
+            return False
+        obj = self.dictionary[index]
+        if isinstance(obj, ODVariable):
+            return subindex == 0
+        return subindex in obj.subindices
+
     def value(self, index: int, subindex: int = 0) -> int:
         """Return an object's current value from the drive's dictionary."""
         assert self.node is not None
-        obj = self.node.object_dictionary.get_variable(index, subindex)
-        assert obj is not None
+        obj = self.dictionary.get_variable(index, subindex)
+        assert obj is not None, f"0x{index:04X}:{subindex:02X} is not in the dictionary"
         return int(obj.decode_raw(self.node.get_data(index, subindex)))
+
+    def states(self) -> list[State]:
+        """The 402 states entered, in order."""
+        with self._lock:
+            return [s for _, s in self.history]
 
     @property
     def target_velocity(self) -> int:
@@ -235,7 +325,7 @@ class Cia402Drive:
             self._fault_persistent = False
 
     def set_heartbeat(self, enabled: bool) -> None:
-        """Stop (False) or restart (True) the heartbeat producer."""
+        """Stop (False) or restart (True) the heartbeat producer and the guarding replies."""
         with self._lock:
             self._heartbeat = enabled
             self._apply_heartbeat()
@@ -246,18 +336,51 @@ class Cia402Drive:
             self._silent = silent
             self._apply_heartbeat()
 
+    def mute_tpdos(self, muted: bool) -> None:
+        """Stop (True) or resume (False) every TPDO; heartbeat, SDO and guarding go on."""
+        with self._lock:
+            self._tpdos_muted = muted
+
+    def repeat_guard_toggle(self) -> None:
+        """The next guarding reply repeats the last one's toggle bit (as if the host lost one)."""
+        with self._lock:
+            self._toggle ^= 1
+
     # --- internals ----------------------------------------------------------------------------
     def _store(self, index: int, value: int, subindex: int = 0) -> None:
+        """Set an object the drive itself updates (absent from its dictionary: nothing)."""
         assert self.node is not None
-        obj = self.node.object_dictionary.get_variable(index, subindex)
+        if not self.has(index, subindex):
+            return
+        obj = self.dictionary.get_variable(index, subindex)
         assert obj is not None
         self.node.data_store.setdefault(index, {})[subindex] = obj.encode_raw(value)
+
+    def _value_or(self, index: int, default: int, subindex: int = 0) -> int:
+        return self.value(index, subindex) if self.has(index, subindex) else default
+
+    def _prefill(self) -> None:
+        """Give each integer object without a default 0 (or its LowLimit), as firmware has one."""
+        assert self.node is not None
+        for index in self.dictionary:
+            obj = self.dictionary[index]
+            members = [obj] if isinstance(obj, ODVariable) else list(obj.subindices.values())
+            for var in members:
+                if var.default is None and var.value is None and var.data_type in cod.INTEGER_TYPES:
+                    value = max(0, int(var.min)) if var.min is not None else 0
+                    self.node.data_store.setdefault(index, {}).setdefault(
+                        var.subindex, var.encode_raw(value)
+                    )
 
     def _boot(self) -> None:
         assert self.node is not None and self.network is not None
         with self._lock:
+            self._prefill()
+            self._watch = None
             self._set_state(State.SWITCH_ON_DISABLED)
-            self._host_hb_t = None
+            self._hb_seen.clear()
+            self._rtr_t = None
+            self._toggle = 0
             self._store(od402.POSITION_ACTUAL, _wrap32(self._position))
             self.node.nmt.stop_heartbeat()
             self.node.nmt.state = "RESET"  # INITIALISING: sends the boot-up message
@@ -267,14 +390,15 @@ class Cia402Drive:
 
     def _apply_heartbeat(self) -> None:
         assert self.node is not None
-        if self._silent or not self._heartbeat:
+        if self._silent or not self._heartbeat or not self.has(od402.HEARTBEAT_TIME):
             self.node.nmt.stop_heartbeat()
         else:
             self.node.nmt.start_heartbeat(self.value(od402.HEARTBEAT_TIME))
 
     def _set_state(self, state: State) -> None:
-        if state != self._state:
+        if state != self._state or not self.history:
             self._state_changed = True
+            self.history.append((time.monotonic(), state))
         self._state = state
         self._store(od402.STATUSWORD, od402.STATUSWORD_OF[state])
 
@@ -293,30 +417,94 @@ class Cia402Drive:
     def _on_sdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self._silent or self.node is None:
             return
+        if len(data) >= 4 and data[0] & 0xE0 in (0x20, 0x40):  # initiate download / upload
+            index, sub = struct.unpack_from("<HB", data, 1)
+            self._sdo_request = ("write" if data[0] & 0xE0 == 0x20 else "read", index, sub)
         self.node.sdo.on_request(can_id, data, timestamp)
+        if self._sdo_request[0] == "write":  # stored now: what the steps cache is read again
+            with self._lock:
+                self._watch = None
+                if 0x1400 <= self._sdo_request[1] < 0x1C00:
+                    self._pdo_dirty = True
 
-    def _consumer(self) -> tuple[int, float]:
-        """The watched node id and its heartbeat timeout [s] (0, 0 when off)."""
-        entry = self.value(od402.CONSUMER_HEARTBEAT, 1)
-        node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
-        return (node, ms / 1000.0) if node and ms else (0, 0.0)
+    # --- the watchdog of the host ---------------------------------------------------------------
+    def _watch_params(self) -> tuple[dict[int, float], float]:
+        """``(_consumers(), _life_time())``, read again after a write to 0x100C / 0x100D / 0x1016."""
+        if self._watch is None:
+            self._watch = (self._consumers(), self._life_time())
+        return self._watch
+
+    def _consumers(self) -> dict[int, float]:
+        """The watched node ids and their heartbeat timeouts [s] (0x1016's non-zero entries)."""
+        out: dict[int, float] = {}
+        if not self.has(od402.CONSUMER_HEARTBEAT, 0):
+            return out
+        count = self.value(od402.CONSUMER_HEARTBEAT, 0)
+        for sub in range(1, count + 1):
+            if self.has(od402.CONSUMER_HEARTBEAT, sub):
+                entry = self.value(od402.CONSUMER_HEARTBEAT, sub)
+                node, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
+                if node and ms:
+                    out[node] = ms / 1000.0
+        return out
+
+    def _life_time(self) -> float:
+        """Node guarding's life time, 0x100C x 0x100D [s] (0 = off)."""
+        guard = self._value_or(od402.GUARD_TIME, 0)
+        factor = self._value_or(od402.LIFE_TIME_FACTOR, 0)
+        return guard * factor / 1000.0
 
     def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         with self._lock:
             if self.node is None:
                 return
-            node, _ = self._consumer()
-            if node and can_id == 0x700 + node:
-                self._host_hb_t = time.monotonic()
+            node = can_id - 0x700
+            if node in self._watch_params()[0]:
+                now = time.monotonic()
+                self._hb_seen[node] = now
+                self.host_signal_t = now
+
+    def _on_remote(self, can_id: int) -> None:
+        """A guarding remote frame: the reply (state + toggle), and life guarding's clock."""
+        if can_id != 0x700 + self.node_id:
+            return
+        with self._lock:
+            if self.node is None or self.network is None or self._silent or not self._heartbeat:
+                return
+            if self._value_or(od402.HEARTBEAT_TIME, 0) != 0:
+                return  # CiA 301: a heartbeat producer does not guard
+            now = time.monotonic()
+            self._rtr_t = now
+            self.host_signal_t = now
+            state = _NMT_CODES.get(self.node.nmt.state, 127)
+            reply = bytes([(self._toggle << 7) | state])
+            self._toggle ^= 1
+            self.counters["guard_replies"] += 1
+            try:
+                self.network.send_message(0x700 + self.node_id, reply)
+            except can.CanError:
+                pass
 
     def _watch_host(self, now: float) -> None:
-        """Apply 0x6007 when the watched heartbeat is overdue (lock held)."""
-        node, timeout = self._consumer()
-        if not node or self._host_hb_t is None or now - self._host_hb_t <= timeout:
-            return
-        self._host_hb_t = None  # monitoring restarts with the next heartbeat
+        """A watchdog event when a watched heartbeat or the guarding is overdue (lock held)."""
+        consumers, life = self._watch_params()
+        event = False
+        for node, seen in list(self._hb_seen.items()):
+            timeout = consumers.get(node)
+            if timeout is not None and now - seen > timeout:
+                del self._hb_seen[node]  # monitoring restarts with the next heartbeat
+                event = True
+        if life > 0 and self._rtr_t is not None and now - self._rtr_t > life:
+            self._rtr_t = None  # life guarding restarts with the next remote frame
+            event = True
+        if event:
+            self._watchdog_event(now)
+
+    def _watchdog_event(self, now: float) -> None:
         self.counters["watchdog_trips"] += 1
-        action = self.value(od402.ABORT_CONNECTION)
+        self.trips.append(now)
+        self.stopped_t = None
+        action = self._value_or(od402.ABORT_CONNECTION, self.no_abort_option)
         s = self._state
         if action == 1:
             self._fault_code = od402.EMCY_HEARTBEAT
@@ -334,6 +522,7 @@ class Cia402Drive:
         elif action == 3:
             self._set_state(State.QUICK_STOP_ACTIVE)
 
+    # --- NMT, SDO writes ------------------------------------------------------------------------
     def _on_nmt(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self._silent or self.node is None or len(data) < 2:
             return
@@ -358,9 +547,16 @@ class Cia402Drive:
             self._pdo_dirty = True
 
     def _on_write(self, index: int, subindex: int, od: Any, data: bytes, **_: Any) -> None:
-        """Called by the SDO server (and RPDOs) before a value is stored."""
+        """Called by the SDO server (and RPDOs) before a value is stored; may refuse it."""
         with self._lock:
+            value = od.decode_raw(data) if od.data_type in cod.INTEGER_TYPES else None
+            if value is not None:
+                if od.min is not None and value < od.min:
+                    raise SdoAbortedError(0x06090032)
+                if od.max is not None and value > od.max:
+                    raise SdoAbortedError(0x06090031)
             if 0x1400 <= index < 0x1C00:
+                self._check_pdo_write(index, subindex, value)
                 self._pdo_dirty = True
             elif index == od402.CONTROLWORD:
                 self._controlword_written(struct.unpack("<H", data)[0])
@@ -369,6 +565,36 @@ class Cia402Drive:
             elif index == od402.HEARTBEAT_TIME and (self._silent or not self._heartbeat):
                 assert self.node is not None
                 self.node.nmt.stop_heartbeat()  # canopen restarted it; the loss is injected
+
+    def _check_pdo_write(self, index: int, subindex: int, value: int | None) -> None:
+        """The CiA 301 rules for changing a PDO (raises the abort the firmware would send)."""
+        mapping = index >= 0x1600 and not 0x1800 <= index < 0x1A00
+        com = index - 0x200 if mapping else index
+        valid = self.has(com, 1) and not self.value(com, 1) & od402.PDO_DISABLED
+        if not mapping:
+            if subindex == 1 and value is not None and valid and not value & od402.PDO_DISABLED:
+                if value & 0x7FF != self.value(com, 1) & 0x7FF:
+                    raise SdoAbortedError(0x06090030)  # a new COB-ID while valid
+            if subindex == 3 and valid:
+                raise SdoAbortedError(0x06090030)  # the inhibit time while valid
+            return
+        if valid:
+            raise SdoAbortedError(0x08000022)  # the mapping of a valid PDO
+        if subindex > 0 and self.value(index, 0) != 0:
+            raise SdoAbortedError(0x08000022)  # an entry while sub-index 0 is not 0
+        if subindex == 0 and value:
+            bits = 0
+            for k in range(1, value + 1):
+                if not self.has(index, k):
+                    raise SdoAbortedError(0x06040042)
+                entry = self.value(index, k)
+                obj, sub = entry >> 16, (entry >> 8) & 0xFF
+                var = self.dictionary.get_variable(obj, sub) if self.has(obj, sub) else None
+                if var is None or not var.pdo_mappable or entry & 0xFF != len(var):
+                    raise SdoAbortedError(0x06040041)
+                bits += entry & 0xFF
+            if bits > 64:
+                raise SdoAbortedError(0x06040042)
 
     def _controlword_written(self, cw: int) -> None:
         prev, self._controlword = self._controlword, cw
@@ -425,29 +651,37 @@ class Cia402Drive:
                 new = State.OPERATION_ENABLED
         self._set_state(new)
 
+    # --- PDOs -----------------------------------------------------------------------------------
     def _parse_pdos(self) -> None:
         """Re-read the PDO parameters from the dictionary (lock held)."""
         assert self.node is not None
         if not self._pdo_dirty:
             return
         self._pdo_dirty = False
-        old = {p.cob_id: p.next_due for p in self._tpdos}
-        for base, out in ((0x1400, self._rpdos), (0x1800, self._tpdos)):
+        old = {p.cob_id: p for p in self._tpdos}
+        for base, out in ((od402.RPDO_COM, self._rpdos), (od402.TPDO_COM, self._tpdos)):
             out.clear()
-            for n in range(4):
-                try:
-                    cob = self.value(base + n, 1)
-                    trans = self.value(base + n, 2)
-                    timer = self.value(base + n, 5)
-                    count = self.value(base + 0x200 + n, 0)
-                    mapping = []
-                    for k in range(1, count + 1):
-                        entry = self.value(base + 0x200 + n, k)
-                        mapping.append((entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF))
-                except (SdoAbortedError, KeyError, AssertionError):
+            for com in range(base, base + 0x200):
+                if not self.has(com, 1) or not self.has(com + 0x200, 0):
+                    if com > base + 3:
+                        break
                     continue
-                pdo = _Pdo(cob & 0x7FF, not cob & od402.PDO_DISABLED, trans, timer, mapping)
-                pdo.next_due = old.get(pdo.cob_id, 0.0)
+                cob = self.value(com, 1)
+                mapping = []
+                for k in range(1, self.value(com + 0x200, 0) + 1):
+                    entry = self._value_or(com + 0x200, 0, k)
+                    mapping.append((entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF))
+                pdo = _Pdo(
+                    cob & 0x7FF,
+                    not cob & od402.PDO_DISABLED,
+                    self._value_or(com, 255, 2),
+                    self._value_or(com, 0, 5),
+                    self._value_or(com, 0, 3) / 10000.0,
+                    mapping,
+                )
+                prev = old.get(pdo.cob_id)
+                if prev is not None:
+                    pdo.next_due, pdo.last_tx = prev.next_due, prev.last_tx
                 out.append(pdo)
 
     def _operational(self) -> bool:
@@ -497,13 +731,17 @@ class Cia402Drive:
             for pdo in self._tpdos:
                 if pdo.enabled and pdo.trans_type <= 240:
                     if pdo.trans_type == 0 or self._sync_count % pdo.trans_type == 0:
-                        self._transmit(pdo)
+                        self._transmit(pdo, time.monotonic())
 
-    def _transmit(self, pdo: _Pdo) -> None:
+    def _transmit(self, pdo: _Pdo, now: float) -> None:
         assert self.node is not None and self.network is not None
+        if self._tpdos_muted:
+            return
         payload = b"".join(self.node.get_data(i, s)[: b // 8] for i, s, b in pdo.mapping)
         self.network.send_message(pdo.cob_id, payload)
         self.counters["tpdo"] += 1
+        pdo.last_tx, pdo.pending = now, False
+        self.tpdo_times.setdefault(pdo.cob_id, deque(maxlen=2000)).append(now)
 
     def _step(self, dt: float, now: float) -> None:
         """Advance the motor by ``dt`` [s] and send due TPDOs (lock held)."""
@@ -512,7 +750,7 @@ class Cia402Drive:
             self._state == State.OPERATION_ENABLED
             and self.value(od402.MODES_OF_OPERATION) == od402.PROFILE_VELOCITY_MODE
         )
-        vmax = float(self.value(od402.MAX_PROFILE_VELOCITY))
+        vmax = float(self._value_or(od402.MAX_PROFILE_VELOCITY, 0x7FFFFFFF))
         target = float(self.value(od402.TARGET_VELOCITY)) if moving else 0.0
         target = max(-vmax, min(vmax, target))
         v0 = self._velocity
@@ -520,6 +758,8 @@ class Cia402Drive:
         self._position += 0.5 * (v0 + self._velocity) / self.vupc * dt
         self._store(od402.VELOCITY_ACTUAL, round(self._velocity))
         self._store(od402.POSITION_ACTUAL, _wrap32(self._position))
+        if round(self._velocity) == 0 and self.trips and self.stopped_t is None:
+            self.stopped_t = now
         if self._silent or not self._operational():
             self._state_changed = False
             return
@@ -530,10 +770,14 @@ class Cia402Drive:
                 continue
             on_change = changed and any(i == od402.STATUSWORD for i, _, _ in pdo.mapping)
             due = pdo.event_timer > 0 and now >= pdo.next_due
-            if on_change or due:
-                self._transmit(pdo)
-                if pdo.event_timer > 0:
-                    pdo.next_due = max(pdo.next_due + pdo.event_timer / 1000.0, now)
+            if due:
+                period = pdo.event_timer / 1000.0
+                pdo.next_due = max(pdo.next_due + period, now)
+            if on_change or due or pdo.pending:
+                if now - pdo.last_tx < pdo.inhibit_s:
+                    pdo.pending = True  # sent once the inhibit time has passed
+                else:
+                    self._transmit(pdo, now)
 
     def _run(self) -> None:
         last = time.monotonic()
