@@ -132,20 +132,37 @@ class CanConfig(_Model):
     state_timeout_ms: Positive = 500.0
     """Each CiA 402 state transition (and the fault reset) must complete within this [ms]."""
     eds: str | None = None
-    """EDS/DCF file of the drives; None = the built-in CiA 402 dictionary
-    (``drivers/devices/cia402_od.py``)."""
+    """EDS/DCF file of the drives (path, relative to the working directory): it decides which
+    objects the backend writes, within its limits; None = ask each drive (read sub-index 0,
+    probe each object before writing it)."""
+    eds_left: str | None = None
+    """EDS/DCF of the left drive where the two sides differ (overrides ``eds`` for it)."""
+    eds_right: str | None = None
+    """EDS/DCF of the right drive where the two sides differ (overrides ``eds`` for it)."""
+    watchdog: Literal["auto", "heartbeat", "guarding", "none"] = "auto"
+    """The drives' watchdog of this host: ``heartbeat`` (consumer heartbeat 0x1016 of the host's
+    heartbeat), ``guarding`` (node guarding 0x100C / 0x100D: the host's guarding remote frames,
+    0x1017 = 0), ``auto`` (heartbeat where the drive has 0x1016, else guarding, else refuse to
+    start), ``none`` (no drive watchdog: a standing ``state.warnings`` entry)."""
+    feedback_timeout_ms: Positive = 200.0
+    """A drive whose feedback (TPDO1 statusword + velocity, TPDO2 position) is older than this
+    is faulted [ms]; more than twice the feedback period."""
     host_node_id: Annotated[int, Field(ge=1, le=127)] = 127
     """CANopen node id of this host: its heartbeat goes out on COB-ID ``0x700 + host_node_id``
     and each drive's consumer heartbeat 0x1016 watches it [-]."""
     host_heartbeat_ms: Annotated[int, Field(gt=0, le=65535)] = 100
-    """Period of the host's heartbeat (NMT state OPERATIONAL) [ms]; at most half of
-    ``host_timeout_ms``, so that one lost frame does not stop the drives."""
+    """Period of the host's heartbeat (NMT state OPERATIONAL) and of its node-guarding remote
+    frames (0x100C guard time) [ms]; at most half of ``host_timeout_ms``, so that one lost
+    frame does not stop the drives."""
     host_timeout_ms: Annotated[int, Field(gt=0, le=65535)] = 300
-    """Consumer heartbeat time written to each drive's 0x1016:01: a drive that hears no host
-    heartbeat for this long quick-stops by itself (0x6007 = 3) [ms]."""
+    """Consumer heartbeat time written to each drive's 0x1016:01, or node guarding's life time
+    (0x100C x 0x100D): a drive that hears nothing from the host for this long stops by itself
+    (0x6007 = 3) [ms]."""
     require_drive_watchdog: bool = True
-    """A drive that refuses 0x1016 / 0x6007 (or reads back another value) fails the start-up;
-    false = start anyway with a loud warning and a standing ``state.warnings`` entry."""
+    """A drive whose watchdog cannot be armed (no 0x1016 nor 0x100C / 0x100D for ``auto``, a
+    refusal, another value read back) fails the start-up; false = start anyway with a loud
+    warning and a standing ``state.warnings`` entry (``watchdog: none`` starts without one
+    either way)."""
 
 
 class SerialConfig(_Model):

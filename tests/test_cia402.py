@@ -6,8 +6,11 @@ simulated drives and the backend share a private channel per test.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import json
 import math
+import statistics
 import struct
 import threading
 import time
@@ -32,6 +35,7 @@ from drivers.driver import Driver
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import ConfigError, DriverError
 from fleetd.runtime.keys import DriverStateMsg, Keys, PoseMsg, WheelsMsg, parse
+from tests.eds_drive import BY_KEY, DRIVES, RealDrive
 from tests.independent_drive import IndependentDrive
 from tests.zenoh_util import client_conf, free_port, router
 
@@ -499,10 +503,11 @@ def test_backend_configures_the_watchdog_0x607f_and_the_host_heartbeat(
             assert d.value(od402.MAX_PROFILE_VELOCITY) == MAX_DRIVE_UNITS
         beats: list[can.Message] = []
         deadline = time.monotonic() + 5.0
-        while len(beats) < 3 and time.monotonic() < deadline:
-            msg = listener.recv(timeout=0.5)
-            if msg is not None and msg.arbitration_id == 0x77F:
-                beats.append(msg)
+        with loop_alive(b):  # the host heartbeat goes out while the driver loop is alive
+            while len(beats) < 3 and time.monotonic() < deadline:
+                msg = listener.recv(timeout=0.5)
+                if msg is not None and msg.arbitration_id == 0x77F:
+                    beats.append(msg)
         assert len(beats) == 3 and all(bytes(m.data) == b"\x05" for m in beats)
         assert b.status().warnings == []
     finally:
@@ -603,7 +608,10 @@ def test_a_drive_reading_back_another_0x6007_fails_the_start_up(channel: str) ->
     """0x6007 acknowledged but not stored: DriverError naming 0x6007:00 and the value read."""
     with IndependentDrive(channel, 1, ignore_writes={(0x6007, 0)}), IndependentDrive(channel, 2):
         b = Cia402Backend(make_config(channel), 0)
-        with pytest.raises(DriverError, match=r"CAN node 1 \(left\): 0x6007:00 reads back 1 "):
+        with pytest.raises(
+            DriverError,
+            match=r"CAN node 1 \(left\): .*0x6007:00 \(abort connection option code\) reads back 1",
+        ):
             b.open()
         b.close()
 
@@ -754,3 +762,589 @@ def test_zero_without_drives_exits_1_naming_them(
     assert driver_main(argv) == 1
     err = capsys.readouterr().err
     assert "--zero" in err and "CAN node 1 (left)" in err and "CAN node 2 (right)" in err
+
+
+# --- the host heartbeat survives send errors; feedback ages (issue 20, point 4) ---------------
+class FailingSends:
+    """Make the backend's bus refuse chosen frames, as a full transmit buffer does."""
+
+    def __init__(self, backend: Cia402Backend, cob_id: int, times: int | None) -> None:
+        assert backend.network is not None and backend.network.bus is not None
+        self.bus = backend.network.bus
+        self.cob_id = cob_id
+        self.left = times  # None: until stopped
+        self.failed: list[float] = []
+        self._send = self.bus.send
+        self.bus.send = self.send  # type: ignore[method-assign]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.arbitration_id == self.cob_id and (self.left is None or self.left > 0):
+            if self.left is not None:
+                self.left -= 1
+            self.failed.append(time.monotonic())
+            raise can.CanOperationError("transmit buffer full")
+        self._send(msg, timeout)
+
+    def stop(self) -> None:
+        self.left = 0
+
+
+def frames(bus: can.BusABC) -> list[can.Message]:
+    """Every frame queued on a listener bus."""
+    out = []
+    while (msg := bus.recv(timeout=0)) is not None:
+        out.append(msg)
+    return out
+
+
+def test_one_failed_heartbeat_send_does_not_stop_the_host_heartbeat(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """A heartbeat frame refused ("transmit buffer full"): at least 3 more frames within 2 s."""
+    b = Cia402Backend(make_config(channel), 0)
+    b.open()
+    listener = can.Bus(interface="virtual", channel=channel)
+    try:
+        failing = FailingSends(b, 0x77F, times=1)
+        assert wait_until(lambda: (drive_for(b, 0.05), failing.failed)[1], 3.0)
+        t_fail = time.time()
+        drive_for(b, 2.0, (0.0, 0.0))
+        after = [m for m in frames(listener) if m.arbitration_id == 0x77F]
+        assert len([m for m in after if t_fail < m.timestamp <= t_fail + 2.0]) >= 3
+        st = b.status()
+        assert st.counters["host_send_errors"] == 1 and st.fault is None and st.warnings == []
+    finally:
+        b.close()
+        listener.shutdown()
+
+
+def test_heartbeat_sends_failing_in_a_row_warn_then_fault_once_the_bus_is_gone(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """3 failures in a row: a standing warning; failing for host_timeout_ms: a fault."""
+    b = Cia402Backend(make_config(channel, watchdog="none", host_timeout_ms=800), 0)
+    b.open()
+    try:
+        failing = FailingSends(b, 0x77F, times=None)
+        warned = wait_until(
+            lambda: (drive_for(b, 0.05), any("host heartbeat" in w for w in b.status().warnings))[
+                1
+            ],
+            3.0,
+        )
+        assert warned and b.status().fault is None  # a warning only, before the outage ends
+        assert wait_until(lambda: (drive_for(b, 0.05), b.status().fault)[1], 3.0)
+        fault = b.status().fault or ""
+        assert "host heartbeat: no frame sent for" in fault and "the CAN bus is gone" in fault
+        assert failing.failed[-1] - failing.failed[0] >= 0.8 - 0.15
+        failing.stop()
+        assert wait_until(
+            lambda: (
+                drive_for(b, 0.05),
+                not any("host heartbeat" in w for w in b.status().warnings),
+            )[1],
+            3.0,
+        )
+        assert b.clear_fault() is True
+    finally:
+        b.close()
+
+
+def test_clear_fault_starts_the_host_heartbeat_again(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """A send error, then a fault and a resume: the host heartbeat goes on after clear_fault()."""
+    listener = can.Bus(interface="virtual", channel=channel)
+    b = Cia402Backend(make_config(channel), 0)
+    b.open()
+    try:
+        failing = FailingSends(b, 0x77F, times=1)  # before issue 20 the thread ended here
+        assert wait_until(lambda: (drive_for(b, 0.05), failing.failed)[1], 3.0)
+        signals = getattr(b, "_signals", None)
+        if signals is not None:
+            signals.stop()  # and now it is gone anyway: clear_fault() must start it again
+        drives[0].inject_fault(0x2310)
+        assert wait_until(lambda: b.status().fault)
+        assert b.clear_fault() is True
+        frames(listener)
+        drive_for(b, 0.5, (0.0, 0.0))
+        assert len([m for m in frames(listener) if m.arbitration_id == 0x77F]) >= 3
+    finally:
+        b.close()
+        listener.shutdown()
+
+
+def test_state_says_which_drive_watchdog_is_armed(channel: str, drives: list[Cia402Drive]) -> None:
+    """Counters watchdog_armed / _heartbeat_drives / _guarding_drives; none: a warning."""
+    expected = {
+        "auto": (1, 2, 0),
+        "guarding": (1, 0, 2),
+        "none": (0, 0, 0),
+    }
+    for kind, (armed, heartbeat, guarding) in expected.items():
+        b = Cia402Backend(make_config(channel, watchdog=kind), 0)
+        b.open()
+        try:
+            st = b.status()
+            got = tuple(
+                st.counters[f"watchdog_{k}"]
+                for k in ("armed", "heartbeat_drives", "guarding_drives")
+            )
+            assert got == (armed, heartbeat, guarding), kind
+            if kind == "none":
+                assert len(st.warnings) == 2 and all("no drive watchdog" in w for w in st.warnings)
+            else:
+                assert st.warnings == []
+            if kind == "guarding":
+                for d in drives:  # CiA 301: no heartbeat producer while guarded
+                    assert d.value(od402.HEARTBEAT_TIME) == 0
+                    assert (d.value(od402.GUARD_TIME), d.value(od402.LIFE_TIME_FACTOR)) == (
+                        100,
+                        30,
+                    )
+                drive_for(b, 0.3, (1.0, 1.0))
+                assert b.status().counters["guard_replies"] > 2
+                assert all(d.counters["guard_replies"] > 2 for d in drives)
+        finally:
+            b.close()
+
+
+def test_feedback_older_than_the_timeout_is_a_fault(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """A drive whose TPDOs stop (its heartbeat goes on) faults after can.feedback_timeout_ms."""
+    b = Cia402Backend(make_config(channel, feedback_timeout_ms=300), 0)
+    b.open()
+    try:
+        drive_for(b, 0.2, (1.0, 1.0))
+        assert b.status().fault is None
+        drives[0].mute_tpdos(True)
+        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        fault = b.status().fault or ""
+        assert (
+            "CAN node 1 (left): feedback (TPDO" in fault and "can.feedback_timeout_ms 300" in fault
+        )
+        assert wait_until(lambda: drives[1].target_velocity == 0)
+        drives[0].mute_tpdos(False)
+        assert b.clear_fault() is True
+    finally:
+        b.close()
+
+
+def test_odometry_is_stamped_with_the_oldest_feedback(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """One drive's TPDOs stop: the feedback's t is its last one, not the other drive's newest."""
+    b = Cia402Backend(make_config(channel, feedback_timeout_ms=5000), 0)
+    b.open()
+    try:
+        drive_for(b, 0.2, (1.0, 1.0))
+        drives[1].mute_tpdos(True)
+        time.sleep(0.05)
+        muted_at = time.monotonic()
+        drive_for(b, 0.4, (1.0, 1.0))
+        fb = b.read_wheel_speeds()
+        assert fb is not None and fb.t <= muted_at
+        assert time.monotonic() - fb.t >= 0.35
+        drives[1].mute_tpdos(False)
+        assert wait_until(lambda: time.monotonic() - (b.read_wheel_speeds() or fb).t < 0.1)
+    finally:
+        b.close()
+
+
+# --- node guarding (issue 25, point 2) --------------------------------------------------------
+def test_node_guarding_stops_the_drives_when_the_loop_hangs(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """Guarding RTRs follow the loop: hung, they stop, and each drive's life guard trips."""
+    b = Cia402Backend(make_config(channel, watchdog="guarding", host_timeout_ms=300), 0)
+    b.open()
+    try:
+        drive_for(b, 0.3, (2.0, 2.0))
+        assert all(abs(d.velocity_actual) > 1000 for d in drives)
+        t_hang = time.monotonic()
+        assert wait_until(lambda: all(d.trips for d in drives), 5.0)
+        for d in drives:
+            assert d.host_signal_t is not None
+            assert d.host_signal_t - t_hang <= 0.15 + 0.15  # the RTRs stop within the grace
+            assert d.trips[0] - d.host_signal_t <= 0.3 + 0.25  # life time 3 x 100 ms (generous)
+            assert State.QUICK_STOP_ACTIVE in d.states()
+        assert wait_until(lambda: all(d.velocity_actual == 0 for d in drives))
+    finally:
+        b.close()
+
+
+def test_a_missing_guarding_reply_is_a_fault(channel: str, drives: list[Cia402Drive]) -> None:
+    """No guarding reply for heartbeat_timeout_ms: a fault naming the drive, the other stops."""
+    b = Cia402Backend(make_config(channel, watchdog="guarding"), 0)
+    b.open()
+    try:
+        drive_for(b, 0.2, (1.0, 1.0))
+        drives[1].set_heartbeat(False)  # no more replies
+        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        assert "CAN node 2 (right): no node guarding reply for" in (b.status().fault or "")
+        assert wait_until(lambda: drives[0].target_velocity == 0)
+        drives[1].set_heartbeat(True)
+        assert b.clear_fault() is True
+    finally:
+        b.close()
+
+
+def test_a_guarding_reply_with_an_unchanged_toggle_bit_is_a_fault(
+    channel: str, drives: list[Cia402Drive]
+) -> None:
+    """A reply whose toggle bit did not alternate (a lost reply, a restart): a fault."""
+    b = Cia402Backend(make_config(channel, watchdog="guarding"), 0)
+    b.open()
+    try:
+        drive_for(b, 0.3, (1.0, 1.0))
+        assert b.status().fault is None
+        drives[0].repeat_guard_toggle()
+        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        fault = b.status().fault or ""
+        assert "CAN node 1 (left): node guarding reply with the toggle bit unchanged" in fault
+        assert b.status().counters["guard_toggle_errors"] == 1
+    finally:
+        b.close()
+
+
+# --- real drives' object dictionaries (issue 25) ----------------------------------------------
+def default_config(channel: str, **can_fields: Any) -> FleetConfig:
+    """square4 with the default can section, on a virtual channel (and ``can_fields``)."""
+    data = yaml.safe_load(SQUARE4.read_text())
+    data["can"] = {"interface": "virtual", "channel": channel, **can_fields}
+    return parse_config(data)
+
+
+@pytest.fixture
+def real(
+    request: pytest.FixtureRequest, channel: str
+) -> Iterator[tuple[RealDrive, list[Cia402Drive]]]:
+    """Two emulated drives (nodes 1, 2) serving the dictionary ``request.param``."""
+    drive = BY_KEY[request.param]
+    ds = [drive.start(channel, n) for n in (1, 2)]
+    try:
+        yield drive, ds
+    finally:
+        for d in ds:
+            d.stop()
+
+
+REAL = [pytest.param(d.key, id=d.key) for d in DRIVES]
+
+
+@pytest.mark.parametrize("real", REAL, indirect=True)
+def test_a_real_dictionary_gets_only_what_it_has(
+    real: tuple[RealDrive, list[Cia402Drive]], channel: str, tmp_path: Path
+) -> None:
+    """Default config, each EDS: what it lacks is never written, bit 30 kept, the rest disabled.
+
+    The watchdog and the feedback are those its dictionary allows, the TPDO inhibit times are
+    written, and each absent optional object is a standing note.
+    """
+    drive, pair = real
+    dictionaries = {d.node_id: drive.dictionary(d.node_id) for d in pair}
+    b = Cia402Backend(default_config(channel, eds=drive.eds_path(tmp_path)), 0)
+    b.open()
+    try:
+        with loop_alive(b):  # the checks take a while: the driver loop goes on meanwhile
+            check_real_dictionary(b, drive, pair, dictionaries)
+    finally:
+        b.close()
+
+
+@contextlib.contextmanager
+def loop_alive(b: Cia402Backend) -> Iterator[None]:
+    """A driver loop for the duration: ``step`` every 20 ms from a thread."""
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.wait(0.02):
+            b.step(time.monotonic())
+
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        th.join(2.0)
+
+
+def check_real_dictionary(
+    b: Cia402Backend, drive: RealDrive, pair: list[Cia402Drive], dictionaries: dict[int, Any]
+) -> None:
+    """The assertions of test_a_real_dictionary_gets_only_what_it_has."""
+    st = b.status()
+    assert st.fault is None
+    assert st.counters["watchdog_armed"] == 1
+    assert st.counters[f"watchdog_{drive.watchdog}_drives"] == 2
+    for d in pair:
+        nid, eds = d.node_id, dictionaries[d.node_id]
+        assert d.nmt_state == "OPERATIONAL" and d.state == State.OPERATION_ENABLED
+        assert not [a for a in d.sdo_aborts if a[0] == "write"], d.sdo_aborts
+        assert d.states().count(State.OPERATION_ENABLED) == 1
+        for com, cob in ((0x1400, 0x200), (0x1800, 0x180), (0x1801, 0x280)):
+            rtr = eds[com][1].default & od402.PDO_NO_RTR
+            assert d.value(com, 1) == rtr | (cob + nid), hex(com)  # valid, bit 30 as it was
+        for com in (0x1401, 0x1402, 0x1403, 0x1802, 0x1803):
+            if d.has(com, 1):
+                assert d.value(com, 1) & od402.PDO_DISABLED, hex(com)
+        for com in (0x1800, 0x1801):
+            if d.has(com, 3):
+                assert d.value(com, 3) == 50  # [100 us]: half the 10 ms feedback period
+            if drive.feedback == "event timer":
+                assert d.value(com, 2) == 255 and d.value(com, 5) == 10
+            else:
+                assert d.value(com, 2) == 1 and not d.has(com, 5)
+        if d.has(od402.ABORT_CONNECTION):
+            assert d.value(od402.ABORT_CONNECTION) == 3
+        if drive.watchdog == "heartbeat":
+            assert d.value(od402.CONSUMER_HEARTBEAT, 1) == (127 << 16) | 300
+        else:
+            assert d.value(od402.HEARTBEAT_TIME) == 0
+            assert (d.value(od402.GUARD_TIME), d.value(od402.LIFE_TIME_FACTOR)) == (100, 3)
+        if d.has(od402.MAX_PROFILE_VELOCITY):
+            assert d.value(od402.MAX_PROFILE_VELOCITY) == math.ceil(6 * 4096 / (2 * math.pi))
+    for side, d in zip(("left", "right"), pair, strict=True):
+        mine = [w for w in st.warnings if w.startswith(f"CAN node {d.node_id} ({side}): ")]
+        expected = {
+            "no 0x607F (max profile velocity): the wheel speed limit is the driver's clamp "
+            "only": not d.has(od402.MAX_PROFILE_VELOCITY),
+            "no 0x6007 (abort connection option code)": not d.has(od402.ABORT_CONNECTION),
+            "no TPDO event timer (0x1800:05): feedback by SYNC": drive.feedback == "sync",
+        }
+        assert sorted(t for t, on in expected.items() if on) == sorted(
+            t for t in expected for w in mine if t in w
+        )
+        assert len(mine) == sum(expected.values())
+
+
+def tpdo_intervals(msgs: list[can.Message], cob_id: int) -> list[float]:
+    """Intervals between the frames of ``cob_id`` [s] (the senders' time stamps)."""
+    times = [m.timestamp for m in msgs if m.arbitration_id == cob_id]
+    return [b - a for a, b in itertools.pairwise(times)]
+
+
+@pytest.mark.parametrize("real", REAL, indirect=True)
+def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop_hangs(
+    real: tuple[RealDrive, list[Cia402Drive]], channel: str, tmp_path: Path
+) -> None:
+    """Default config, each EDS: 0x60FF set, feedback median <= 15 ms, a hung loop stops it.
+
+    The hung loop: nothing calls the backend; the drive's watchdog (heartbeat or node guarding)
+    trips (generous bounds here; tools/bench/can_drives.py measures the figures).
+    """
+    drive, pair = real
+    cfg = default_config(channel, eds=drive.eds_path(tmp_path))
+    listener = can.Bus(interface="virtual", channel=channel)
+    b = Cia402Backend(cfg, 0)
+    b.open()
+    try:
+        frames(listener)
+        drive_for(b, 0.6, (2.0, 2.0))
+        want = [b.units.to_drive_velocity(2.0, s) for s in (1, -1)]
+        assert [d.target_velocity for d in pair] == want
+        assert wait_until(lambda: [d.velocity_actual for d in pair] == want, 2.0)
+        msgs = frames(listener)
+        for d in pair:
+            intervals = tpdo_intervals(msgs, 0x180 + d.node_id)
+            assert len(intervals) >= 20
+            assert statistics.median(intervals) <= 0.015, f"node {d.node_id}: {intervals}"
+        assert b.status().fault is None
+        t_hang = time.monotonic()  # nothing calls the backend from here on
+        assert wait_until(lambda: all(d.trips for d in pair), 5.0)
+        for d in pair:
+            assert d.host_signal_t is not None
+            assert d.host_signal_t - t_hang <= 0.15 + 0.15  # the host went silent in its grace
+            assert d.trips[0] - d.host_signal_t <= 0.3 + 0.25  # 300 ms, generous bounds
+            assert d.states()[-1] in (State.QUICK_STOP_ACTIVE, State.FAULT)
+        assert wait_until(lambda: all(d.velocity_actual == 0 for d in pair), 2.0)
+    finally:
+        b.close()
+        listener.shutdown()
+
+
+def test_0x607f_is_clamped_to_the_eds_high_limit_with_a_note(channel: str, tmp_path: Path) -> None:
+    """A wheel limit above the EDS's HighLimit of 0x607F: 0x607F = HighLimit and a note."""
+    drive = BY_KEY["maxon_epos2"]
+    pair = [drive.start(channel, n) for n in (1, 2)]
+    cfg = default_config(channel, eds=drive.eds_path(tmp_path), counts_per_rev=100_000)
+    b = Cia402Backend(cfg, 0)  # 6 rad/s = 95 493 units > 25 000
+    try:
+        b.open()
+        assert [d.value(od402.MAX_PROFILE_VELOCITY) for d in pair] == [25_000, 25_000]
+        notes = [w for w in b.status().warnings if "clamped to its HighLimit 25000" in w]
+        assert len(notes) == 2 and "6.00 rad/s = 95493 drive units" in notes[0]
+    finally:
+        b.close()
+        for d in pair:
+            d.stop()
+
+
+def test_an_sdo_abort_names_the_object_its_sub_index_what_it_is_and_why(
+    channel: str, tmp_path: Path
+) -> None:
+    """An EDS that promises 0x1800:05 to a drive without it: the abort says what and where.
+
+    Neither drive is left enabled (both end SWITCH ON DISABLED, never OPERATION ENABLED).
+    """
+    promised = tmp_path / "promised.eds"
+    canopen.export_od(od402.make_od(1), str(promised), "eds")
+    drive = BY_KEY["maxon_epos2"]
+    pair = [drive.start(channel, n) for n in (1, 2)]
+    b = Cia402Backend(default_config(channel, eds=str(promised)), 0)
+    try:
+        with pytest.raises(DriverError) as err:
+            b.open()
+        assert (
+            "CAN node 1 (left): 0x1800:05 (TPDO1 event timer): sub-index does not exist "
+            "(SDO write of 10 refused)" in str(err.value)
+        )
+        b.close()
+        for d in pair:
+            assert State.OPERATION_ENABLED not in d.states()
+            assert d.state == State.SWITCH_ON_DISABLED and d.target_velocity == 0
+    finally:
+        b.close()
+        for d in pair:
+            d.stop()
+
+
+def test_a_failed_open_leaves_no_drive_enabled(channel: str, drives: list[Cia402Drive]) -> None:
+    """The right drive cannot leave FAULT: the left one is never enabled, and ends disabled."""
+    drives[1].inject_fault(0x5530, persistent=True)
+    b = Cia402Backend(make_config(channel), 0)
+    with pytest.raises(DriverError, match=r"CAN node 2 \(right\).*0x5530"):
+        b.open()
+    b.close()
+    left = drives[0]
+    assert State.OPERATION_ENABLED not in left.states()
+    assert left.state == State.SWITCH_ON_DISABLED and left.target_velocity == 0
+
+
+def test_a_drive_lacking_a_mandatory_object_fails_before_anything_is_enabled(
+    channel: str,
+) -> None:
+    """No 0x6060 on the right drive: the error names it, the left drive was never enabled."""
+    with IndependentDrive(channel, 1) as left, IndependentDrive(channel, 2, refuse={0x6060}):
+        b = Cia402Backend(make_config(channel), 0)
+        with pytest.raises(DriverError, match=r"CAN node 2 \(right\): 0x6060:00 \(modes of opera"):
+            b.open()
+        b.close()
+        assert "OPERATION_ENABLED" not in left.states()
+        assert left.state == "SWITCH_ON_DISABLED"
+
+
+def test_without_an_eds_the_drive_is_probed_before_anything_is_written(channel: str) -> None:
+    """No can.eds: sub-index 0 and each object are read first; nothing absent is written."""
+    drive = BY_KEY["maxon_epos2"]
+    pair = [drive.start(channel, n) for n in (1, 2)]
+    b = Cia402Backend(default_config(channel), 0)
+    try:
+        b.open()
+        st = b.status()
+        assert st.fault is None and st.counters["watchdog_heartbeat_drives"] == 2
+        assert sum("feedback by SYNC" in w for w in st.warnings) == 2  # 0x1800:00 = 3: no timer
+        for d in pair:
+            assert [a for a in d.sdo_aborts if a[0] == "write"] == []
+            assert ("read", 0x1800, 5) not in [a[:3] for a in d.sdo_aborts]  # known from sub 0
+            assert d.value(0x1800, 2) == 1 and d.value(0x1801, 1) == 0x40000280 + d.node_id
+        drive_for(b, 0.3, (1.0, 1.0))
+        assert pair[0].target_velocity == b.units.to_drive_velocity(1.0, 1)
+    finally:
+        b.close()
+        for d in pair:
+            d.stop()
+
+
+def test_a_required_watchdog_the_dictionary_lacks_refuses_to_start(
+    channel: str, tmp_path: Path
+) -> None:
+    """can.watchdog: heartbeat on the iPOS (no 0x1016): refused naming 0x1016, nothing enabled."""
+    drive = BY_KEY["technosoft_ipos"]
+    pair = [drive.start(channel, n) for n in (1, 2)]
+    b = Cia402Backend(
+        default_config(channel, eds=drive.eds_path(tmp_path), watchdog="heartbeat"), 0
+    )
+    try:
+        with pytest.raises(DriverError) as err:
+            b.open()
+        text = str(err.value)
+        assert "CAN node 1 (left): no drive watchdog (can.watchdog: heartbeat)" in text
+        assert "no 0x1016 (consumer heartbeat time) in its dictionary" in text
+        assert all(State.OPERATION_ENABLED not in d.states() for d in pair)
+    finally:
+        b.close()
+        for d in pair:
+            d.stop()
+
+
+def test_a_drive_refusing_synchronous_tpdos_and_quick_stop_gets_the_next_best(
+    channel: str, tmp_path: Path
+) -> None:
+    """Only TPDO types >= 254, no timer: change of state; 0x6007 within 1..2: 2, with notes.
+
+    The change of state's inhibit time is the whole feedback period.
+    """
+    eds = BY_KEY["maxon_epos2"].dictionary(1)
+    for com in range(0x1800, 0x1804):
+        eds[com][2].min = 254
+    eds[0x6007].min, eds[0x6007].max = 1, 2
+    path = tmp_path / "strict.eds"
+    canopen.export_od(eds, str(path), "eds")
+    pair = [Cia402Drive(channel, n, tau=0.01, dictionary=str(path)).start() for n in (1, 2)]
+    b = Cia402Backend(default_config(channel, eds=str(path), feedback_timeout_ms=60_000), 0)
+    try:
+        b.open()
+        for d in pair:
+            assert d.value(0x1800, 2) == 255 and d.value(0x1800, 3) == 100  # 10 ms
+            assert d.value(od402.ABORT_CONNECTION) == 2
+        notes = b.status().warnings
+        assert sum("feedback only when the drive's values change" in w for w in notes) == 2
+        assert sum("0x6007 = 2 (disable voltage)" in w for w in notes) == 2
+    finally:
+        b.close()
+        for d in pair:
+            d.stop()
+
+
+def test_eds_per_side_and_an_unreadable_eds_is_a_config_error(tmp_path: Path) -> None:
+    """can.eds_left / eds_right override can.eds per drive; a bad file names field and path."""
+    data = yaml.safe_load(SQUARE4.read_text())
+    cipos, ce35 = BY_KEY["technosoft_ipos"].path, BY_KEY["canopen_e35"].path
+    data["can"] = {"eds": str(cipos), "eds_right": str(ce35)}
+    b = Cia402Backend(parse_config(data), 0)
+    left, right = b._dictionaries["left"], b._dictionaries["right"]
+    assert left is not None and left[0] == str(cipos)
+    assert right is not None and right[0] == str(ce35)
+    data["can"] = {"eds_left": str(tmp_path / "missing.eds")}
+    with pytest.raises(ConfigError, match=r"robots.0 \(r1\): can.eds_left: cannot read the EDS"):
+        Cia402Backend(parse_config(data), 0)
+    garbage = tmp_path / "garbage.eds"
+    garbage.write_text("[1000]\nDataType=banana\n")
+    data["can"] = {"eds": str(garbage)}
+    with pytest.raises(ConfigError, match=r"can.eds: cannot read the EDS .*garbage.eds"):
+        Cia402Backend(parse_config(data), 0)
+    data["can"] = {"watchdog": "sometimes"}
+    with pytest.raises(ConfigError, match="watchdog"):
+        parse_config(data)
+    data["can"] = {"feedback_timeout_ms": 15}
+    with pytest.raises(ConfigError, match=r"feedback_timeout_ms \(15\) must be more than two"):
+        Cia402Backend(parse_config(data), 0)
+
+
+def test_simulate_serves_the_configured_eds() -> None:
+    """--simulate with can.eds: the simulated drives serve that dictionary (here: guarding)."""
+    data = yaml.safe_load(SQUARE4.read_text())
+    data["can"] = {"eds": str(BY_KEY["technosoft_ipos"].path)}
+    b = Cia402Backend(parse_config(data), 0, simulate=True)
+    try:
+        b.open()
+        st = b.status()
+        assert st.fault is None and st.counters["watchdog_guarding_drives"] == 2
+        assert not b.sim_drives[0].has(od402.MAX_PROFILE_VELOCITY)
+        b.set_wheel_speeds(1.0, 1.0)
+        assert wait_until(lambda: b.sim_drives[0].target_velocity == 652)
+    finally:
+        b.close()
