@@ -7,12 +7,15 @@ robot on blocks). Skipped when no bus is configured.
 
 from __future__ import annotations
 
+import itertools
 import os
+import statistics
 import struct
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -57,24 +60,44 @@ def zero_cli(rig: Rig, can_bus: tuple[str, str]) -> subprocess.CompletedProcess[
     )
 
 
-def test_candump_shows_host_heartbeat_drive_heartbeats_and_pdos(
-    rig: Rig, can_bus: tuple[str, str]
-) -> None:
-    """What candump must show: 0x77F [05], 0x70x [05], RPDO 0x20x, TPDO 0x18x / 0x28x."""
+def spin(rig: Rig, can_bus: tuple[str, str], speed: float, *extra: str) -> subprocess.Popen[str]:
+    """``tests/hardware/spin.py`` turning the wheels at ``speed`` [rad/s] (``extra`` options)."""
+    return subprocess.Popen(
+        [
+            sys.executable,
+            *("-m", "tests.hardware.spin", "--config", str(rig.path), "--robot", rig.robot),
+            *("--backend", "can", "--speed", str(speed), *extra),
+            *("--interface", can_bus[0], "--channel", can_bus[1]),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+
+
+def running_frames(rig: Rig, can_bus: tuple[str, str]) -> tuple[Any, list[can.Message]]:
+    """The backend's settings and every frame of 2 s of a started robot commanded zero."""
     b = backend(rig, can_bus)
     b.open()
     listener = can.Bus(interface=can_bus[0], channel=can_bus[1])  # after the bring-up
     try:
-        s = b.settings
 
         def tick() -> None:
             b.step(time.monotonic())
             b.set_wheel_speeds(0.0, 0.0)
 
-        frames = collect(listener, 2.0, tick)
+        return b.settings, collect(listener, 2.0, tick)
     finally:
         b.close()
         listener.shutdown()
+
+
+def test_candump_shows_host_heartbeat_drive_heartbeats_and_pdos(
+    rig: Rig, can_bus: tuple[str, str]
+) -> None:
+    """What candump must show: 0x77F [05], 0x70x [05], RPDO 0x20x, TPDO 0x18x / 0x28x."""
+    s, frames = running_frames(rig, can_bus)
     by_id: dict[int, list[can.Message]] = {}
     for m in frames:
         by_id.setdefault(m.arbitration_id, []).append(m)
@@ -82,25 +105,57 @@ def test_candump_shows_host_heartbeat_drive_heartbeats_and_pdos(
     assert len(host) >= 0.5 * 2000 / s.host_heartbeat_ms, "host heartbeat missing or too slow"
     assert all(bytes(m.data) == b"\x05" for m in host)
     for node in (s.node_left, s.node_right):
-        beats = by_id.get(0x700 + node, [])
-        assert beats and all(bytes(m.data) == b"\x05" for m in beats), f"node {node} heartbeat"
+        # a heartbeat, or (node guarding) a reply to the host's remote frame: toggle bit 7
+        beats = [m for m in by_id.get(0x700 + node, []) if not m.is_remote_frame]
+        assert beats and all(m.data[0] & 0x7F == 5 for m in beats), f"node {node} heartbeat"
         for cob in (0x180 + node, 0x280 + node, 0x200 + node):
             assert by_id.get(cob), f"no frame 0x{cob:03X} in 2 s"
 
 
+def test_feedback_comes_at_the_configured_rate(rig: Rig, can_bus: tuple[str, str]) -> None:
+    """TPDO1 of each drive: median interval <= 1.5 x the feedback period (10 ms: <= 15 ms)."""
+    s, frames = running_frames(rig, can_bus)
+    period = s.sync_period_ms or s.pdo_period_ms
+    for node in (s.node_left, s.node_right):
+        times = [m.timestamp for m in frames if m.arbitration_id == 0x180 + node]
+        gaps = [b - a for a, b in itertools.pairwise(times)]
+        assert len(gaps) > 10, f"node {node}: {len(times)} TPDO1 in 2 s"
+        median = statistics.median(gaps)
+        print(f"node {node}: TPDO1 every {1000 * median:.1f} ms (median; configured {period} ms)")
+        assert median <= 1.5 * period / 1000.0
+
+
 def test_drives_read_back_their_watchdog_and_mode(rig: Rig, can_bus: tuple[str, str]) -> None:
-    """0x1016:01, 0x6007 = 3, 0x607F, 0x6061 = 3 as the backend wrote them; no warnings."""
+    """The watchdog armed (0x1016:01, or 0x100C / 0x100D with 0x1017 = 0), 0x6007, 0x6061 = 3.
+
+    Prints the standing notes (the optional objects the drive lacks); none may say that a
+    drive runs without a watchdog.
+    """
     b = backend(rig, can_bus)
     try:
         b.open()
         s = b.settings
+        st = b.status()
+        assert st.counters["watchdog_armed"] == 1, st.warnings
         for wheel in b._wheels:
-            sdo = wheel.node.sdo
-            entry = struct.unpack("<I", bytes(sdo.upload(0x1016, 1))[:4].ljust(4, b"\0"))[0]
-            assert entry == (s.host_node_id << 16) | b.host_timeout_ms, wheel.name
-            assert struct.unpack("<h", bytes(sdo.upload(0x6007, 0))[:2])[0] == 3, wheel.name
-            assert struct.unpack("<b", bytes(sdo.upload(0x6061, 0))[:1])[0] == 3, wheel.name
-        assert b.status().warnings == []
+            od = wheel.od
+            assert wheel.plan is not None
+            print(
+                f"{wheel.name}: watchdog {wheel.plan.watchdog.value}, feedback "
+                f"{wheel.plan.feedback.value}"
+            )
+            if wheel.plan.watchdog.value == "heartbeat":
+                entry = od.read(0x1016, 1)
+                assert entry == (s.host_node_id << 16) | b.host_timeout_ms, wheel.name
+            else:
+                assert od.read(0x1017) == 0, wheel.name
+                assert od.read(0x100C) * od.read(0x100D) <= b.host_timeout_ms, wheel.name
+            if od.has(0x6007):
+                assert od.read(0x6007) == wheel.plan.abort_option, wheel.name
+            assert od.read(0x6061) == 3, wheel.name
+        for note in st.warnings:
+            print(f"note: {note}")
+        assert not [w for w in st.warnings if "no drive watchdog" in w]
     finally:
         b.close()
 
@@ -136,18 +191,7 @@ def test_kill_9_of_the_driver_lets_the_drives_quick_stop(
     s = backend(rig, can_bus).settings
     speed = 0.1 * rig.config.robot_params(rig.index).wheel_speed_max
     listener = can.Bus(interface=can_bus[0], channel=can_bus[1])
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            *("-m", "tests.hardware.spin", "--config", str(rig.path), "--robot", rig.robot),
-            *("--backend", "can", "--speed", str(speed)),
-            *("--interface", can_bus[0], "--channel", can_bus[1]),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONPATH": str(ROOT)},
-    )
+    proc = spin(rig, can_bus, speed)
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "spinning"
         time.sleep(1.0)
@@ -160,8 +204,19 @@ def test_kill_9_of_the_driver_lets_the_drives_quick_stop(
         proc.wait()
         listener.shutdown()
         zero = zero_cli(rig, can_bus)
-    beats = [m.timestamp for m in frames if m.arbitration_id == 0x700 + s.host_node_id]
-    assert beats, "no host heartbeat seen after the kill started (was it already dead?)"
+    check_drives_stop(frames, s)
+    assert zero.returncode == 0, zero.stderr
+
+
+def check_drives_stop(frames: list[can.Message], s: Any) -> None:
+    """Each drive stopped within host_timeout_ms + 100 ms of the host's last frame."""
+    host = {0x700 + s.host_node_id}
+    beats = [
+        m.timestamp
+        for m in frames
+        if m.arbitration_id in host or (m.is_remote_frame and 0x701 <= m.arbitration_id <= 0x77F)
+    ]
+    assert beats, "no host heartbeat or guarding frame seen (was it already silent?)"
     last = beats[-1]
     for node in (s.node_left, s.node_right):
         stop = None
@@ -173,8 +228,34 @@ def test_kill_9_of_the_driver_lets_the_drives_quick_stop(
                     break
         assert stop is not None, f"node {node} did not stop within 2 s of the kill"
         reaction = stop - last
-        print(f"node {node}: stopped {1000 * reaction:.0f} ms after the last host heartbeat")
+        print(f"node {node}: stopped {1000 * reaction:.0f} ms after the host's last frame")
         assert reaction <= s.host_timeout_ms / 1000.0 + 0.1
+
+
+def test_a_hung_driver_loop_lets_the_drives_stop(
+    rig: Rig, can_bus: tuple[str, str], may_move: None
+) -> None:
+    """A hung loop (process and bus alive): each drive stops within host_timeout_ms + 100 ms.
+
+    Measured from the host's last heartbeat / guarding frame (kernel time stamps).
+    """
+    s = backend(rig, can_bus).settings
+    speed = 0.1 * rig.config.robot_params(rig.index).wheel_speed_max
+    listener = can.Bus(interface=can_bus[0], channel=can_bus[1])
+    proc = spin(rig, can_bus, speed, "--hang-after", "1.0")
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "spinning"
+        while listener.recv(timeout=0) is not None:
+            pass
+        assert proc.stdout.readline().strip() == "hung"
+        frames = collect(listener, 2.0)
+        assert proc.poll() is None, "the hung process must stay alive"
+    finally:
+        proc.kill()
+        proc.wait()
+        listener.shutdown()
+        zero = zero_cli(rig, can_bus)
+    check_drives_stop(frames, s)
     assert zero.returncode == 0, zero.stderr
 
 
