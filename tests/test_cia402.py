@@ -439,6 +439,9 @@ def test_zenoh_cmd_reaches_the_drives_and_a_fault_stops_the_robot() -> None:
                 assert wheels.msgs[-1].left == pytest.approx(2.0, abs=0.05)
                 assert wheels.msgs[-1].right == pytest.approx(2.0, abs=0.05)
                 assert wait_until(lambda: len(poses.msgs) > 5)
+                last = states.msgs[-1]  # the state says the drives' watchdog is armed, and how
+                assert last.counters["backend_watchdog_armed"] == 1
+                assert last.counters["backend_watchdog_heartbeat_drives"] == 2
                 assert poses.msgs[-1].x - poses.msgs[0].x > 0.05  # r1 heads along +x (5 deg)
                 right.inject_fault(0x2310)
                 assert wait_until(lambda: any(m.fault for m in states.msgs))

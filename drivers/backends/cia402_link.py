@@ -102,8 +102,8 @@ class HostSignals:
         with self._lock:
             if self._in_a_row < WARN_AFTER:
                 return None
-            return (
-                f"host heartbeat: {self._in_a_row} sends in a row failed (last: "
+            return (  # the same text while it stands: state is not republished every period
+                f"host heartbeat: {WARN_AFTER} or more sends in a row failed (last: "
                 f"{self._last_error}); retrying every {1000 * self.period_s:.0f} ms"
             )
 

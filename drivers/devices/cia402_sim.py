@@ -429,7 +429,7 @@ class Cia402Drive:
 
     # --- the watchdog of the host ---------------------------------------------------------------
     def _watch_params(self) -> tuple[dict[int, float], float]:
-        """``(_consumers(), _life_time())``, read again after a write to 0x100C / 0x100D / 0x1016."""
+        """``(_consumers(), _life_time())``, cached until the next SDO write or boot."""
         if self._watch is None:
             self._watch = (self._consumers(), self._life_time())
         return self._watch
