@@ -46,9 +46,9 @@ KEYS = Keys("demo")
 UNITS = {"counts_per_rev": 1000, "gear_ratio": 10, "velocity_units_per_count": 0.5}
 
 
-# The drives of these tests share the process with the backend: a generous host timeout rides
-# out scheduling stalls; the watchdog tests set the default (300 ms) explicitly.
-RELAXED = {"host_timeout_ms": 3000}
+# The drives of these tests share the process with the backend: a generous host timeout and
+# feedback timeout ride out scheduling stalls; the watchdog and feedback tests set theirs.
+RELAXED = {"host_timeout_ms": 3000, "feedback_timeout_ms": 2000}
 
 
 def make_config(channel: str, **can_fields: Any) -> FleetConfig:
@@ -1013,9 +1013,19 @@ def test_a_guarding_reply_with_an_unchanged_toggle_bit_is_a_fault(
 
 # --- real drives' object dictionaries (issue 25) ----------------------------------------------
 def default_config(channel: str, **can_fields: Any) -> FleetConfig:
-    """square4 with the default can section, on a virtual channel (and ``can_fields``)."""
+    """square4 with the default can section, on a virtual channel (and ``can_fields``).
+
+    Only the feedback timeout is relaxed (1 s): the emulated drives share this loaded process,
+    and the feedback's rate is measured, not left to the timeout (tools/bench/can_drives.py
+    runs the defaults exactly).
+    """
     data = yaml.safe_load(SQUARE4.read_text())
-    data["can"] = {"interface": "virtual", "channel": channel, **can_fields}
+    data["can"] = {
+        "interface": "virtual",
+        "channel": channel,
+        "feedback_timeout_ms": 1000,
+        **can_fields,
+    }
     return parse_config(data)
 
 
