@@ -25,13 +25,19 @@ MAX_PAYLOAD_BYTES = 1 << 20
 """Larger payloads are rejected before parsing [bytes]."""
 MAX_POINTS = 4096
 """Most obstacle points accepted in one message."""
-MAX_WAYPOINTS = 1000
-"""Most waypoints accepted in one goal."""
+MAX_WAYPOINTS = 100
+"""Most waypoints accepted in one goal. Each waypoint is a leg the planner plans (about 1 ms a
+leg on this machine, off the control thread) and the controller tracks; a route of a site
+rarely needs more than a few dozen, and a longer one is sent as several goals."""
+MAX_INT = 2**63 - 1
+"""Largest integer a message may carry (``seq``, counters): orjson's range, so every accepted
+message encodes again as it came; a larger one makes the sample invalid."""
 
 Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 """A finite JSON number; strict: ``true``, ``"12"`` or ``null`` are wrong types, not numbers."""
-Count = Annotated[int, Field(ge=0, strict=True)]
-"""A non-negative JSON integer; strict: ``true``, ``"3"`` or ``3.0`` are wrong types."""
+Count = Annotated[int, Field(ge=0, le=MAX_INT, strict=True)]
+"""A non-negative JSON integer up to :data:`MAX_INT`; strict: ``true``, ``"3"`` or ``3.0`` are
+wrong types."""
 
 
 class Keys:
@@ -203,6 +209,16 @@ class DriverStateMsg(_Stamped):
     warnings: list[str] = []
     """Standing conditions that do not stop the robot but that an operator must know (e.g. a
     drive without its host watchdog)."""
+    sensing: bool = False
+    """This robot is configured to sense (a ROS 2 ``scan_topic``, ``fake.lidar: true``, ...): the
+    daemon then expects fresh obstacle points from it, and holds the fleet without them."""
+    sensor_stale: bool = False
+    """Its sensor is older than ``sensing.max_age_ms``: the driver publishes no points (a silent
+    sensor is not free space) and the daemon holds the fleet."""
+    sensor: str | None = None
+    """What the sensor is, for people (e.g. ``"scan topic /r1/scan"``, ``"fake lidar"``)."""
+    sensor_age_ms: float | None = None
+    """Age of the sensor's latest data when the state was published [ms]."""
 
 
 class GoalPose(_Msg):
@@ -290,13 +306,36 @@ def decode_json(payload: bytes | bytearray | memoryview | str) -> Any:
         raise MessageError(f"non-finite number {name} in payload")
 
     try:
-        return json.loads(text, parse_constant=_no_constants)
+        data = json.loads(text, parse_constant=_no_constants)
     except MessageError:
         raise
     except (json.JSONDecodeError, RecursionError) as exc:
         raise MessageError(f"malformed JSON: {exc}") from None
     except Exception as exc:  # e.g. ValueError: an integer of more than 4300 digits
         raise MessageError(f"unusable JSON: {type(exc).__name__}: {exc}"[:300]) from None
+    if _orjson is not None:  # orjson refused it: an integer beyond a double is the usual cause
+        _no_big_ints(data)
+    return data
+
+
+def _no_big_ints(data: Any) -> None:
+    """Refuse an integer outside orjson's range (beyond a double: orjson refuses to parse it).
+
+    Such a number never belongs in a fleet message, and downstream it would not convert to a
+    float (``OverflowError``) or encode again. Only called on what orjson refused (rare).
+
+    Raises:
+        MessageError: an integer of more than 64 bits.
+    """
+    stack = [data]
+    while stack:
+        v = stack.pop()
+        if type(v) is int and not -(2**63) <= v < 2**64:
+            raise MessageError(f"integer of {len(str(abs(v)))} digits: too large for a message")
+        if isinstance(v, dict):
+            stack.extend(v.values())
+        elif isinstance(v, list):
+            stack.extend(v)
 
 
 def parse(model: type[M], payload: bytes | bytearray | memoryview | str) -> M:
@@ -352,10 +391,10 @@ def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[Obst
         if isinstance(data, dict) and data.keys() == {"t", "seq", "points"}:
             t, seq, pts = data["t"], data["seq"], data["points"]
             if (
-                type(t) in (int, float)
+                (type(t) is float or (type(t) is int and abs(t) < 2**63))
                 and math.isfinite(t)
                 and type(seq) is int
-                and seq >= 0
+                and 0 <= seq <= MAX_INT
                 and type(pts) is list
                 and len(pts) <= MAX_POINTS
             ):

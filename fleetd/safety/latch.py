@@ -82,9 +82,13 @@ class SafetyLatch:
     def trip(self, kind: str, reason: str) -> bool:
         """Latch a trip of ``kind``; True when that kind was not latched before.
 
-        A fault already latched keeps its first reason (the cause, not the consequences); a new
-        e-stop or restart refreshes the generation, so a resume that started before it cannot
-        clear it.
+        A fault already latched keeps its first reason (the cause, not the consequences) and its
+        generation: the same fault reported again (every tick while it lasts) is not a new trip,
+        so a resume whose reset succeeded clears it even when a tick re-reported it during the
+        reset (issue 20: one resume clears a fault even when it lands during a tick). A fault
+        that was not latched when the resume took its ticket is newer than the resume and stays.
+        A new e-stop or restart refreshes the generation, so a resume that started before it
+        cannot clear it.
 
         Raises:
             ValueError: an unknown kind.
@@ -96,8 +100,7 @@ class SafetyLatch:
             self.counts[kind] += 1
             old = self._trips.get(kind)
             if old is not None and kind == FAULT:
-                self._trips[kind] = Trip(kind, old.reason, self._generation, old.since)
-                return False
+                return False  # the same fault, still there: neither a new cause nor a new trip
             since = old.since if old is not None else self._clock()
             self._trips[kind] = Trip(kind, reason, self._generation, since)
             return old is None
