@@ -140,7 +140,6 @@ def test_bad_samples_in_a_row_make_the_robot_stale_then_recover() -> None:
     assert "r2" not in inp.snapshot().problems
     inp.on_sample("obstacles", "r2", b"[]")
     assert "10 bad obstacles samples in a row" in inp.snapshot().problems["r2"]
-    # relocalized far away: accepted as a new reference once the robot is stale
     inp.on_sample("pose", "r2", pose(c, 1.0))  # fresh pose, but obstacles still bad
     ok = json.dumps({"t": c.wall(), "seq": 9, "points": [[5.0, 5.0]]}).encode()
     assert inp.on_sample("obstacles", "r2", ok) is None
@@ -149,8 +148,20 @@ def test_bad_samples_in_a_row_make_the_robot_stale_then_recover() -> None:
     np.testing.assert_allclose(snap.obstacles, [[5.0, 5.0]])
 
 
-def test_stale_robot_accepts_a_far_pose_as_new_reference() -> None:
-    """After a timeout (e.g. a restarted driver), a pose far from the old one is accepted."""
+def healthy_fleet(inp: FleetInputs, c: Clock) -> None:
+    """Every robot alive and fresh for longer than recover_s."""
+    for rid in inp.order:
+        inp.on_alive(rid, True)
+    for _ in range(12):
+        feed_all(inp, c)
+        inp.snapshot()
+        c.t += 0.1
+    feed_all(inp, c)
+    assert inp.snapshot().healthy
+
+
+def test_a_stale_robot_never_takes_a_far_pose_unchecked() -> None:
+    """A robot stale for 1 s (e.g. a restarted driver elsewhere) still has its pose checked."""
     inp, c = make()
     inp.on_alive("r1", True)
     assert inp.on_sample("pose", "r1", pose(c, 0.0)) is None
@@ -158,9 +169,166 @@ def test_stale_robot_accepts_a_far_pose_as_new_reference() -> None:
     assert inp.on_sample("pose", "r1", pose(c, 3.0)) == "jump"
     c.t += 1.0
     inp.snapshot()
-    assert inp.on_sample("pose", "r1", pose(c, 3.0)) is None
-    c.t += 0.01
-    assert inp.on_sample("pose", "r1", pose(c, 6.0)) == "jump"
+    inp.on_alive("r1", False)  # the driver went away and came back
+    inp.on_alive("r1", True)
+    for _ in range(BASE.watchdog.bad_samples_stale + 2):  # refused samples reset nothing
+        assert inp.on_sample("pose", "r1", pose(c, 3.0)) == "jump"
+        c.t += 0.05
+    assert inp.snapshot().poses[0, 0] == 0.0
+
+
+def test_a_persistent_jump_latches_a_hold_that_only_resume_releases() -> None:
+    """Jumps for pose_timeout_ms with none near the reference: HOLD naming robot and jump."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    x1 = 1.0 + 3.65  # r2's odometry restarted: its poses are 3.65 m from the last accepted
+    assert inp.on_sample("pose", "r2", pose(c, x1)) == "jump"
+    assert inp.jumps.problem("r2") is None  # one sample is no decision yet
+    for _ in range(12):
+        c.t += 0.02
+        for rid in ("r1", "r3", "r4"):
+            inp.on_sample("pose", rid, pose(c, float(inp.order.index(rid))))
+        assert inp.on_sample("pose", "r2", pose(c, x1)) == "jump"
+    snap = inp.snapshot()
+    why = snap.problems["r2"]
+    assert "robot r2: pose jumped 3.65 m" in why and "resume" in why, why
+    assert snap.pose_problems["r2"] == why
+    assert inp.robots_status()["r2"]["pose_jump"] == why
+    # the robot is otherwise healthy again (fresh poses near the reference): still latched
+    for _ in range(60):
+        c.t += 0.02
+        feed_all(inp, c)
+    assert inp.snapshot().problems["r2"] == why
+    assert inp.on_sample("pose", "r2", pose(c, x1)) == "jump"
+    # a resume is the operator's decision: the next valid pose is the new reference
+    assert inp.resume() == ["r2"]
+    c.t += 0.02
+    assert inp.on_sample("pose", "r2", pose(c, x1)) is None
+    assert "r2" not in inp.snapshot().problems
+    c.t += 0.02
+    assert inp.on_sample("pose", "r2", pose(c, 1.0)) == "jump"  # checked against the new one
+    assert inp.resume() == []  # nothing latched: a resume releases nothing
+
+
+def test_a_driver_back_within_the_bound_is_accepted_and_an_outlier_forgotten() -> None:
+    """Back after a gap near its last pose: accepted at once; single or bursty jumps: no latch."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    inp.on_alive("r3", False)
+    c.t += 2.0
+    inp.snapshot()
+    inp.on_alive("r3", True)
+    assert inp.on_sample("pose", "r3", pose(c, 2.0 + 0.4)) is None  # within max_pose_jump
+    assert inp.jumps.problem("r3") is None
+    # a burst of hostile far poses between the driver's good ones never latches
+    for _ in range(20):
+        for _ in range(15):
+            assert inp.on_sample("pose", "r1", pose(c, 50.0)) == "jump"
+        c.t += 0.02
+        assert inp.on_sample("pose", "r1", pose(c, 0.0)) is None
+        inp.snapshot()
+    assert inp.jumps.problem("r1") is None and inp.jumps.latches == 0
+
+
+def test_an_unhealthy_robot_keeps_its_pose_reference() -> None:
+    """A drive fault or bad samples in a row make a robot unhealthy; its reference stays."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    state = {"t": c.wall(), "seq": 1, "backend": "fake", "fault": "drive 1 fault"}
+    assert inp.on_sample("state", "r4", json.dumps(state).encode()) is None
+    assert "drive fault" in inp.snapshot().problems["r4"]
+    for _ in range(BASE.watchdog.bad_samples_stale):
+        inp.on_sample("pose", "r4", b"garbage")
+    inp.snapshot()
+    assert inp.on_sample("pose", "r4", pose(c, 3.0 + 1.0)) == "jump"
+
+
+def state(c: Clock, **fields: object) -> bytes:
+    """A driver state message with ``fields``."""
+    return json.dumps({"t": c.wall(), "seq": 1, "backend": "fake", **fields}).encode()
+
+
+def points(c: Clock, dt: float = 0.0, seq: int = 1) -> bytes:
+    """An obstacle message stamped ``dt`` from now (the scan's own stamp)."""
+    return json.dumps({"t": c.wall() + dt, "seq": seq, "points": [[9.0, 9.0]]}).encode()
+
+
+def test_a_sensing_robot_without_fresh_points_holds_naming_its_sensor() -> None:
+    """No points yet from a sensing robot, points older than sensing.max_age_ms, sensor_stale."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    assert inp.on_sample("state", "r1", state(c, sensing=True, sensor="fake lidar")) is None
+    why = inp.snapshot().problems["r1"]
+    assert "robot r1" in why and "fake lidar" in why and "no obstacle points" in why
+    assert inp.on_sample("obstacles", "r1", points(c)) is None
+    assert "r1" not in inp.snapshot().problems
+    c.t += 0.6
+    feed_all(inp, c)
+    assert inp.on_sample("obstacles", "r1", points(c, dt=-0.55, seq=2)) is None  # an old scan
+    why = inp.snapshot().problems["r1"]
+    assert "fake lidar" in why and "for 550 ms" in why and "500 ms" in why, why
+    assert inp.on_sample("obstacles", "r1", points(c, seq=3)) is None
+    assert "r1" not in inp.snapshot().problems
+    st = state(c, sensing=True, sensor_stale=True, sensor="scan topic /r1/scan", sensor_age_ms=812)
+    assert inp.on_sample("state", "r1", st) is None
+    why = inp.snapshot().problems["r1"]
+    assert "scan topic /r1/scan" in why and "stale" in why and "812 ms" in why, why
+    sensor = inp.robots_status()["r1"]["sensor"]
+    assert sensor["stale"] is True and sensor["name"] == "scan topic /r1/scan"
+    # a robot that does not sense is not asked for points
+    assert inp.on_sample("state", "r2", state(c)) is None
+    c.t += 1.0
+    feed_all(inp, c)
+    assert "r2" not in inp.snapshot().problems
+
+
+def test_a_robot_in_deadman_while_commanded_holds_after_the_grace() -> None:
+    """In deadman while the daemon commands every tick: a problem after cmd_timeout_ms, named."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    grace = BASE.driver.cmd_timeout_ms / 1e3
+    assert inp.on_sample("state", "r2", state(c, deadman=True)) is None
+    for _ in range(10):  # not commanded: no deadman problem
+        c.t += 0.05
+        feed_all(inp, c)
+    assert "r2" not in inp.snapshot().problems
+    t0 = c.t
+    while c.t - t0 <= grace + 0.02:
+        inp.commanded()
+        feed_all(inp, c)
+        assert "r2" not in inp.snapshot().problems or c.t - t0 > grace
+        c.t += 0.02
+    inp.commanded()
+    feed_all(inp, c)
+    why = inp.snapshot().problems["r2"]
+    assert "robot r2: in deadman" in why and "commands" in why, why
+    # an e-stopped driver's deadman is expected: reported as the e-stop
+    assert inp.on_sample("state", "r2", state(c, deadman=True, estopped=True)) is None
+    assert "e-stopped" in inp.snapshot().problems["r2"]
+    assert inp.on_sample("state", "r2", state(c, deadman=True)) is None  # after the resume
+    inp.commanded()
+    assert "r2" not in inp.snapshot().problems  # a new grace
+    assert inp.on_sample("state", "r2", state(c, deadman=False)) is None
+    c.t += 1.0
+    inp.commanded()
+    feed_all(inp, c)
+    assert "r2" not in inp.snapshot().problems
+
+
+def test_integers_too_large_for_orjson_are_invalid_samples() -> None:
+    """A 400-digit integer on any key: dropped as invalid (no OverflowError escapes)."""
+    inp, _ = make()
+    inp.on_alive("r1", True)
+    big = "9" * 400
+    for leaf, payload in [
+        ("obstacles", '{"t": ' + big + ', "seq": 1, "points": [[1, 0]]}'),
+        ("obstacles", '{"t": 1, "seq": 1, "points": [[' + big + ", 0]]}"),
+        ("obstacles", '{"t": 1, "seq": ' + big + ', "points": [[1, 0]]}'),
+        ("pose", f'{{"t": 1, "seq": {2**64}, "x": 0, "y": 0, "theta": 0}}'),
+        ("state", '{"t": 1, "seq": 1, "backend": "x", "counters": {"a": ' + big + "}}"),
+    ]:
+        assert inp.on_sample(leaf, "r1", payload.encode()) == "invalid", payload[:40]
+    assert inp.robots_status()["r1"]["dropped"] == {"invalid": 5}
 
 
 def test_unsynchronized_clocks_use_configured_latency() -> None:
@@ -271,7 +439,9 @@ def test_payloads_bigger_or_deeper_than_any_valid_message_are_refused_before_par
     most = [[0.123456789, -12.123456789]] * K.MAX_POINTS
     assert len(K.parse(K.ObstaclesMsg, json.dumps({"t": 1.0, "seq": 1, "points": most})).points)
     wps = [{"x": 1.123456789, "y": -2.123456789, "theta_deg": 12.5}] * K.MAX_WAYPOINTS
-    assert len(K.parse(K.GoalMsg, json.dumps({"waypoints": wps})).waypoints or []) == 1000
+    assert len(K.parse(K.GoalMsg, json.dumps({"waypoints": wps})).waypoints or []) == 100
+    with pytest.raises(MessageError, match="100"):
+        K.parse(K.GoalMsg, json.dumps({"waypoints": wps + wps[:1]}))
 
 
 @settings(max_examples=200)

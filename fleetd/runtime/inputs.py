@@ -10,17 +10,24 @@ Checks (defaults from ``config.watchdog``):
   missing fields, wrong types) is dropped (``invalid``);
 * a message stamped more than ``future_tolerance_ms`` (100 ms) ahead of the daemon's clock is
   dropped (``future``; only with ``timing.clocks_synced``);
-* a message stamped before the last accepted one of the same key is dropped (``backwards``);
-* a pose farther than ``max_pose_jump`` (0.5 m) from the last accepted pose is dropped (``jump``);
+* a message stamped before the last accepted one of the same key is dropped (``backwards``),
+  unless the robot's pose is older than ``pose_timeout_ms`` or its token went away (its driver
+  may have restarted with another clock): the time order starts again after such a gap;
+* a pose farther than ``max_pose_jump`` (0.5 m) from the last accepted pose is dropped (``jump``),
+  **always**: the reference is never reset because earlier samples were refused, the robot went
+  stale or was unhealthy; jumps that persist latch a HOLD until a ``resume``
+  (:class:`~fleetd.safety.jumps.PoseJumps`);
 * a message for a robot id that is not in the fleet is dropped and counted (``unknown_robot``).
 
 A robot is *unhealthy* when its liveliness token ``alive/<id>`` is absent, its driver's latest
-``state`` reports a latched backend fault or e-stop (the robot cannot follow its commands), it has
-no pose yet, its pose is older than ``pose_timeout_ms`` (200 ms) or ``bad_samples_stale`` (10)
-samples of one key in a row were dropped. An unhealthy robot's next valid sample is taken as a
-new reference (no jump or time-order check against the old one), so a restarted or relocalized
-robot can come back; it must then stay healthy for ``recover_s`` (1 s) before the fleet moves
-again.
+``state`` reports a latched backend fault or e-stop (the robot cannot follow its commands), its
+pose jump is latched, its sensor is silent (:func:`~fleetd.safety.sensors.sensor_problem`), it
+stays in deadman while the daemon commands it (:class:`~fleetd.safety.deadman.DeadmanWatch`), it
+has no pose yet, its pose is older than ``pose_timeout_ms`` (200 ms) or ``bad_samples_stale``
+(10) samples of one key in a row were dropped. A robot that comes back (a restarted or
+reconnected driver) within ``max_pose_jump`` of its last accepted pose is accepted at once; it
+must then stay healthy for ``recover_s`` (1 s) before the fleet moves again. One that comes back
+elsewhere needs a ``resume``.
 
 The pose age is the time since receipt plus the pose's age at receipt: ``receipt wall time - t``
 with synchronized clocks (``timing.clocks_synced``), else ``timing.pose_latency_ms``.
@@ -42,6 +49,9 @@ from fleetd.config import FleetConfig
 from fleetd.errors import MessageError
 from fleetd.geometry import nearest_per_sector
 from fleetd.runtime import keys as K
+from fleetd.safety.deadman import DeadmanWatch
+from fleetd.safety.jumps import PoseJumps
+from fleetd.safety.sensors import sensor_problem
 
 LEAVES: dict[str, type[BaseModel]] = {
     "pose": K.PoseMsg,
@@ -94,7 +104,6 @@ class RobotSlot:
     accepted: dict[str, int] = field(default_factory=dict)
     healthy_since: float | None = None
     last_problem: str | None = None
-    _reset_reference: bool = True
 
     def age(self, leaf: str, now: float) -> float | None:
         """Age of the latest accepted ``leaf`` sample at monotonic time ``now`` [s]."""
@@ -122,6 +131,8 @@ class Snapshot:
             than ``recover_s``.
         obstacles_old: obstacle points left out because their message was older than
             ``sensing.max_age_ms``.
+        pose_problems: robot id -> why it lacks a fresh pose (none yet, too old, or a latched
+            jump): a goal is planned from measured poses only.
 
     """
 
@@ -135,6 +146,7 @@ class Snapshot:
     problems: dict[str, str]
     recovering: dict[str, float]
     obstacles_old: int = 0
+    pose_problems: dict[str, str] = field(default_factory=dict)
 
     @property
     def healthy(self) -> bool:
@@ -179,6 +191,12 @@ class FleetInputs:
         self._offsets = {r.id: config.robot_params(i).offset for i, r in enumerate(config.robots)}
         self.thinned = 0
         """Obstacle points dropped at receipt by :meth:`_thin`, in all."""
+        self.jumps = PoseJumps(
+            self.order, self.wd.max_pose_jump, self.wd.pose_timeout_ms / 1e3, self._resume
+        )
+        """The pose references and latched jumps (guarded by ``lock``)."""
+        self.deadman = DeadmanWatch(self.order, config.driver.cmd_timeout_ms / 1e3)
+        """Each robot's deadman while commanded (guarded by ``lock``)."""
 
     # ---------------------------------------------------------------- callbacks (any thread)
     def on_sample(self, leaf: str, robot_id: str, payload: bytes) -> str | None:
@@ -224,8 +242,11 @@ class FleetInputs:
             slot.bad_in_row[leaf] = 0
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
             if leaf == "pose":
-                slot._reset_reference = False
+                self.jumps.accept(robot_id, msg.x, msg.y)
                 self.fresh.notify_all()
+            elif leaf == "state":
+                excused = msg.estopped or msg.fault is not None or msg.hardware_estop is not None
+                self.deadman.state(robot_id, msg.deadman, excused, rx_mono)
             return None
 
     def wait_fresh(self, since: float, deadline: float) -> bool:
@@ -265,7 +286,21 @@ class FleetInputs:
                 return
             slot.alive = alive
             if not alive:
-                slot._reset_reference = True
+                self.deadman.forget(robot_id)
+
+    def commanded(self, now: float | None = None) -> None:
+        """The daemon published a command to every robot (at monotonic time ``now`` [s])."""
+        now = self.clock() if now is None else now
+        with self.lock:
+            self.deadman.commanded(now)
+
+    def resume(self) -> list[str]:
+        """An operator's resume: release the latched pose jumps; return the robots released.
+
+        Each released robot's next valid pose becomes its new reference.
+        """
+        with self.lock:
+            return self.jumps.resume()
 
     def _thin(self, robot_id: str, points: np.ndarray) -> np.ndarray:
         """Thin a dense scan at receipt: the nearest point per fine sector around the robot.
@@ -301,8 +336,6 @@ class FleetInputs:
     def _drop(self, slot: RobotSlot, leaf: str, reason: str) -> str:
         slot.dropped[reason] = slot.dropped.get(reason, 0) + 1
         slot.bad_in_row[leaf] = slot.bad_in_row.get(leaf, 0) + 1
-        if slot.bad_in_row[leaf] >= self.wd.bad_samples_stale:
-            slot._reset_reference = True
         return reason
 
     def _check(
@@ -311,19 +344,20 @@ class FleetInputs:
         t = float(msg.t)
         if self.config.timing.clocks_synced and t > rx_wall + self.wd.future_tolerance_ms / 1e3:
             return "future"
-        if self._reference_valid(slot, rx_mono):
-            prev = slot.latest.get(leaf)
-            if prev is not None and t < float(prev.msg.t):
-                return "backwards"
-            if leaf == "pose" and prev is not None:
-                jump = math.hypot(msg.x - prev.msg.x, msg.y - prev.msg.y)
-                if jump > self.wd.max_pose_jump:
-                    return "jump"
+        prev = slot.latest.get(leaf)
+        if prev is not None and t < float(prev.msg.t) and self._time_order_holds(slot, rx_mono):
+            return "backwards"
+        if leaf == "pose" and not self.jumps.judge(slot.id, msg.x, msg.y, rx_mono):
+            return "jump"  # against the last accepted pose, always (PoseJumps)
         return None
 
-    def _reference_valid(self, slot: RobotSlot, now: float) -> bool:
-        """Whether new samples are checked against the last accepted ones."""
-        if slot._reset_reference or slot.alive is False:
+    def _time_order_holds(self, slot: RobotSlot, now: float) -> bool:
+        """Whether stamps must follow the last accepted ones (not after a gap or a lost token).
+
+        Only the time order starts again after a gap (a restarted driver's clock may differ);
+        the position is always checked against the last accepted pose.
+        """
+        if slot.alive is False:
             return False
         age = slot.age("pose", now)
         return age is not None and age <= self.wd.pose_timeout_ms / 1e3
@@ -344,18 +378,28 @@ class FleetInputs:
             )
         if state is not None and state.msg.estopped:
             return f"robot {slot.id}: its driver is e-stopped (put on {self._resume} to release)"
+        jump = self.jumps.problem(slot.id)
+        if jump is not None:
+            return jump
+        if state is not None:
+            sensor = sensor_problem(
+                slot.id,
+                sensing=state.msg.sensing,
+                stale=state.msg.sensor_stale,
+                sensor=state.msg.sensor,
+                sensor_age_ms=state.msg.sensor_age_ms,
+                points_age_s=slot.age("obstacles", now),
+                max_age_s=self.max_points_age,
+            )
+            if sensor is not None:
+                return sensor
+        deadman = self.deadman.problem(slot.id, now)
+        if deadman is not None:
+            return deadman
         for leaf, n in slot.bad_in_row.items():
             if n >= self.wd.bad_samples_stale:
                 return f"robot {slot.id}: {n} bad {leaf} samples in a row"
-        age = slot.age("pose", now)
-        if age is None:
-            return f"robot {slot.id}: no pose received yet"
-        if age > self.wd.pose_timeout_ms / 1e3:
-            return (
-                f"robot {slot.id}: pose {age * 1e3:.0f} ms old "
-                f"(timeout {self.wd.pose_timeout_ms:.0f} ms)"
-            )
-        return None
+        return self._pose_age_problem(slot, now)
 
     # ---------------------------------------------------------------- the loop's side
     def snapshot(self, now: float | None = None) -> Snapshot:
@@ -371,7 +415,9 @@ class FleetInputs:
         old_points = 0
         problems: dict[str, str] = {}
         recovering: dict[str, float] = {}
+        pose_problems: dict[str, str] = {}
         with self.lock:
+            self.jumps.update(now)
             for i, rid in enumerate(self.order):
                 slot = self.slots[rid]
                 p = slot.latest.get("pose")
@@ -390,12 +436,14 @@ class FleetInputs:
                         old_points += len(o.points)
                     else:
                         pts.append(o.points)
+                stale_pose = self._pose_problem(slot, now)
+                if stale_pose is not None:
+                    pose_problems[rid] = stale_pose
                 problem = self._problem(slot, now)
                 if problem is not None:
                     problems[rid] = problem
                     slot.last_problem = problem
                     slot.healthy_since = None
-                    slot._reset_reference = True
                     continue
                 if slot.healthy_since is None:
                     slot.healthy_since = now
@@ -414,13 +462,35 @@ class FleetInputs:
             problems=problems,
             recovering=recovering,
             obstacles_old=old_points,
+            pose_problems=pose_problems,
         )
+
+    def _pose_problem(self, slot: RobotSlot, now: float) -> str | None:
+        """Why robot ``slot`` lacks a fresh, accepted pose now, or None."""
+        jump = self.jumps.problem(slot.id)
+        return jump if jump is not None else self._pose_age_problem(slot, now)
+
+    def _pose_age_problem(self, slot: RobotSlot, now: float) -> str | None:
+        """Why robot ``slot``'s latest accepted pose is missing or too old, or None."""
+        age = slot.age("pose", now)
+        if age is None:
+            return f"robot {slot.id}: no pose received yet"
+        if age > self.wd.pose_timeout_ms / 1e3:
+            return (
+                f"robot {slot.id}: pose {age * 1e3:.0f} ms old "
+                f"(timeout {self.wd.pose_timeout_ms:.0f} ms)"
+            )
+        return None
 
     def robots_status(self, now: float | None = None) -> dict[str, dict[str, Any]]:
         """Return the status of each robot.
 
         Per robot: ``alive``, ``pose_age_ms``, ``healthy``, ``problem``, ``pose``
-        ``[x [m], y [m], theta_deg [deg]]``, ``dropped`` per reason, ``accepted`` per key.
+        ``[x [m], y [m], theta_deg [deg]]``, ``dropped`` per reason, ``accepted`` per key,
+        ``pose_jump`` (the latched jump's reason, or null), ``deadman`` (its driver's flag, null
+        before its first state), ``sensor`` (null before its first state, else ``sensing``,
+        ``stale``, ``name``, ``age_ms`` as its driver says, and ``points_age_ms`` [ms], the age
+        of its latest obstacle points).
         """
         now = self.clock() if now is None else now
         out: dict[str, dict[str, Any]] = {}
@@ -429,6 +499,8 @@ class FleetInputs:
                 slot = self.slots[rid]
                 age = slot.age("pose", now)
                 p = slot.latest.get("pose")
+                state = slot.latest.get("state")
+                o_age = slot.age("obstacles", now)
                 problem = self._problem(slot, now)
                 out[rid] = {
                     "alive": bool(slot.alive),
@@ -438,6 +510,15 @@ class FleetInputs:
                     "pose": None if p is None else [p.msg.x, p.msg.y, math.degrees(p.msg.theta)],
                     "dropped": dict(slot.dropped),
                     "accepted": dict(slot.accepted),
+                    "pose_jump": self.jumps.problem(rid),
+                    "deadman": None if state is None else bool(state.msg.deadman),
+                    "sensor": None if state is None else {
+                        "sensing": state.msg.sensing,
+                        "stale": state.msg.sensor_stale,
+                        "name": state.msg.sensor,
+                        "age_ms": state.msg.sensor_age_ms,
+                        "points_age_ms": None if o_age is None else round(o_age * 1e3, 1),
+                    },
                 }
         return out
 
