@@ -355,7 +355,21 @@ class SiteConfig(_Model):
     footprint_points: Annotated[int, Field(ge=1, le=64)] = 8
     """Points on that circle (plus its centre) per robot [-]."""
     max_age_ms: Positive = 500.0
-    """Another team's robot whose last pose is older than this is forgotten [ms]."""
+    """Another team's robot whose last pose is older than this is reported ``stale`` in the
+    status (it stays an obstacle, growing, see ``forget_s``) [ms]."""
+    forget_s: Positive | None = None
+    """Another team's robot whose last pose is older than this is forgotten; None = never (a
+    crashed neighbour is still physically there) [s]."""
+    top_speed: Positive | None = None
+    """How fast the other teams' robots can move [m/s]: their footprint grows by this times the
+    age of their last pose (capped, ``max_growth``); None = this team's own top speed (its
+    largest wheel speed times its wheel radius)."""
+    top_speeds: dict[Annotated[str, Field(pattern=ID_PATTERN)], Positive] = {}
+    """Per team name: its top speed [m/s], over ``top_speed``."""
+    max_growth: NonNegative = 1.0
+    """Cap of that growth [m]: a robot whose driver or link died is stopped by its own deadman
+    within a fraction of a second, well within a metre (only real hardware can confirm how far
+    one coasts)."""
 
 
 class Stages(_Model):
@@ -404,6 +418,10 @@ class PlanningConfig(_Model):
     """Sides of the polygon circumscribing each inflated circle (and round corner) [-]."""
     point_radius: Positive = 0.1
     """At a replan after a stall, each sensed obstacle point is a circle of this radius [m]."""
+    worker: Literal["process", "thread"] = "process"
+    """Where the daemon plans, off its control thread: ``process``, a planner process forked
+    from the daemon (a plan never holds the interpreter lock the loop needs; a thread where
+    ``os.fork`` is missing), or ``thread``, a thread of the daemon."""
 
 
 class CircleObstacle(_Model):

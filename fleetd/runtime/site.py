@@ -1,19 +1,21 @@
-"""Other teams on the same site: their robots' latest poses, as obstacle points for this team.
+"""Other teams on the same site: their robots' poses, as obstacle points for this team.
 
 Each daemon sees only its own fleet's keys, so two teams whose paths cross on one floor would
 collide. With ``site.avoid_teams`` (default ``all``) the daemon also subscribes to
 ``fleet/*/robot/*/pose`` (a list: each listed team's ``fleet/<team>/robot/*/pose``) and keeps,
-for every robot of another fleet (every fleet, or the listed ones), its latest valid pose;
-every tick those robots become obstacle points: their centre and ``site.footprint_points``
-points on a circle of ``site.footprint_radius`` around it. Poses older
-than ``site.max_age_ms`` are forgotten. Payloads are parsed as strictly as the fleet's own
-(:class:`~fleetd.runtime.keys.PoseMsg`); bad ones are counted and dropped.
+for every robot of another fleet (every fleet, or the listed ones), its latest valid pose
+(:class:`~fleetd.safety.neighbours.Neighbours`, pure); every tick those robots become obstacle
+points: their centre and a ring around it of ``site.footprint_radius``, grown by how far the
+robot could have moved since its pose (``site.top_speed`` x age, capped at
+``site.max_growth``). A robot whose poses stop (its driver crashed, its link died) stays there
+until a newer pose says otherwise or ``site.forget_s`` passes (default: never). The time of a
+pose is its stamp ``t`` bounded by the time it was taken from the subscription (with
+``timing.clocks_synced: false``, that time alone). Payloads are parsed as strictly as the
+fleet's own (:class:`~fleetd.runtime.keys.PoseMsg`); bad ones are counted and dropped.
 """
 
 from __future__ import annotations
 
-import math
-import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -25,11 +27,10 @@ from numpy.typing import NDArray
 from fleetd.config import FleetConfig
 from fleetd.errors import MessageError
 from fleetd.runtime import keys as K
+from fleetd.safety.neighbours import MAX_OTHER_ROBOTS, Neighbours
 
 POSE_WILDCARD = "fleet/*/robot/*/pose"
 """Every fleet's poses."""
-MAX_OTHER_ROBOTS = 256
-"""Most robots of other teams tracked (a flood of made-up ids cannot grow the table further)."""
 OTHER_TEAMS_RING = 1024
 """Samples of the other teams' poses held between two ticks per subscription (the newest; a
 flood drops the oldest)."""
@@ -37,28 +38,48 @@ DRAIN_PER_TICK = 256
 """Most samples taken from each subscription per tick (a flood costs a tick a bounded time)."""
 
 
+def own_top_speed(config: FleetConfig) -> float:
+    """This team's top speed [m/s]: the largest wheel speed times the wheel radius, of any robot."""
+    best = 0.0
+    for i in range(len(config.robots)):
+        p = config.robot_params(i)
+        best = max(best, p.wheel_radius * max(abs(p.wheel_speed_max), abs(p.wheel_speed_min)))
+    return best
+
+
 class OtherTeams:
-    """The latest poses of the other teams' robots (thread-safe; callbacks store, ticks read).
+    """The other teams' robots (thread-safe; the tick drains and reads).
 
     Args:
-        config: this fleet's config (``fleet``, ``site``).
-        clock: monotonic clock [s].
+        config: this fleet's config (``fleet``, ``site``, ``timing.clocks_synced``).
+        wall: wall clock [s], the clock of the poses' stamps.
     """
 
-    def __init__(self, config: FleetConfig, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, config: FleetConfig, wall: Callable[[], float] = time.time) -> None:
         self.fleet = config.fleet
         site = config.site
         self.watch: set[str] | None = None if site.avoid_teams == "all" else set(site.avoid_teams)
         self.enabled = self.watch is None or bool(self.watch)
         self.radius = site.footprint_radius
-        self.max_age = site.max_age_ms / 1e3
-        a = np.linspace(0.0, 2.0 * math.pi, site.footprint_points, endpoint=False)
-        self._ring = np.vstack([[0.0, 0.0], np.c_[np.cos(a), np.sin(a)] * self.radius])
-        self.clock = clock
-        self._lock = threading.Lock()
-        self._latest: dict[tuple[str, str], tuple[float, float, float, float]] = {}
-        self.dropped = 0
-        """Samples of other teams that did not parse (or went over the table's size)."""
+        self.synced = config.timing.clocks_synced
+        default = site.top_speed if site.top_speed is not None else own_top_speed(config)
+        speeds = dict(site.top_speeds)
+        self.robots = Neighbours(
+            site.footprint_radius,
+            site.footprint_points,
+            lambda team: speeds.get(team, default),
+            site.max_growth,
+            site.max_age_ms / 1e3,
+            site.forget_s,
+        )
+        self.wall = wall
+        self.invalid = 0
+        """Samples of other teams that did not parse."""
+
+    @property
+    def dropped(self) -> int:
+        """Samples not kept: invalid ones, and those over the table's size."""
+        return self.invalid + self.robots.refused
 
     def keys(self) -> list[str]:
         """The keys the daemon subscribes to for the other teams' poses.
@@ -73,8 +94,14 @@ class OtherTeams:
             return [POSE_WILDCARD]
         return [K.Keys(t).robot_wildcard("pose") for t in sorted(self.watch) if t != self.fleet]
 
-    def offer(self, key: str, payload: bytes) -> bool:
-        """Store one sample of ``fleet/<team>/robot/<id>/pose``; False when not kept."""
+    def offer(self, key: str, payload: bytes, received: float | None = None) -> bool:
+        """Store one sample of ``fleet/<team>/robot/<id>/pose``; False when not kept.
+
+        Args:
+            key: the sample's key.
+            payload: its payload.
+            received: when it was received [s, wall clock] (default: now).
+        """
         parts = key.split("/")
         if len(parts) != 5 or parts[0] != "fleet" or parts[2] != "robot" or parts[4] != "pose":
             return False
@@ -84,47 +111,52 @@ class OtherTeams:
         try:
             msg = K.parse(K.PoseMsg, payload)
         except MessageError:
-            with self._lock:
-                self.dropped += 1
+            self.invalid += 1
             return False
-        with self._lock:
-            if (team, rid) not in self._latest and len(self._latest) >= MAX_OTHER_ROBOTS:
-                self.dropped += 1
-                return False
-            self._latest[(team, rid)] = (msg.x, msg.y, msg.theta, self.clock())
-        return True
+        rx = self.wall() if received is None else received
+        stamp = float(msg.t) if self.synced else None
+        return self.robots.offer(team, rid, msg.x, msg.y, msg.theta, stamp, rx)
 
     def drain(self, receivers: Sequence[Any], limit: int = DRAIN_PER_TICK) -> int:
         """Offer what each subscription's ring channel holds (at most ``limit`` each).
 
-        The daemon calls it at every tick, so a pose counts as received at the tick after it
-        arrived (at most one period later [s]). Returns how many samples were kept.
+        The daemon calls it at every tick; a pose's receipt time is then the tick's, at most one
+        period after it arrived, which only bounds its stamp. Returns how many samples were kept.
         """
         kept = 0
-        for rx in receivers:
+        rx = self.wall()
+        for receiver in receivers:
             for _ in range(limit):
-                sample = rx.try_recv()
+                sample = receiver.try_recv()
                 if sample is None:
                     break
                 if sample.kind == zenoh.SampleKind.PUT:
-                    kept += self.offer(str(sample.key_expr), sample.payload.to_bytes())
+                    kept += self.offer(str(sample.key_expr), sample.payload.to_bytes(), rx)
         return kept
 
     def points(self, now: float | None = None) -> NDArray[np.float64]:
-        """Obstacle points ``(k, 2)`` [m] of every fresh robot of the other teams."""
-        now = self.clock() if now is None else now
-        with self._lock:
-            for k in [k for k, v in self._latest.items() if now - v[3] > self.max_age]:
-                del self._latest[k]
-            centres = np.array([(v[0], v[1]) for v in self._latest.values()], dtype=float)
-        if len(centres) == 0:
-            return np.zeros((0, 2))
-        return (centres[:, None, :] + self._ring[None, :, :]).reshape(-1, 2)
+        """Obstacle points ``(k, 2)`` [m] of the other teams' robots at wall time ``now`` [s]."""
+        return self.robots.points(self.wall() if now is None else now)
 
     def seen(self) -> dict[str, int]:
-        """Fleet name -> how many of its robots are tracked now."""
-        with self._lock:
-            out: dict[str, int] = {}
-            for team, _ in self._latest:
-                out[team] = out.get(team, 0) + 1
-            return out
+        """Fleet name -> how many of its robots are kept."""
+        return self.robots.seen()
+
+    def status(self, now: float | None = None) -> dict[str, Any]:
+        """The status's ``site`` field at wall time ``now`` [s].
+
+        ``teams`` (robots kept per team), ``robots`` (per team and id: ``age_ms`` [ms],
+        ``stale``, ``radius_m`` [m], the grown footprint, ``pose`` [m, m, deg]), ``dropped``,
+        ``forgotten``.
+        """
+        now = self.wall() if now is None else now
+        return {
+            "teams": self.seen(),
+            "robots": self.robots.status(now),
+            "dropped": self.dropped,
+            "forgotten": self.robots.forgotten,
+        }
+
+
+__all__ = ["DRAIN_PER_TICK", "MAX_OTHER_ROBOTS", "OTHER_TEAMS_RING", "POSE_WILDCARD",
+           "OtherTeams", "own_top_speed"]
