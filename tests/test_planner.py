@@ -226,12 +226,17 @@ def test_a_door_the_team_fits_through_and_one_it_does_not() -> None:
 
 
 def test_refused_starts_and_goals_name_the_reason() -> None:
-    """Goals within safety.team, starts within safety.team - margin or inside: refused."""
+    """Goals within safety.team, starts inside or touching an obstacle: refused.
+
+    A start closer than safety.team - margin is not refused when its path leads away (issue 20).
+    """
     planner = TeamPlanner([Circle(center=(5.0, 0.0), radius=0.5)], 2.0, 0.5)
     with pytest.raises(PlanningError, match=r"goal .* closer than 2\.00 m"):
         planner.plan((0.0, 0.0, 0.0), [(7.0, 0.0, 0.0)])
-    with pytest.raises(PlanningError, match=r"start .* closer than 1\.50 m"):
-        planner.plan((6.5, 0.0, 0.0), [(12.0, 0.0, 0.0)])
+    away = planner.plan((6.5, 0.0, 0.0), [(12.0, 0.0, 0.0)])  # 1.0 m from it, going away
+    assert away.direct and away.waypoints[-1][:2] == (12.0, 0.0)
+    with pytest.raises(PlanningError, match=r"start .* too close to plan from"):
+        planner.plan((5.505, 0.0, 0.0), [(12.0, 0.0, 0.0)])
     with pytest.raises(PlanningError, match="inside obstacle 0"):
         TeamPlanner([box(0, 0, 1, 1)], 1.0, 0.2).plan((0.5, 0.5, 0.0), [(5.0, 5.0, 0.0)])
     assert issubclass(PlanningError, ControlError)

@@ -23,11 +23,12 @@ Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``):
    controller gets exactly the goal it would get without a planner.
 
 A start or goal inside an inflated obstacle: the goal is refused when closer than
-``safety.team`` to an obstacle (the daemon's goal check), the start when closer than
-``safety.team - margin`` (a fleet that stopped at its safety distance can still replan); in the
-margin between, the segments leaving that point are checked against the obstacle grown only to
-the point's own distance. No path, or a refused start or goal, raises
-:class:`~fleetd.errors.PlanningError` with the reason.
+``safety.team`` to an obstacle (the daemon's goal check); the start is never refused for its
+distance (a fleet that stopped at its safety distance, or was started near a wall, can still
+take a goal that leads away), only when it lies inside an obstacle or too close to one to be
+drawn apart from it; the segments leaving such a point are checked against the obstacle grown
+only to the point's own distance, so a path never leads closer to it. No path, or a refused
+start or goal, raises :class:`~fleetd.errors.PlanningError` with the reason.
 """
 
 from __future__ import annotations
@@ -484,12 +485,17 @@ class TeamPlanner:
             poly = part.polygon(grow, self.sides) if grow > 0.0 else None
             if poly is not None and (len(poly) < 3 or _Pieces([poly]).inside(p[None, :])[0, 0]):
                 poly = None
+            if poly is None and what == "start":  # dropping the piece would ignore the obstacle
+                raise PlanningError(
+                    f"the {what} ({p[0]:g}, {p[1]:g}) is {d:.2f} m from obstacle "
+                    f"{part.obstacle}: too close to plan from (move the fleet away first)"
+                )
             pieces = pieces.replaced(j, poly)
         return pieces
 
     def _ends(self, s: Array, g: Array, base: _Pieces) -> tuple[_Pieces, _Pieces, _Pieces]:
         """Pieces for segments from the start, into the goal, and the start-goal segment."""
-        from_s = self._endpoint(s, "start", max(0.0, self.clearance - self.margin), base)
+        from_s = self._endpoint(s, "start", 0.0, base)  # refused only inside (issue 20)
         from_g = self._endpoint(g, "goal", self.clearance, base)
         both = from_s if from_g is base else from_g
         if from_s is not base and from_g is not base:
