@@ -42,7 +42,8 @@ class FakeFleet:
 
     ``pause(rid)`` stops a robot's pose publication (a stale robot); ``drop_token(rid)`` removes
     its liveliness token (a lost driver); ``frozen = True`` keeps every robot where it is while
-    the poses go on (wheels spinning against something).
+    the poses go on (wheels spinning against something); ``offsets[rid] = (dx, dy)`` shifts the
+    poses a robot publishes from its true pose (an odometry that restarted elsewhere).
     """
 
     def __init__(self, session: zenoh.Session, cfg: FleetConfig) -> None:
@@ -54,6 +55,7 @@ class FakeFleet:
         self.u = np.zeros((len(self.ids), 2))
         self.cmds: dict[str, list[K.CmdMsg]] = {r: [] for r in self.ids}
         self.paused: set[str] = set()
+        self.offsets: dict[str, tuple[float, float]] = {}
         self.frozen = False
         self.lock = threading.Lock()
         self.tokens = {r: session.liveliness().declare_token(self.keys.alive(r)) for r in self.ids}
@@ -86,6 +88,8 @@ class FakeFleet:
                 if rid in self.paused:
                     continue
                 x, y, th = poses[i]
+                dx, dy = self.offsets.get(rid, (0.0, 0.0))
+                x, y = x + dx, y + dy
                 self.s.put(
                     self.keys.pose(rid),
                     json.dumps({"t": time.time(), "seq": self.seq, "x": x, "y": y, "theta": th}),
@@ -311,6 +315,8 @@ def test_bad_samples_dropped_and_counted(harness: Callable[..., Harness]) -> Non
         (k.pose("r1"), json.dumps({"t": now + 100, "seq": 1, "x": x, "y": y, "theta": 0.0})),
         (k.wheels("r1"), json.dumps({"t": now, "seq": 1, "left": "fast", "right": 0})),
         (k.obstacles("r1"), json.dumps({"t": now, "seq": 1, "points": [[1e999, 0]]})),
+        # an integer too large for orjson: invalid, not an OverflowError in the callback
+        (k.obstacles("r1"), f'{{"t": {now!r}, "seq": 1, "points": [[{"9" * 400}, 0]]}}'),
         (k.pose("ghost"), json.dumps({"t": now, "seq": 1, "x": 0, "y": 0, "theta": 0})),
     ]
     for key, payload in bad:
@@ -319,12 +325,13 @@ def test_bad_samples_dropped_and_counted(harness: Callable[..., Harness]) -> Non
     def counted() -> dict[str, Any] | None:
         st = h.status()
         d = st["robots"]["r1"]["dropped"]
-        ok = sum(d.values()) >= 7 and st["dropped_unknown_robot"]["total"] >= 1
+        ok = sum(d.values()) >= 8 and st["dropped_unknown_robot"]["total"] >= 1
         return st if ok else None
 
     st = wait_for(counted, 5.0, what="drop counters")
     d = st["robots"]["r1"]["dropped"]
-    assert d["invalid"] >= 4 and d["jump"] == 1 and d["backwards"] == 1 and d["future"] == 1
+    assert d["invalid"] >= 5 and d["jump"] == 1 and d["backwards"] == 1 and d["future"] == 1
+    assert st["counters"]["callback_errors"] == 0
     assert st["dropped_unknown_robot"]["by_id"] == {"ghost": 1}
     assert st["stage"] == "IDLE"  # a few bad samples do not stop the fleet
     # the stored pose is still the robot's real one

@@ -5,13 +5,18 @@ safety fallbacks of the runtime.
 
 Each tick (``config.rate_hz``, absolute deadlines, see :mod:`fleetd.runtime.rate`):
 
-1. apply the operator's events received since the last tick (goal, cancel, confirm);
-2. take a :class:`~fleetd.runtime.inputs.Snapshot` of the latest valid samples of every robot;
-3. decide: STOPPED (e-stop latched), HOLD (restart, stale or lost robot, recovery), or a
+1. take a :class:`~fleetd.runtime.inputs.Snapshot` of the latest valid samples of every robot;
+2. apply the operator's events received since the last tick (goal, cancel, confirm): a goal is
+   handed to the planning worker with the snapshot's measured poses
+   (:mod:`fleetd.runtime.planning`), and a plan the worker finished is applied;
+3. decide: STOPPED (e-stop latched), HOLD (restart, stale or lost robot, a latched pose jump, a
+   silent sensor, a deadman, recovery), or a
    :meth:`Controller.step <fleetd.control.Controller.step>` (IDLE, S1, S2, WAIT_CONFIRM, ARRIVED);
 4. publish ``robot/<id>/cmd`` for every robot (zero unless the controller ran);
-5. publish ``telemetry`` (the record line), write the record, publish ``status`` at 5 Hz,
-   save the state file when the goal or waypoint changed, and send the systemd keep-alive.
+5. publish ``telemetry`` (the record line), hand it to the record writer's queue
+   (:mod:`fleetd.runtime.record_writer`), publish ``status`` at 5 Hz and answer the status
+   queries parked meanwhile (:mod:`fleetd.runtime.status`), save the state file when the goal
+   or waypoint changed, and send the systemd keep-alive.
 
 Latency compensation (issue 8, ``docs/prediction.md``): each tick the new poses go to the
 localization filter (``filter.enabled``), and the controller is called with the poses the
@@ -26,7 +31,9 @@ control step, and ``filtered`` (the filter's estimates) with the filter.
 
 Zenoh callbacks only parse, validate and store; the loop does the work. The only exception is the
 e-stop: its callback latches STOPPED and publishes zero commands at once, under the same lock as
-the loop's publishing, so no motion command leaves after an e-stop was received.
+the loop's publishing, so no motion command leaves after an e-stop was received. What may take
+longer than a tick runs on its own thread: planning (``fleetd-planner``) and the record and live
+view (``fleetd-record``).
 """
 
 from __future__ import annotations
@@ -53,10 +60,12 @@ from fleetd.runtime import keys as K
 from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.planning import GoalPlanning
-from fleetd.runtime.rate import RateTimer, percentiles
-from fleetd.runtime.record import Sink, Sinks, encode_line, jsonable, open_record
+from fleetd.runtime.rate import RateTimer
+from fleetd.runtime.record import Sink, Sinks, encode_line, open_record
+from fleetd.runtime.record_writer import SinkWriter
 from fleetd.runtime.site import OTHER_TEAMS_RING, OtherTeams
 from fleetd.runtime.state import Pose, SavedState, StateFile
+from fleetd.runtime.status import Facts, StatusBuilder, pose_dict
 from fleetd.safety import (
     ESTOP,
     RESTART,
@@ -180,10 +189,6 @@ class Measure:
         return fe, np.asarray(st.centroid, dtype=float), self.navigation.team_heading(st)
 
 
-def _pose_dict(p: Pose) -> dict[str, float]:
-    return {"x": p[0], "y": p[1], "theta_deg": math.degrees(p[2])}
-
-
 class Daemon:
     """The fleet daemon around a controller, over an open Zenoh session.
 
@@ -195,7 +200,9 @@ class Daemon:
         record: a record path, or None (``.jsonl``: appended to; ``.mcap``: a new file,
             :func:`~fleetd.runtime.record.open_record`).
         sinks: more :class:`~fleetd.runtime.record.Sink` s given every tick (e.g. the Foxglove
-            server); their exceptions are counted in ``sinks.errors``, never raised.
+            server), on the record writer's thread; their exceptions are counted in
+            ``sinks.errors`` and the ticks the writer could not keep up with in
+            ``sinks.dropped``, never raised.
         state_file: the state file path (default ``config.state_file``; None = no state file).
         notifier: the systemd notifier (default from ``$NOTIFY_SOCKET``).
         clock: monotonic clock [s].
@@ -241,7 +248,9 @@ class Daemon:
         self._prediction_view: dict[str, Any] = {}
         self.notifier = notifier if notifier is not None else Notifier()
         self.recorder = open_record(record, config, source="daemon") if record else None
-        self.sinks = Sinks([*([self.recorder] if self.recorder else []), *(sinks or [])])
+        self.sinks = SinkWriter(
+            Sinks([*([self.recorder] if self.recorder else []), *(sinks or [])])
+        )
         sf = state_file if state_file is not None else config.state_file
         self.state_file = StateFile(sf) if sf else None
 
@@ -261,7 +270,7 @@ class Daemon:
             known=config.sensing.known_obstacles,
         )
         self._obstacle_stats: dict[str, int] | None = None
-        self.others = OtherTeams(config, clock)  # site.avoid_teams: the other teams' robots
+        self.others = OtherTeams(config, wall)  # site.avoid_teams: the other teams' robots
         self._restart_note = ""
         self._pending_goal: tuple[bool, list[Pose] | None] | None = None
         self._confirms = 0
@@ -277,6 +286,8 @@ class Daemon:
             "tick_errors": 0,
             "stalls": 0,
             "record_errors": 0,
+            "record_dropped": 0,
+            "pose_jumps": 0,
             "obstacle_points_old": 0,
             "obstacle_points_reduced": 0,
             "obstacle_points_thinned": 0,
@@ -293,17 +304,22 @@ class Daemon:
         self.reason = "starting"
         self._t_start = clock()
         self._cmd_seq = 0
-        self._status_seq = 0
         self._status_every = max(1, round(config.rate_hz / STATUS_HZ))
         self._step_us: deque[float] = deque(maxlen=1000)
         self._view: dict[str, Any] = {}
-        self._status_bytes = b"{}"
+        self.status_builder = StatusBuilder(config, self.keys.status, self, self._step_us,
+                                            clock, wall)
         self._closed = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
-        self._declare()
-        self._status_bytes = K.encode(self.build_status())
+        try:
+            self._declare()
+        except FleetError:
+            self.planning.close()  # its planner process
+            self.sinks.close()
+            raise
+        self.build_status()
 
     # ------------------------------------------------------------------ zenoh entities
     def _declare(self) -> None:
@@ -332,7 +348,7 @@ class Daemon:
             self._alive_sub = s.liveliness().declare_subscriber(
                 k.alive_wildcard, self._guard(self._on_alive), history=True
             )
-            self._queryable = s.declare_queryable(k.status, self._guard(self._on_query))
+            self._queryable = s.declare_queryable(k.status, self._guard(self.status_builder.ask))
             self._token = s.liveliness().declare_token(k.alive(RESERVED_ID))
         except Exception as exc:
             raise FleetError(f"cannot declare the daemon's zenoh entities: {exc}") from None
@@ -409,18 +425,12 @@ class Daemon:
         with self._pub_lock:
             was = self.latch.latched
             self.latch.resume()
+            released = self.inputs.resume()  # latched pose jumps: the new poses are accepted
             self.counters["resumes"] += 1
         if was:
             log.info("resume received")
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        # a fresh status (the loop's figures as of its last tick), so that a `zenoh get` right
-        # after a put already shows its effect; the cached one if that fails
-        try:
-            payload = K.encode(self.build_status())
-        except Exception:
-            payload = self._status_bytes
-        query.reply(self.keys.status, payload)
+        if released:
+            log.warning("resume: accepting the new poses of %s", ", ".join(released))
 
     # ------------------------------------------------------------------ state file
     def _restore_state(self) -> None:
@@ -444,7 +454,7 @@ class Daemon:
         self._saved = (self._goal_key(), self._wp_index)
         log.warning(
             "restarted with goal %s (waypoint %d) from %s: HOLD until a put on %s",
-            [_pose_dict(p) for p in self._goal],
+            [pose_dict(p) for p in self._goal],
             self._wp_index,
             self.state_file.path,
             self.keys.resume,
@@ -466,34 +476,46 @@ class Daemon:
             log.error("%s", exc)
 
     # ------------------------------------------------------------------ the tick
-    def _apply_events(self) -> None:
+    def _apply_events(self, snap: Snapshot) -> None:
+        """The operator's goal, cancel and confirms; the plan the worker finished (issue 20.7)."""
         with self._lock:
             pending, self._pending_goal = self._pending_goal, None
             confirms, self._confirms = self._confirms, 0
-        if pending is not None and pending[1] is not None:  # issue 14: plan the goal
-            try:
-                pending = (True, self.planning.goal_applied(pending[1], self._view.get("poses")))
-            except PlanningError as exc:
-                self._reject(str(exc))  # like other bad goals: the old goal stays
-                pending = None
         if pending is not None:
             _, goal = pending
             if goal is None:
-                self.planning.cancelled()  # issue 14
+                self.planning.cancelled()  # issue 14; a plan on the worker is dropped
                 self._goal = None
                 self._wp_offset = self._wp_index = 0
                 self.ctrl.reset()
                 self.counters["cancels"] += 1
                 log.info("goal cancelled")
             else:
-                self._goal = goal
-                self._wp_offset = self._wp_index = 0
-                self.counters["goals"] += 1
-                log.info("new goal %s", [_pose_dict(p) for p in goal])
+                try:  # planned from this tick's measured poses, on the worker (issue 20.6/7)
+                    ready = self.planning.request_goal(goal, snap.poses, snap.pose_problems)
+                except PlanningError as exc:
+                    self._reject(str(exc))  # like other bad goals: the old goal stays
+                    ready = None
+                if ready is not None:  # planner: none
+                    self._set_goal(ready)
+        done = self.planning.poll()
+        if done is not None and done.kind == "goal":
+            if done.waypoints is None:
+                self._reject(done.error or "the goal could not be planned")
+            else:
+                self._set_goal(done.waypoints)
+        elif done is not None and done.waypoints is not None:  # issue 14: replanned on a stall
+            self._goal, self._wp_offset, self._wp_index = done.waypoints, 0, 0
         if confirms:
             self.counters["confirms"] += confirms
             self.ctrl.confirm_payload()
             log.info("payload confirmed")
+
+    def _set_goal(self, goal: list[Pose]) -> None:
+        self._goal = goal
+        self._wp_offset = self._wp_index = 0
+        self.counters["goals"] += 1
+        log.info("new goal %s", [pose_dict(p) for p in goal])
 
     def _controller_goal(self) -> Any:
         if self._goal is None:
@@ -511,6 +533,8 @@ class Daemon:
             "ARRIVED": "arrived at the goal",
         }
         text = reasons.get(stage, stage)
+        if stage == "IDLE" and self.planning.planning:
+            text = "planning the goal: the fleet starts once it is planned"
         stalled = getattr(res, "stalled_s", None)
         if stage == "S2" and stalled is not None:
             goal = res.goal
@@ -531,10 +555,10 @@ class Daemon:
     def tick(self) -> dict[str, Any]:
         """Run one tick now (the loop calls it at each deadline); returns the telemetry line."""
         now = self.clock()
-        self._apply_events()
         if self._other_subs:
             self._take_other_teams()
         snap = self.inputs.snapshot(now)
+        self._apply_events(snap)
         wall_now = self.wall()  # the prediction's "now", on the clock of the pose stamps
         res: Any = None
         pred: Any = None
@@ -563,7 +587,7 @@ class Daemon:
                 # The map's obstacles bind on every backend: known shapes + the drivers' points,
                 # reduced, seen from the poses the controller is given (fleetd/safety/obstacles.py).
                 sensed = snap.obstacles
-                others = self.others.points(now) if self.others.enabled else sensed[:0]
+                others = self.others.points(wall_now) if self.others.enabled else sensed[:0]
                 if len(others):  # the other teams' robots, with their footprint
                     sensed = np.vstack([sensed, others])
                 points, ostats = self.obstacle_map.points(pred.poses, sensed)
@@ -598,9 +622,8 @@ class Daemon:
             log.info("stage %s -> %s: %s", self.stage, stage, reason)
         self.stage, self.reason = stage, reason
         line = self._line(snap, res, stage, reason, u, wheels)
-        replanned = self.planning.on_tick(res, snap.obstacles, self._wp_index - self._wp_offset)
-        if replanned is not None:  # issue 14: replanned once on a stall, from the fleet
-            self._goal, self._wp_offset, self._wp_index = replanned, 0, 0
+        # issue 14: replan once on a stall, from the fleet (on the worker; applied when done)
+        self.planning.on_tick(res, snap.obstacles, self._wp_index - self._wp_offset)
         line["plan"] = self.planning.view()  # issue 14
         line.update(self._prediction_fields(pred if res is not None else None, filtered))
         self._emit(line, snap.obstacles if tick_points is None else tick_points)
@@ -631,6 +654,7 @@ class Daemon:
             if pose_seq[i] is not None:
                 msg["pose_seq"] = pose_seq[i]
             pub.put(enc(msg))
+        self.inputs.commanded()  # issue 20.5: a robot in deadman while commanded is a HOLD
         with self._pred_lock:
             self.pipeline.sent(t, u)  # what the robots were told, zeros included
 
@@ -759,75 +783,53 @@ class Daemon:
         status = None
         if self.tick_count % self._status_every == 0:
             status = self.build_status()
-            self._status_bytes = K.encode(status)
-            self._status_pub.put(self._status_bytes)
-        self.sinks.tick(line, status, text, sensed)  # record, live view: never raises
+            self._status_pub.put(self.status_builder.payload)
+        self.sinks.tick(line, status, text, sensed)  # record, live view: queued, never raises
         self._save_state()
+        self.status_builder.serve(self._facts, status)  # the queries parked meanwhile
 
     @property
     def record_state(self) -> str | None:
-        """None without a record or live view, ``"ok"``, or ``"degraded"`` once a sink failed.
+        """None without a record or live view, ``"ok"``, or ``"degraded"``.
 
-        A record that cannot be written (disk full) or a broken viewer never stops the loop
-        (:class:`~fleetd.runtime.record.Sinks` catches and counts it); the status says so.
+        Degraded once a sink failed (a full disk, a broken viewer: counted by
+        :class:`~fleetd.runtime.record.Sinks`) or the record writer fell behind and dropped a
+        tick (:class:`~fleetd.runtime.record_writer.SinkWriter`); neither stops the loop.
         """
         if not self.sinks:
             return None
         return "ok" if self.sinks.healthy else "degraded"
 
+    @property
+    def last_line(self) -> dict[str, Any]:
+        """The last tick's telemetry line (``{}`` before the first tick)."""
+        return self._view
+
     # ------------------------------------------------------------------ status
-    def build_status(self) -> dict[str, Any]:
-        """Build the ``status`` payload (fields in ``docs/runtime.md``)."""
-        v = self._view
-        goal: dict[str, Any] | None = None
-        if self._goal is not None:
-            goal = dict(_pose_dict(self._goal[-1]))
-            if len(self._goal) > 1:
-                goal["waypoints"] = [_pose_dict(p) for p in self._goal]
-        heading = v.get("heading")
-        herr = v.get("heading_error")
+    def _facts(self) -> Facts:
+        """What the status shows of this tick (the loop thread)."""
         self.counters["record_errors"] = self.sinks.errors
+        self.counters["record_dropped"] = self.sinks.dropped
+        self.counters["pose_jumps"] = self.inputs.jumps.latches
         self.counters["obstacle_points_thinned"] = self.inputs.thinned
         with self._lock:  # one snapshot: a goal rejected meanwhile is in both or in neither
             last_rejected = None if self._last_rejected is None else dict(self._last_rejected)
             counters = dict(self.counters)
-        loop = self.timer.stats()
-        loop["step_us_p50"], loop["step_us_p99"] = percentiles(self._step_us, (50, 99))
-        loop["blas_threads"] = 1
-        self._status_seq += 1
-        return jsonable(
-            {
-                "t": self.wall(),
-                "seq": self._status_seq,
-                "fleet": self.config.fleet,
-                "stage": self.stage,
-                "reason": self.reason,
-                "goal": goal,
-                "waypoint_index": self._wp_index if self._goal is not None else None,
-                "target": v.get("goal"),
-                "distance_to_goal": v.get("distance_to_goal"),
-                "formation_error_max": v.get("formation_error_max"),
-                "centroid": v.get("centroid"),
-                "heading_deg": None if heading is None else math.degrees(heading),
-                "heading_error_deg": None if herr is None else math.degrees(herr),
-                "estop": self.latch.estopped,
-                "restart_hold": self.latch.restart_hold,
-                "record": self.record_state,
-                "record_error": self.sinks.last_error,
-                "obstacle_points": self._obstacle_stats,
-                "site": {"teams": self.others.seen(), "dropped": self.others.dropped},
-                "robots": self.inputs.robots_status(),
-                "dropped_unknown_robot": self.inputs.unknown_status(),
-                "last_rejected": last_rejected,
-                "counters": counters,
-                "solved": v.get("solved"),
-                "solver_status": v.get("status"),
-                "stalled_s": v.get("stalled_s"),
-                "plan": self.planning.view(),  # issue 14
-                "loop": loop,
-                "prediction": dict(self._prediction_view) or None,
-            }
+        return Facts(
+            stage=self.stage,
+            reason=self.reason,
+            goal=self._goal,
+            waypoint_index=self._wp_index,
+            line=self._view,
+            obstacle_stats=self._obstacle_stats,
+            prediction=dict(self._prediction_view) or None,
+            counters=counters,
+            last_rejected=last_rejected,
         )
+
+    def build_status(self) -> dict[str, Any]:
+        """Build the ``status`` payload now (fields in ``docs/runtime.md``; the loop thread)."""
+        return self.status_builder.build(self._facts())
 
     # ------------------------------------------------------------------ running
     def run(self, stop: threading.Event | None = None) -> None:
@@ -880,8 +882,9 @@ class Daemon:
         self.hold.note_error(self._goal is not None)
         self.stage, self.reason = fault.stage, fault.reason
         try:
-            self._status_bytes = K.encode(self.build_status())
-            self._status_pub.put(self._status_bytes)
+            built = self.build_status()
+            self._status_pub.put(self.status_builder.payload)
+            self.status_builder.serve(self._facts, built)
         except Exception:
             log.exception("cannot publish the status")
 
@@ -918,9 +921,12 @@ class Daemon:
         self.notifier.stopping()
         self.stage, self.reason = "STOPPED", "daemon shutting down"
         try:
-            self._status_pub.put(K.encode(self.build_status()))
+            self.build_status()
+            self._status_pub.put(self.status_builder.payload)
         except Exception:
             pass
+        self.status_builder.stopped()
+        self.planning.close()
         entities: list[Any] = [*self._subs, self._alive_sub, self._queryable, self._token]
         for ent in entities:
             try:

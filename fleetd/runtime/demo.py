@@ -3,8 +3,9 @@
 It starts ``fleetd router`` (on a free port unless ``--port`` is given), ``fleetd run`` and one
 ``fleet-driver --backend fake`` per robot as subprocesses of the venv's interpreter, with a copy
 of the config pointing every process at that router (``<out>/fleet.yaml``). Once the daemon's
-status comes in it puts the goal on ``fleet/<fleet>/goal``, shows the progress on one live line
-(stage, distance to the goal, formation error; plain lines when stdout is not a terminal), waits
+status says IDLE (every robot fresh) it puts the goal on ``fleet/<fleet>/goal``, shows the
+progress on one live line (stage, distance to the goal, formation error; plain lines when
+stdout is not a terminal), waits
 for ARRIVED, stops every process with SIGINT (daemon first, router last) and exits 0.
 
 Exit codes: 0 arrived and everything stopped cleanly; 1 timeout, a crashed or unclean child, or a
@@ -452,12 +453,18 @@ class Demo:
     def _drive(self, session: Any) -> int:
         keys = self._keys
         progress = Progress(stream=self.stream)
-        # 1. the daemon is up when its status arrives
-        deadline = time.monotonic() + 30.0
-        while self.status() is None:
+        # 1. the fleet is up when the daemon's status says IDLE: every robot fresh, so that the
+        # goal is planned from measured poses (a goal is refused while a robot lacks one)
+        deadline = time.monotonic() + 60.0
+        while (self.status() or {}).get("stage") != "IDLE":
             self._check_children()
             if time.monotonic() > deadline:
-                raise DemoError("no status from the daemon within 30 s")
+                st = self.status()
+                if st is None:
+                    raise DemoError("no status from the daemon within 60 s")
+                raise DemoError(
+                    f"the fleet did not come up within 60 s: {st.get('stage')}: {st.get('reason')}"
+                )
             time.sleep(0.05)
         # 2. the goal
         before = self.status() or {}

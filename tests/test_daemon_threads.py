@@ -1,0 +1,136 @@
+"""Issue 20.7 / 20.9: a tick's work is bounded: planning, records and status queries off it.
+
+The daemon in-process over a real loopback router with in-process fake robots
+(``test_daemon``'s harness). A planner or a record sink that blocks must not stop the ticks or
+the commands; status queries are answered from a status built on the loop thread.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from fleetd.runtime import record_writer
+from fleetd.runtime.record import read_record
+from tests.conftest import wait_for
+from tests.test_daemon import BASE, GOAL, Harness, config, harness  # noqa: F401  (the fixture)
+
+
+class BlockingPlanner:
+    """The daemon's planner, but ``plan`` waits until ``release`` is set."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    def plan(self, *a: Any, **kw: Any) -> Any:
+        self.entered.set()
+        self.release.wait(30.0)
+        return self.inner.plan(*a, **kw)
+
+    def with_points(self, *a: Any, **kw: Any) -> Any:
+        return self.inner.with_points(*a, **kw)
+
+
+def ticks_go_on(h: Harness, more: int = 25) -> None:
+    """The loop keeps ticking: ``more`` telemetry lines (0.5 s at 50 Hz) after now."""
+    k = int(h.last()["tick"])
+    wait_for(lambda: int(h.last()["tick"]) >= k + more, 10.0, what=f"{more} more ticks")
+
+
+def test_a_goal_is_planned_off_the_control_thread_and_not_driven_before(
+    harness: Callable[..., Harness],  # noqa: F811
+) -> None:
+    """A planner that blocks: ticks go on, status plan: planning, IDLE at zero; then S1.
+
+    On the thread worker (``planning.worker: thread``), whose planner the test can block; the
+    default planner process is a process apart.
+    """
+    cfg = config(planning={**BASE.planning.model_dump(), "worker": "thread"})
+    h = harness(cfg)
+    h.wait_stage("IDLE")
+    worker = h.daemon.planning.worker
+    slow = BlockingPlanner(worker.planner)  # type: ignore[union-attr]
+    worker.planner = slow  # type: ignore[union-attr]
+    try:
+        h.put(h.keys.goal, json.dumps(GOAL))
+        assert slow.entered.wait(10.0)
+        ticks_go_on(h)
+        st = h.status()
+        assert st["plan"]["status"] == "planning" and st["goal"] is None
+        assert st["stage"] == "IDLE" and "planning the goal" in st["reason"]
+        assert h.fleet.all_zero_since(int(h.last()["tick"]) - 20)
+    finally:
+        slow.release.set()
+    h.wait_stage(("S1", "S2"), 10.0)
+    st = h.status()
+    assert st["goal"] == GOAL and st["plan"]["status"] == "direct"
+
+
+class BlockingSink:
+    """A record sink that blocks every tick until ``release`` is set (a hung disk)."""
+
+    def __init__(self) -> None:
+        self.release = threading.Event()
+        self.ticks: list[int] = []
+
+    def tick(self, line: dict[str, Any], status: Any = None, encoded: Any = None,
+             sensed: Any = None) -> None:
+        self.release.wait(30.0)
+        self.ticks.append(int(line["tick"]))
+
+    def close(self) -> None:
+        self.release.set()
+
+
+def test_a_record_writer_that_falls_behind_drops_and_counts_never_stalls(
+    harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch,  # noqa: F811
+) -> None:
+    """A sink that blocks: the ticks and commands go on; full queue: dropped, record degraded."""
+    monkeypatch.setattr(record_writer, "RECORD_QUEUE", 20)
+    sink = BlockingSink()
+    h = harness(sinks=[sink])
+    try:
+        h.wait_stage("IDLE")
+        h.put(h.keys.goal, json.dumps(GOAL))
+        h.wait_stage(("S1", "S2"), 10.0)
+        wait_for(h.fleet.moving, 5.0, what="motion while the record is stuck")
+        ticks_go_on(h, 50)
+        st = wait_for(lambda: (s := h.status())["record"] == "degraded" and s, 5.0)
+        assert st["counters"]["record_dropped"] > 0 and st["counters"]["tick_errors"] == 0
+        assert "fell behind" in st["record_error"]
+    finally:
+        sink.release.set()
+    h.daemon.sinks.flush(10.0)
+    assert sink.ticks == sorted(sink.ticks) and len(set(sink.ticks)) == len(sink.ticks)
+    h.close()
+    rec = read_record(h.record)  # the record sink behind it wrote every tick it was given
+    ticks = [t["tick"] for t in rec.ticks]
+    assert ticks == sorted(ticks) and len(ticks) == len(sink.ticks)
+
+
+def test_status_queries_are_answered_from_the_loops_snapshot(
+    harness: Callable[..., Harness],  # noqa: F811
+) -> None:
+    """40 queries at once: answered with statuses built by the loop, not one per query."""
+    h = harness()
+    h.wait_stage("IDLE")
+    t0 = int(h.last()["tick"])
+    handlers = [h.op.get(h.keys.status, timeout=10.0) for _ in range(40)]
+    seqs = []
+    for handler in handlers:
+        replies = [r for r in handler if r.ok is not None]
+        assert len(replies) == 1
+        st = json.loads(replies[0].ok.payload.to_bytes())
+        assert st["fleet"] == h.cfg.fleet and set(st["robots"]) == {"r1", "r2", "r3", "r4"}
+        seqs.append(st["seq"])
+    t1 = int(h.last()["tick"])
+    assert len(set(seqs)) <= t1 - t0 + 1, (len(set(seqs)), t1 - t0)
+    # a get right after a put already shows its effect (answered at the end of a later tick)
+    h.put(h.keys.goal, json.dumps(GOAL))
+    wait_for(lambda: h.status()["goal"] == GOAL, 5.0, what="the goal in the status")
