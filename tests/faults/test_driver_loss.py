@@ -2,8 +2,9 @@
 
 Real processes on loopback (router, daemon, fake drivers); what the robots did is read from
 the drivers' own records. One fleet serves the module (a fleet start is the expensive part):
-robot r3's driver is a process (killed -9 and started again), robot r2's runs in the test
-process (its backend takes an injected drive fault). Each test starts from a fleet at rest with
+robot r3's driver is a process (killed -9 and started again: where it was, then elsewhere),
+robot r2's runs in the test process (its backend takes an injected drive fault), robot r4's is
+started again with every command lost (its deadman). Each test starts from a fleet at rest with
 every robot healthy, whatever the other test left.
 """
 
@@ -32,6 +33,14 @@ FAULTED = "r2"
 """The robot whose (in-process) driver's backend takes a drive fault."""
 FAULT_GOAL = {"x": 6.0, "y": -2.0, "theta_deg": 0.0}
 """The drive-fault test's goal: 2 m on from :data:`SHORT_GOAL`, 4 m from the start."""
+JUMP_GOAL = {"x": 8.0, "y": -2.0, "theta_deg": 0.0}
+"""The restart-elsewhere test's goal: 2 m on from :data:`FAULT_GOAL`."""
+DEADMAN_GOAL = {"x": 10.0, "y": -2.0, "theta_deg": 0.0}
+"""The deadman test's goal: 2 m on from :data:`JUMP_GOAL`."""
+DEAF = "r4"
+"""The robot whose driver is started again with every command lost (``--loss 100``)."""
+STILL_S = 1.5
+"""How long a held fleet is watched for motion [s]."""
 STOP_WITHIN_S = 0.3
 """Issue 7: the others are at zero within 300 ms of the kill (``pose_timeout_ms`` 200 ms, or the
 liveliness token's loss, plus a daemon tick and a driver tick) [s]."""
@@ -147,3 +156,86 @@ def test_drive_fault_on_one_robot_holds_the_fleet_then_resume_arrives(fleet: Fle
     assert_reformed(fleet, t_resume, hold_reason="drive fault")
     assert reforms(fleet) > reformed0
     assert_arrived(fleet, FAULT_GOAL, after=t_resume)
+
+
+def still_since(fleet: Fleet, since: float, until: float) -> None:
+    """No robot's wheels turned between wall times ``since`` and ``until`` [s] (its records)."""
+    for rid in fleet.cfg.robot_ids():
+        ticks = [ln for ln in fleet.driver_lines(rid) if ln["event"] == "tick"]
+        window = [ln for ln in ticks if since < ln["t"] < until]
+        moving = [ln for ln in window if not is_zero(ln["applied"])]
+        assert not moving, (rid, moving[:3])
+
+
+def test_a_driver_restarted_elsewhere_holds_until_resume(fleet: Fleet) -> None:
+    """r3 killed in S2, restarted 1.5 m from where it was: HOLD naming the jump; resume: on.
+
+    Issue 20.1: the daemon never takes a pose that jumped from the last accepted one without a
+    decision; the other test of this module shows a driver back where it was needs none.
+    """
+    victim = KILLED
+    at_rest(fleet)
+    fleet.put(fleet.keys.goal, K.encode(JUMP_GOAL))
+    fleet.wait_stage("S2", RUN_S)
+    fleet.wait_all_moving(20.0)
+    fleet.kill(fleet.drivers[victim])
+    fleet.wait_status(lambda st: st["stage"] == "HOLD" and victim in st["reason"], 10.0,
+                      f"HOLD naming {victim}")
+    x, y, th = fleet.last_true_pose(victim)
+    cfg2 = fleet.config_with_start(victim, (x - 1.5, y, th), f"elsewhere-{victim}.yaml")
+    fleet.start_driver(victim, cfg2)
+    held = fleet.wait_status(
+        lambda st: st["stage"] == "HOLD" and "jumped" in st["reason"], 30.0,
+        f"HOLD naming {victim}'s pose jump",
+    )
+    assert f"robot {victim}: pose jumped 1.5" in held["reason"], held["reason"]
+    t_held = time.time()
+    fleet.wait_status(lambda st: all(r["alive"] for r in st["robots"].values()), 10.0,
+                      "every driver alive")
+    time.sleep(STILL_S)  # every driver is up and publishing: still nothing moves
+    st = fleet.status()
+    assert st is not None and st["stage"] == "HOLD" and "jumped" in st["reason"], st
+    t_resume = time.time()
+    still_since(fleet, t_held, t_resume)
+    fleet.put(fleet.keys.resume, b"")  # the operator takes the new pose for the truth
+    fleet.wait_stage("ARRIVED", RUN_S)
+    time.sleep(0.3)
+    assert_reformed(fleet, t_resume)
+    assert_arrived(fleet, JUMP_GOAL, after=t_resume)
+
+
+def test_a_driver_whose_commands_never_arrive_holds_the_fleet(fleet: Fleet) -> None:
+    """r4 back with every command lost: HOLD naming its deadman, nobody moves; fixed: on.
+
+    Issue 20.5: a robot in deadman while the daemon commands it is a HOLD with its name.
+    """
+    victim = DEAF
+    at_rest(fleet)
+    fleet.kill(fleet.drivers[victim])
+    where = fleet.last_true_pose(victim)
+    cfg2 = fleet.config_with_start(victim, where, f"deaf-{victim}.yaml")
+    fleet.driver_args[victim] = ["--loss", "100"]
+    try:
+        fleet.start_driver(victim, cfg2)
+    finally:
+        fleet.driver_args.pop(victim)
+    held = fleet.wait_status(
+        lambda st: st["stage"] == "HOLD" and "deadman" in st["reason"], 30.0,
+        f"HOLD naming {victim}'s deadman",
+    )
+    assert f"robot {victim}: in deadman" in held["reason"], held["reason"]
+    fleet.put(fleet.keys.goal, K.encode(DEADMAN_GOAL))
+    fleet.wait_status(lambda st: st["goal"] is not None and st["goal"]["x"] == 10.0, 10.0,
+                      "the goal taken")
+    t0 = time.time()
+    time.sleep(STILL_S)
+    st = fleet.status()
+    assert st is not None and st["stage"] == "HOLD" and "deadman" in st["reason"], st
+    still_since(fleet, t0, time.time())
+    fleet.kill(fleet.drivers[victim])  # the link is fixed: a driver that gets its commands
+    t_fixed = time.time()
+    fleet.start_driver(victim, fleet.config_with_start(
+        victim, fleet.last_true_pose(victim), f"fixed-{victim}.yaml"))
+    fleet.wait_stage("ARRIVED", RUN_S)
+    time.sleep(0.3)
+    assert_arrived(fleet, DEADMAN_GOAL, after=t_fixed)
