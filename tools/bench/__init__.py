@@ -7,7 +7,9 @@ Run ``.venv/bin/python -m tools.bench --help``. Modules:
 - :mod:`tools.bench.step_bench`: times all three on the same states, checks they agree;
 - :mod:`tools.bench.e2e`: pose-to-command latency, loop jitter and daemon CPU across processes;
 - :mod:`tools.bench.profiling`: a pyinstrument profile of the step;
-- :mod:`tools.bench.report`: the tables, the targets of issue 6 and ``BENCHMARKS.md``.
+- :mod:`tools.bench.report`: the tables, the targets of issue 6 and ``BENCHMARKS.md``;
+- :mod:`tools.bench.tick_load`: the daemon's tick while 50-obstacle replans and an MCAP record
+  run (issue 20.7; on its own: ``python -m tools.bench.tick_load``, not part of ``make bench``).
 
 This package module imports nothing heavy, so that ``__main__`` can set the BLAS thread
 environment before numpy loads.
