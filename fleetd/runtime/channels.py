@@ -40,6 +40,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from fleetd.runtime.keys import MAX_WAYPOINTS
+
 SCENE = "/fleet/scene"
 """``foxglove.SceneUpdate``: the top-down scene, every tick."""
 TF = "/tf"
@@ -189,11 +191,12 @@ GOAL_SCHEMA: dict[str, Any] = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": GOAL_SCHEMA_NAME,
     "description": "A goal for the fleet, exactly the payload of fleet/<fleet>/goal: one pose "
-    '{"x", "y", "theta_deg"}, {"waypoints": [pose, ...]} (at most 1000), or {"cancel": true}.',
+    '{"x", "y", "theta_deg"}, {"waypoints": [pose, ...]} '
+    f'(at most {MAX_WAYPOINTS}), or {{"cancel": true}}.',
     "type": "object",
     "properties": {
         **_GOAL_POSE["properties"],
-        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1, "maxItems": 1000,
+        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1, "maxItems": MAX_WAYPOINTS,
                       "description": "poses passed in order; the last one is the goal"},
         "cancel": {"const": True, "description": "cancel the goal"},
         "t": {"type": "number", "description": "sender's wall clock [s] (optional)"},

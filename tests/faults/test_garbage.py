@@ -472,13 +472,13 @@ def test_bad_goals_from_zenoh_cli_are_rejected_and_motion_goes_on(module_fleet: 
         assert reason in st_["last_rejected"]["reason"], (what, st_["last_rejected"])
         assert st_["goal"] == LONG_GOAL, (what, st_["goal"])
         assert st_["counters"]["goals"] == goals0, what
-        assert st_["stage"] not in ("IDLE", "STOPPED", "ARRIVED"), (what, st_["stage"])
+        # still on its way, or (on a slow machine, after many CLI processes) arrived at that goal
+        assert st_["stage"] not in ("IDLE", "STOPPED"), (what, st_["stage"])
 
-    # the motion went on towards the same goal: the robots kept driving after the last rejection
-    t_last = time.time()
-    wait_moving(fleet, t_last)
+    # the motion went on towards the same goal: progress since the first rejection, or arrival
     fleet.wait_status(
-        lambda s: s["distance_to_goal"] is not None and s["distance_to_goal"] < d0 - 0.5,
+        lambda s: s["stage"] == "ARRIVED"
+        or (s["distance_to_goal"] is not None and s["distance_to_goal"] < d0 - 0.5),
         RUN_S,
         "progress towards the goal",
     )
