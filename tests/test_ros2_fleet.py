@@ -4,7 +4,9 @@ The robots' side is an in-process router (their ``rmw_zenohd``, or the bridges' 
 stand-in robots (``tests/ros2_robot.py``), each starting its odometry at its own origin; the
 fleet's side is a ``fleetd router`` process, the daemon and four driver processes, each driver
 a client of both routers. A goal put with the zenoh CLI must bring the team to ARRIVED with the
-robots' true centroid (world = config ``start`` composed with odometry) within 0.1 m.
+robots' true centroid (world = config ``start`` composed with odometry) within 0.1 m, also when
+one robot's odometry restarts at zero mid-carry (its base node restarted: issue 20.1), with the
+true formation error below 0.25 m after the restart.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import itertools
 import json
 import signal
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +24,7 @@ import yaml
 import zenoh
 
 from fleetd.config import load_config
+from fleetd.runtime.daemon import Measure
 from tests.conftest import Loopback, Procs, config_data, wait_for, wait_stage_cli, zenoh_cli
 from tests.ros2_robot import StandInRobot, parse_attachment, world
 from tests.zenoh_util import client_conf, free_port
@@ -38,7 +42,7 @@ GOAL2 = {"x": 6.0, "y": -2.0, "theta_deg": 0.0}
 def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
     transport: str, procs: Procs, loopback: Loopback, tmp_path: Path
 ) -> None:
-    """ARRIVED, centroid within 0.1 m; commands on the exact keys; SIGINT while moving -> zero."""
+    """ARRIVED through an odometry restart, centroid within 0.1 m; exact keys; SIGINT -> zero."""
     port = free_port()
     bridge_ns = "site_a" if transport == "bridge" else None
     ros2: dict[str, Any] = {"transport": transport, "connect": [loopback.endpoint]}
@@ -62,16 +66,49 @@ def test_ros2_team_reaches_a_goal_from_the_zenoh_cli(
         for rid in IDS:
             procs.driver(cfg, rid, "--backend", "ros2")
         procs.daemon(cfg)
+        starts = [r.start.as_tuple() for r in config.robots if r.start is not None]
+        measure = Measure(config)
+
+        def true_poses() -> np.ndarray:
+            pairs = zip(starts, robots, strict=True)
+            return np.array([world(s, rb.true_pose()) for s, rb in pairs])
+
         with zenoh.open(client_conf(port)) as op:
             wait_stage_cli(op, port, "IDLE", 60.0)
             put = zenoh_cli(port, "put", "-k", "fleet/demo/goal", "-v", json.dumps(GOAL))
             assert put.returncode == 0, put.stderr
-            final = wait_stage_cli(op, port, "ARRIVED", 90.0)
+            # issue 20.1: robot r3's base node restarts mid-carry, its odometry back at zero; the
+            # driver re-anchors and the team carries on in formation (the true poses say so)
+            p0 = true_poses()[2, :2]
+            wait_for(
+                lambda: np.linalg.norm(true_poses()[2, :2] - p0) > 0.3,
+                60.0,
+                interval=0.05,
+                what="robot r3 under way",
+            )
+            robots[2].restart_odometry()
+            worst = [0.0]
+            done = threading.Event()
+
+            def watch_formation() -> None:
+                while not done.wait(0.02):
+                    m = measure(true_poses())
+                    if m is not None:
+                        worst[0] = max(worst[0], float(np.max(np.abs(m[0]))))
+
+            watcher = threading.Thread(target=watch_formation, daemon=True)
+            watcher.start()
+            try:
+                final = wait_stage_cli(op, port, "ARRIVED", 90.0)
+            finally:
+                done.set()
+                watcher.join(2.0)
         assert final["goal"] == GOAL
+        assert robots[2].restarts == 1
+        assert worst[0] < 0.25, f"true formation error after the odometry restart: {worst[0]:.3f} m"
 
         # the team's centroid is the centroid of the controlled (offset) points, eq. 4
-        starts = [r.start.as_tuple() for r in config.robots if r.start is not None]
-        poses = np.array([world(s, rb.true_pose()) for s, rb in zip(starts, robots, strict=True)])
+        poses = true_poses()
         off = config.robot.offset
         pts = poses[:, :2] + off * np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
         assert np.linalg.norm(pts.mean(axis=0) - [GOAL["x"], GOAL["y"]]) <= 0.1
