@@ -19,9 +19,10 @@ Example (see ``config/square4.yaml``)::
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -32,6 +33,7 @@ from pydantic import (
     Field,
     Tag,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -39,6 +41,9 @@ from pydantic import (
 from fleetd.errors import ConfigError
 from fleetd.geometry import Circle, Obstacle, Polygon
 from fleetd.graph import is_degenerate, resolve_edges
+
+if TYPE_CHECKING:
+    from fleetd.gridmap import GridMap
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
 """Robot ids and fleet names appear in Zenoh keys: letters, digits, ``_`` and ``-`` only."""
@@ -461,6 +466,21 @@ ObstacleEntry = Annotated[
 ]
 
 
+class MapSource(_Model):
+    """The site's map: a nav2 ``map_server`` YAML and its image (``docs/maps.md``, issue 21).
+
+    ``map: site.yaml`` is short for ``map: {file: site.yaml}``.
+    """
+
+    file: Annotated[str, Field(min_length=1)]
+    """The map's YAML (nav2's ``map_server`` format); a relative path is relative to the fleet
+    config's folder (to the working directory for a config given as data); ``~/`` is the
+    home directory."""
+    unknown: Literal["obstacle", "free"] = "obstacle"
+    """What an unknown cell (-1: gray in a trinary map, a transparent pixel) is: ``obstacle``
+    (never planned through, sensed like a wall) or ``free``."""
+
+
 class Workspace(_Model):
     """Rectangle that goals must lie in [m]."""
 
@@ -606,6 +626,34 @@ class FleetConfig(_Model):
     configured obstacles (inflated by ``safety.team`` + ``planning.margin``), as waypoints;
     ``none``: straight to the goal (the paper's method)."""
     planning: PlanningConfig = PlanningConfig()
+    map: MapSource | None = None
+    """The site's occupancy grid (nav2 ``map_server`` YAML): its blocked cells are known
+    obstacles, sensed every tick and planned around, beside ``obstacles`` (``docs/maps.md``)."""
+
+    @field_validator("map", mode="before")
+    @classmethod
+    def _map_source(cls, v: Any, info: ValidationInfo) -> Any:
+        """``map: FILE`` is ``{file: FILE}``; a relative file is made absolute here."""
+        if isinstance(v, str):
+            v = {"file": v}
+        if isinstance(v, dict) and isinstance(v.get("file"), str) and v["file"]:
+            ctx = info.context if isinstance(info.context, dict) else {}
+            base = Path(ctx.get("config_dir") or ".")
+            f = Path(os.path.expanduser(v["file"]))
+            v = {**v, "file": str(f if f.is_absolute() else (base / f).absolute())}
+        return v
+
+    def grid_map(self) -> GridMap | None:
+        """The map (:class:`fleetd.gridmap.GridMap`, read once per process), None without one.
+
+        Raises:
+            ConfigError: the map's YAML or image is invalid (names the file and the field).
+        """
+        if self.map is None:
+            return None
+        from fleetd.gridmap import load
+
+        return load(self.map.file, self.map.unknown)
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetConfig:
@@ -775,16 +823,25 @@ def _error_entry(e: Any) -> tuple[str, str]:
     return path, msg
 
 
-def parse_config(data: Any, source: str = "<config>") -> FleetConfig:
+def parse_config(
+    data: Any, source: str = "<config>", config_dir: str | Path | None = None
+) -> FleetConfig:
     """Validate a config given as a mapping.
+
+    Args:
+        data: the config.
+        source: named in errors.
+        config_dir: the folder relative paths are relative to (``map.file``); None = the
+            working directory.
 
     Raises:
         ConfigError: with every ``(field path, reason)`` pair found.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the config must be a mapping, got {type(data).__name__}")
+    context = {"config_dir": str(config_dir)} if config_dir is not None else None
     try:
-        return FleetConfig.model_validate(data)
+        return FleetConfig.model_validate(data, context=context)
     except ValidationError as exc:
         errors = [_error_entry(e) for e in exc.errors()]
         lines = "\n".join(f"  {path}: {msg}" for path, msg in errors)
@@ -813,4 +870,13 @@ def load_config(path: str | Path) -> FleetConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML: {exc}") from None
-    return parse_config(data, str(p))
+    config = parse_config(data, str(p), p.parent)
+    if config.map is not None:  # the map's YAML and image header, now (issue 21)
+        from fleetd.gridmap import check
+
+        try:
+            check(config.map.file)
+        except ConfigError as exc:
+            raise ConfigError(f"{p}: invalid config\n  map.file: {exc}",
+                              [("map.file", str(exc))]) from None
+    return config
