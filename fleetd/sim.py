@@ -16,6 +16,9 @@ Each tick ``k`` (``t_k = k / rate`` [s]) the simulator
    obstacle to the robot's true offset point, and the closest point of every obstacle to the
    formation centroid (the ``p_o_t`` of eq. 17), each kept when within
    ``config.safety.sensing_range`` (a point within 1 mm of one already seen is reported once);
+   with a ``map`` (issue 21), the map's blocked cells as the daemon senses them
+   (:meth:`fleetd.gridmap.GridMap.sense`: the nearest per ``sensing.sectors`` angular sector
+   around each offset point and the centroid);
 4. calls the controller (``Controller.step`` of :mod:`fleetd.control`, or the leader-follower
    baseline of :mod:`fleetd.baseline`), checks the command and writes one record line;
 5. applies the command ``cmd_latency_ms`` after it was computed and holds it until the next one
@@ -33,7 +36,8 @@ A run ends at the first of:
 
 * ``arrived`` (exit 0): the controller reports ``ARRIVED`` for the final goal;
 * ``collision`` (exit 4): a robot's true centre or true offset point lies inside an obstacle or
-  closer to it than ``safety.individual / 2`` (checked at every tick);
+  closer to it than ``safety.individual / 2`` (checked at every tick; the map's blocked cells
+  count, by :meth:`fleetd.gridmap.GridMap.clearance`);
 * ``wheel_limit`` (exit 5): a commanded wheel speed is outside ``[wheel_speed_min,
   wheel_speed_max]`` by more than ``1e-6`` of the limit range;
 * ``controller_fault`` (exit 6): the command is not finite;
@@ -52,9 +56,11 @@ controller received), and unless ``prediction`` is ``none`` without a filter ``p
 poses ``Controller.step`` was called with) and ``horizon`` (how far each pose was rolled forward
 [s]); with the filter also ``filtered`` (the estimates before the roll-forward).
 
-Bad input (config, goal outside the workspace or within ``safety.team`` of an obstacle, negative
-latency, ...) raises :class:`fleetd.errors.ConfigError` or :class:`fleetd.errors.ControlError`
-before anything runs (exit 2 on the command line).
+Bad input (config, goal outside the workspace or within ``safety.team`` of an obstacle, a goal
+the map refuses -- outside it, in a blocked cell, within ``safety.team`` of one, or where the
+formation does not fit --, negative latency, ...) raises :class:`fleetd.errors.ConfigError` or
+:class:`fleetd.errors.ControlError` naming the goal before anything runs (exit 2 on the command
+line).
 """
 
 from __future__ import annotations
@@ -416,6 +422,16 @@ def check_goal(config: FleetConfig, goal: Goal, what: str = "goal") -> None:
                 f"{what} ({x:g}, {y:g}) is {d:.3f} m from obstacle {k}, closer than "
                 f"safety.team = {config.safety.team} m"
             )
+    if config.map is not None:  # issue 21: the site's map
+        from fleetd.control.planner import goal_refusal
+
+        grid = config.grid_map()
+        assert grid is not None
+        rel = np.asarray(config.formation.shape, dtype=float)
+        why = goal_refusal(grid, goal, config.safety.team, config.safety.individual,
+                           rel - rel.mean(axis=0))
+        if why is not None:
+            raise ControlError(f"{what} {why}")
 
 
 def override_config(config: FleetConfig, assignments: Sequence[str]) -> FleetConfig:
@@ -594,6 +610,8 @@ def simulate(
     ctrl = make_controller(config, controller)
     label = controller if isinstance(controller, str) else type(controller).__name__
     obstacles = config.obstacle_shapes()
+    grid = config.grid_map()  # issue 21: read once (the config check read its header)
+    sectors = config.sensing.sectors or 16
     rng = np.random.default_rng(seed)
     dt = 1.0 / rate_hz
     latency = latency_ms / 1000.0
@@ -672,17 +690,24 @@ def simulate(
             tick_clear = tick_team = math.inf
             # Safety of the true state first: a collision ends the run at this tick.
             obs: Array | None = None
-            if obstacles:
+            if obstacles or grid is not None:
                 query = np.vstack([pts, cen[None, :], true[:, :2]])  # (2n + 1, 2) [m]
-                cp, dist = closest_all(obstacles, query)
-                near = dist.min(axis=0)
+                near = np.full(len(query), math.inf)
+                if obstacles:
+                    cp, dist = closest_all(obstacles, query)
+                    near = dist.min(axis=0)
+                    obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1],
+                                 config.safety.sensing_range)
+                if grid is not None:  # the map's cells, as the daemon senses them
+                    near = np.minimum(near, grid.clearance(query))
+                    cells = grid.sense(query[: geo.n + 1], config.safety.sensing_range, sectors)
+                    obs = cells if obs is None else np.vstack([obs, cells])
                 cl_p, tick_team, cl_c = near[: geo.n], float(near[geo.n]), near[geo.n + 1 :]
                 min_clear = min(min_clear, float(cl_p.min()))
                 min_clear_c = min(min_clear_c, float(cl_c.min()))
                 min_team = min(min_team, tick_team)
                 worst = np.minimum(cl_p, cl_c)
                 tick_clear = float(worst.min())
-                obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1], config.safety.sensing_range)
                 bad = np.flatnonzero((worst < half_safety) | (worst <= 0.0))
                 if len(bad):
                     i = int(bad[0])

@@ -34,18 +34,19 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from fleetd.errors import PlanningError
+from fleetd.errors import ControlError, PlanningError
 from fleetd.geometry import Circle, Obstacle, Polygon
 
 if TYPE_CHECKING:
     from fleetd.config import FleetConfig
+    from fleetd.gridmap import GridMap
 
 Array = NDArray[np.float64]
 Waypoint = tuple[float, float, float]
@@ -259,6 +260,25 @@ class _Pieces:
         return out
 
 
+class Planner(Protocol):
+    """What the daemon and the simulator use of a planner.
+
+    :class:`TeamPlanner`, or :class:`~fleetd.control.gridplan.GridPlanner` on a map.
+    """
+
+    def plan(self, start: Sequence[float], goals: Sequence[Sequence[float]]) -> Plan:
+        """The plan from ``start`` ``(x, y, theta)`` through ``goals``."""
+        ...
+
+    def path(self, start: Sequence[float], goal: Sequence[float]) -> Array:
+        """The centroid's path ``(k, 2)`` [m]."""
+        ...
+
+    def with_points(self, points: Array, radius: float) -> Planner:
+        """The same map plus sensed points of ``radius`` [m]."""
+        ...
+
+
 @dataclass(frozen=True)
 class Plan:
     """A planned centroid path and the waypoints that follow it.
@@ -419,9 +439,23 @@ class TeamPlanner:
         return np.asarray(cp >= -1e-9)
 
     @classmethod
-    def from_config(cls, config: FleetConfig) -> TeamPlanner:
-        """The planner of ``config``: its obstacles, ``safety.team`` and ``planning``."""
+    def from_config(cls, config: FleetConfig) -> Planner:
+        """The planner of ``config``: its obstacles, ``safety.team`` and ``planning``.
+
+        With a ``map`` (issue 21), the grid planner of that map and the obstacles
+        (:class:`~fleetd.control.gridplan.GridPlanner`, same interface), else a TeamPlanner.
+
+        Raises:
+            ConfigError: the map cannot be read.
+        """
         pc = config.planning
+        grid = config.grid_map()
+        if grid is not None:
+            from fleetd.control.gridplan import GridPlanner
+
+            shape = np.asarray(config.formation.shape, dtype=float)
+            return GridPlanner(grid, config.obstacle_shapes(), config.safety.team, pc.margin,
+                               config.safety.individual, shape - shape.mean(axis=0))
         return cls(config.obstacle_shapes(), config.safety.team, pc.margin, pc.circle_sides)
 
     def with_points(self, points: Array, radius: float) -> TeamPlanner:
@@ -609,32 +643,122 @@ class TeamPlanner:
         Raises:
             PlanningError: no goals, a refused start or goal, or no path.
         """
-        if not len(goals):
-            raise PlanningError("planner: no goal to plan for")
-        here = (float(start[0]), float(start[1]), float(start[2]))
-        path = [np.array(here[:2])]
-        wps: list[Waypoint] = []
-        legs: list[int] = []
-        direct = True
+        return waypoints_along(self.path, start, goals)
+
+
+def waypoints_along(
+    path: Callable[[Sequence[float], Sequence[float]], Array],
+    start: Sequence[float],
+    goals: Sequence[Sequence[float]],
+) -> Plan:
+    """The :class:`Plan` through every goal in turn, each leg's path from ``path(a, b)``.
+
+    Headings are interpolated along each leg from the previous heading to the leg's goal
+    heading, the short way round, in proportion to the distance travelled (module doc); the
+    rule of both planners (:class:`TeamPlanner`, :class:`~fleetd.control.gridplan.GridPlanner`).
+
+    Raises:
+        PlanningError: no goals, or what ``path`` raises.
+    """
+    if not len(goals):
+        raise PlanningError("planner: no goal to plan for")
+    here = (float(start[0]), float(start[1]), float(start[2]))
+    route = [np.array(here[:2])]
+    wps: list[Waypoint] = []
+    legs: list[int] = []
+    direct = True
+    for k, goal in enumerate(goals):
+        gx, gy, gt = (float(goal[0]), float(goal[1]), float(goal[2]))
+        leg = path(here[:2], (gx, gy))
+        direct &= len(leg) == 2
+        seg = np.hypot(*np.diff(leg, axis=0).T)
+        total = float(seg.sum())
+        turn = _wrap(gt - here[2])
+        done = np.cumsum(seg)
+        for j in range(1, len(leg)):
+            last = j == len(leg) - 1
+            frac = 1.0 if last or total <= 0.0 else float(done[j - 1]) / total
+            th = gt if last else _wrap(here[2] + turn * frac)
+            wps.append((float(leg[j, 0]), float(leg[j, 1]), th))
+            legs.append(k)
+        route += list(leg[1:])
+        here = (gx, gy, gt)
+    arr = np.asarray(route, dtype=float)
+    length = float(np.hypot(*np.diff(arr, axis=0).T).sum())
+    return Plan(arr, tuple(wps), tuple(legs), length, direct)
+
+
+def goal_refusal(grid: GridMap, goal: Sequence[float], team: float, individual: float,
+                 shape: Array) -> str | None:
+    """Why the map refuses a goal ``(x [m], y [m], theta [rad])``, or None (it is fine).
+
+    The reason starts with the goal's position, e.g. ``(4, 2) lies in a blocked cell ...``.
+    """
+    x, y, th = (float(goal[0]), float(goal[1]), float(goal[2]))
+    if not all(math.isfinite(v) for v in (x, y, th)):
+        return f"({x:g}, {y:g}) is not finite"
+    p = np.array([[x, y]])
+    where = f"({x:g}, {y:g})"
+    if not bool(grid.inside(p)[0]):
+        x0, x1, y0, y1 = grid.bounds
+        return (f"{where} is outside the map {grid.path} (x in [{x0:g}, {x1:g}], "
+                f"y in [{y0:g}, {y1:g}] m)")
+    if bool(grid.blocked_at(p)[0]):
+        return f"{where} lies in a blocked cell of the map {grid.path}"
+    c = float(grid.clearance(p)[0])
+    if c < team:
+        return (f"{where} is {c:.2f} m from a blocked cell of the map {grid.path}, closer than "
+                f"safety.team = {team:g} m")
+    rel = np.asarray(shape, dtype=float).reshape(-1, 2)
+    if len(rel):
+        cs, sn = math.cos(th), math.sin(th)
+        pts = rel @ np.array([[cs, sn], [-sn, cs]]) + p  # R(theta) rel + p
+        cl = grid.clearance(pts)
+        worst = int(np.argmin(cl))
+        if float(cl[worst]) < individual:
+            return (f"{where}: the formation does not fit there at {math.degrees(th):g} deg: "
+                    f"offset point {worst} would be {float(cl[worst]):.2f} m from a blocked cell "
+                    f"of the map {grid.path}, closer than safety.individual = {individual:g} m")
+    return None
+
+
+class GoalCheck:
+    """The map's refusal of operator goals (the daemon's goal gate and the simulator).
+
+    Args:
+        grid: the map, or None (nothing is refused).
+        team: ``safety.team`` [m].
+        individual: ``safety.individual`` [m].
+        shape: the formation's offset points relative to its centroid ``(n, 2)`` [m].
+    """
+
+    def __init__(self, grid: GridMap | None, team: float, individual: float,
+                 shape: Array) -> None:
+        self.grid = grid
+        self.team, self.individual = float(team), float(individual)
+        self.shape = np.asarray(shape, dtype=float).reshape(-1, 2)
+
+    @classmethod
+    def from_config(cls, config: Any) -> GoalCheck:
+        """The check of a :class:`~fleetd.config.FleetConfig` (its map, safety and shape)."""
+        shape = np.asarray(config.formation.shape, dtype=float)
+        return cls(config.grid_map(), config.safety.team, config.safety.individual,
+                   shape - shape.mean(axis=0))
+
+    def check(self, goals: Sequence[Sequence[float]],
+              error: type[Exception] = ControlError) -> None:
+        """Raise ``error`` when the map refuses one of ``goals``.
+
+        ``goals``: ``[(x [m], y [m], theta [rad]), ...]``; the message names the goal
+        (``waypoint k`` with several).
+        """
+        if self.grid is None:
+            return
         for k, goal in enumerate(goals):
-            gx, gy, gt = (float(goal[0]), float(goal[1]), float(goal[2]))
-            leg = self.path(here[:2], (gx, gy))
-            direct &= len(leg) == 2
-            seg = np.hypot(*np.diff(leg, axis=0).T)
-            total = float(seg.sum())
-            turn = _wrap(gt - here[2])
-            done = np.cumsum(seg)
-            for j in range(1, len(leg)):
-                last = j == len(leg) - 1
-                frac = 1.0 if last or total <= 0.0 else float(done[j - 1]) / total
-                th = gt if last else _wrap(here[2] + turn * frac)
-                wps.append((float(leg[j, 0]), float(leg[j, 1]), th))
-                legs.append(k)
-            path += list(leg[1:])
-            here = (gx, gy, gt)
-        arr = np.asarray(path, dtype=float)
-        length = float(np.hypot(*np.diff(arr, axis=0).T).sum())
-        return Plan(arr, tuple(wps), tuple(legs), length, direct)
+            why = goal_refusal(self.grid, goal, self.team, self.individual, self.shape)
+            if why is not None:
+                what = "goal" if len(goals) == 1 else f"waypoint {k}"
+                raise error(f"{what} {why}")
 
 
 def _merge(a: _Pieces, b: _Pieces, base: _Pieces) -> _Pieces:
@@ -652,4 +776,4 @@ def _merge(a: _Pieces, b: _Pieces, base: _Pieces) -> _Pieces:
     return out
 
 
-__all__ = ["Plan", "TeamPlanner"]
+__all__ = ["GoalCheck", "Plan", "Planner", "TeamPlanner", "goal_refusal", "waypoints_along"]

@@ -46,6 +46,7 @@ from threadpoolctl import threadpool_limits
 
 from fleetd.config import RESERVED_ID, FleetConfig
 from fleetd.control.filter import PosePipeline
+from fleetd.control.planner import GoalCheck
 from fleetd.errors import FleetError, MessageError, PlanningError
 from fleetd.geometry import clearance
 from fleetd.kinematics import wrap_angle
@@ -112,6 +113,7 @@ class GoalGate:
         self.workspace = config.workspace
         self.obstacles = config.obstacle_shapes()
         self.team = config.safety.team
+        self.on_map = GoalCheck.from_config(config)  # issue 21: the site's map
 
     def parse(self, payload: bytes) -> list[Pose] | None:
         """Return the goal's waypoints ``[(x [m], y [m], theta [rad]), ...]``, None for a cancel.
@@ -147,6 +149,7 @@ class GoalGate:
                     f"{where}({x:g}, {y:g}) is {c:.2f} m from an obstacle, closer than "
                     f"safety.team = {self.team:g} m"
                 )
+        self.on_map.check(poses, MessageError)  # issue 21: refused by the map, goal named
 
 
 class Measure:
@@ -259,6 +262,7 @@ class Daemon:
             config.safety.sensing_range,
             config.sensing.sectors,
             known=config.sensing.known_obstacles,
+            grid=config.grid_map(),  # issue 21: the site's map binds like the shapes
         )
         self._obstacle_stats: dict[str, int] | None = None
         self.others = OtherTeams(config, clock)  # site.avoid_teams: the other teams' robots
