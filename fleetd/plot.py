@@ -8,7 +8,10 @@ writes PNG files with the matplotlib Agg backend (no display needed):
   regular intervals, the centroid path, start and goal (an arrow gives the goal heading), the
   obstacles with their safety contours (``safety.individual`` around each obstacle, dotted, and
   ``safety.team``, dashed: the centroid stays outside the latter in S2), and the planned path
-  of the centroid when the record carries one (``planner: visibility``);
+  of the centroid when the record carries one (``planner: visibility``); with a ``map`` (issue
+  21) the occupancy grid under everything (blocked cells dark, unknown gray, free white) with
+  the same two contours around its blocked cells (the map is read from the file the record's
+  header names; a map that cannot be read is left out with a warning);
 * ``formation_error.png``: the inter-distance errors ``d - d*`` per edge [m] over time with the
   stages shaded, and the same magnified to the S2 range (the paper's Fig. 7a-b); with
   ``formation.task: frame`` each robot's distance from its place in the team frame
@@ -281,6 +284,48 @@ def _draw_obstacles(
                    linestyles="--", linewidths=0.9, alpha=0.7, zorder=2)
 
 
+MAP_COLOURS = {"free": 1.0, "unknown": 0.78, "blocked": 0.15}
+"""Gray levels of the map's cells in ``trajectories.png`` (1 = white)."""
+MAP_CONTOUR_CELLS = 700
+"""The map's safety contours are traced on at most this many cells per side (subsampled)."""
+
+
+def _draw_map(ax: Axes, config: FleetConfig, bounds: tuple[float, float, float, float]) -> bool:
+    """The occupancy grid under the trajectories, with its safety contours; False without one."""
+    if config.map is None:
+        return False
+    try:
+        grid = config.grid_map()
+    except FleetError as exc:
+        print(f"fleetd plot: the map is left out: {exc}", file=sys.stderr)
+        return False
+    assert grid is not None
+    occ = grid.occupancy
+    shade = np.full(occ.shape, MAP_COLOURS["free"], dtype=np.float32)
+    mid = (occ > 0) & (occ < 100)  # scale / raw: between free and occupied
+    shade[mid] = 1.0 - (1.0 - MAP_COLOURS["blocked"]) * occ[mid] / 100.0
+    shade[occ < 0] = MAP_COLOURS["unknown"]
+    shade[grid.blocked] = MAP_COLOURS["blocked"]
+    x0, x1, y0, y1 = grid.bounds
+    ax.imshow(shade, cmap="gray", vmin=0.0, vmax=1.0, origin="lower", extent=(x0, x1, y0, y1),
+              interpolation="nearest", zorder=0.5)
+    # the contours, on the part of the map in view
+    r0, c0 = (max(0, int(v)) for v in ((bounds[2] - y0) / grid.resolution,
+                                        (bounds[0] - x0) / grid.resolution))
+    r1 = min(grid.rows, math.ceil((bounds[3] - y0) / grid.resolution) + 1)
+    c1 = min(grid.cols, math.ceil((bounds[1] - x0) / grid.resolution) + 1)
+    if r1 - r0 > 2 and c1 - c0 > 2:
+        step = max(1, math.ceil(max(r1 - r0, c1 - c0) / MAP_CONTOUR_CELLS))
+        field = grid.clearance_field()[r0:r1:step, c0:c1:step]
+        xs = x0 + (np.arange(c0, c1, step) + 0.5) * grid.resolution
+        ys = y0 + (np.arange(r0, r1, step) + 0.5) * grid.resolution
+        ax.contour(xs, ys, field, levels=[config.safety.individual], colors="#c0392b",
+                   linestyles=":", linewidths=0.8, zorder=2)
+        ax.contour(xs, ys, field, levels=[config.safety.team], colors="#c0392b",
+                   linestyles="--", linewidths=0.7, alpha=0.7, zorder=2)
+    return True
+
+
 def _bounds(s: Series) -> tuple[float, float, float, float]:
     pts = [s.points.reshape(-1, 2), s.poses[:, :, :2].reshape(-1, 2)]
     pts += [np.array([[g[0], g[1]]]) for g in s.goals]
@@ -305,6 +350,7 @@ def draw_trajectories(ax: Axes, s: Series, snapshots: int = 8) -> None:
     cfg = s.config
     geo = FleetGeometry(cfg)
     bounds = _bounds(s)
+    drawn_map = _draw_map(ax, cfg, bounds)
     _draw_obstacles(ax, cfg, bounds)
     hull = convex_hull(geo.shape)
     inner = [i for i in range(geo.n) if i not in hull]
@@ -345,14 +391,19 @@ def draw_trajectories(ax: Axes, s: Series, snapshots: int = 8) -> None:
         plt.Line2D([], [], marker="*", color="#27ae60", mec="k", ls="", ms=10),
     ]
     labels += ["formation", "goal (arrow: heading)"]
+    if drawn_map:
+        handles += [_patch(color=str(MAP_COLOURS["blocked"])),
+                    _patch(color=str(MAP_COLOURS["unknown"]), ec="0.5")]
+        labels += ["map: blocked", "map: unknown"]
     if cfg.obstacles:
+        handles.append(_patch(color="#c0392b", alpha=0.85))
+        labels.append("obstacle")
+    if cfg.obstacles or drawn_map:
         handles += [
-            _patch(color="#c0392b", alpha=0.85),
             plt.Line2D([], [], color="#c0392b", ls=":"),
             plt.Line2D([], [], color="#c0392b", ls="--"),
         ]
         labels += [
-            "obstacle",
             f"safety.individual {cfg.safety.individual:g} m",
             f"safety.team {cfg.safety.team:g} m",
         ]

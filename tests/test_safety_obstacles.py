@@ -1,4 +1,4 @@
-"""The tick's obstacle points (fleetd/safety/obstacles.py): the map's shapes, aged, reduced."""
+"""The tick's obstacle points (fleetd/safety/obstacles.py): the shapes, the map's cells, reduced."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 from fleetd.config import load_config, parse_config
 from fleetd.control import Controller
 from fleetd.geometry import Circle, Obstacle, Polygon, clearance, nearest_per_sector, sense
+from fleetd.gridmap import load as load_map
 from fleetd.kinematics import integrate_unicycle, offset_points
 from fleetd.safety.obstacles import ObstacleMap
 
@@ -125,3 +126,65 @@ def test_reduced_dense_scans_give_the_same_avoidance_as_the_full_scans() -> None
     assert full_c >= 2.5 - 0.02 and red_c >= 2.5 - 0.02  # safety.team held either way
     assert abs(full_p - red_p) < 0.02 and abs(full_c - red_c) < 0.02
     assert float(np.max(np.linalg.norm(full_path - red_path, axis=1))) < 0.05
+
+
+# -- the site's map (issue 21) ----------------------------------------------------------------
+
+
+def test_map_cells_are_the_grid_sensor_not_reduced_again(tmp_path: Path) -> None:
+    """Alone, the map's points are GridMap.sense of the queries; known=False drops them."""
+    from tests import maps
+
+    grid = load_map(maps.rooms(3.0).save(tmp_path))
+    poses = np.array([[10.0, 4.0, 0.0], [10.0, 5.0, 0.3], [9.0, 4.5, -0.2]])
+    offsets = np.array([0.3, 0.3, 0.4])
+    omap = ObstacleMap([], offsets, 2.5, sectors=16, grid=grid)
+    pts, stats = omap.points(poses, np.zeros((0, 2)))
+    q = offset_points(poses, offsets)
+    q = np.vstack([q, q.mean(axis=0)])
+    np.testing.assert_array_equal(pts, grid.sense(q, 2.5, 16))
+    assert len(pts) > 4 and stats.known == len(pts) and stats.reduced == 0
+    off = ObstacleMap([], offsets, 2.5, sectors=16, known=False, grid=grid)
+    assert len(off.points(poses, np.zeros((0, 2)))[0]) == 0
+
+
+def test_map_cells_shapes_and_driver_points_are_reduced_together(tmp_path: Path) -> None:
+    """With shapes and driver points, the union is reduced to the nearest per sector."""
+    from tests import maps
+
+    grid = load_map(maps.rooms(3.0).save(tmp_path))
+    poses = np.array([[10.0, 4.0, 0.0], [10.0, 5.0, 0.3], [9.0, 4.5, -0.2]])
+    offsets = np.full(3, 0.3)
+    circle = [Circle(center=(8.0, 6.0), radius=0.3)]
+    sensed = np.random.default_rng(2).uniform([8.0, 2.0], [12.0, 7.0], size=(300, 2))
+    omap = ObstacleMap(circle, offsets, 2.5, sectors=8, grid=grid)
+    pts, stats = omap.points(poses, sensed)
+    q = offset_points(poses, offsets)
+    q = np.vstack([q, q.mean(axis=0)])
+    cloud = np.vstack([sense(circle, q, 2.5), grid.sense(q, 2.5, 8), sensed])
+    np.testing.assert_array_equal(pts, cloud[nearest_per_sector(cloud, q, 2.5, 8)])
+    assert stats.sensed == 300 and stats.reduced == len(cloud) - len(pts)
+
+
+def test_the_map_binds_where_nothing_is_sensed(tmp_path: Path) -> None:
+    """No driver points, planner none, a goal behind the wall: the map's cells alone keep the
+    centroid at safety.team from the wall (judged exactly) and the fleet comes to rest there."""
+    from tests import maps
+
+    path = maps.rooms(0.0).save(tmp_path)  # no door
+    data = maps.fleet(path, (8.0, 6.5, 0.0), planner="none", prediction="none")
+    cfg = parse_config(data)
+    ctrl = Controller(cfg)
+    offsets = np.full(4, cfg.robot.offset)
+    omap = ObstacleMap([], offsets, cfg.safety.sensing_range, 16, grid=cfg.grid_map())
+    judge = maps.Judge(path)
+    poses = cfg.start_poses().copy()
+    least = math.inf
+    for _ in range(500):
+        obs, _ = omap.points(poses, np.zeros((0, 2)))
+        res = ctrl.step(poses, goal=(16.0, 6.5, 0.0), obstacles=obs)
+        poses = integrate_unicycle(poses, np.asarray(res.u), 1.0 / cfg.rate_hz)
+        cen = offset_points(poses, offsets).mean(axis=0)
+        least = min(least, float(judge.distance(cen[None])[0]))
+    assert least >= cfg.safety.team - 1e-6, least
+    assert 11.9 - cen[0] <= cfg.safety.team + 0.1  # it went up to the wall

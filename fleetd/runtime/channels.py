@@ -22,6 +22,10 @@ topic                     schema (encoding)          what
                           (json, JSON Schema)
 ``/fleet/log``            ``foxglove.Log``           stage changes, goal rejections, robot
                           (protobuf)                 faults and e-stops, as they happen
+``/fleet/map``            ``foxglove.Grid``          with a ``map`` (issue 21): the site's
+                          (protobuf)                 occupancy grid, once (latched: the record
+                                                     holds it once at its start, each live client
+                                                     gets it when it subscribes); frame ``map``
 ========================  =========================  ============================================
 
 This module only names things (no foxglove import): :mod:`fleetd.view.foxglove` builds and
@@ -42,8 +46,13 @@ STATUS = "/fleet/status"
 """``fleetd.Status`` (JSON): the status, 5 Hz (the daemon only)."""
 LOG = "/fleet/log"
 """``foxglove.Log``: stage changes, rejections, faults, e-stops."""
+MAP = "/fleet/map"
+"""``foxglove.Grid``: the site's map (a config with ``map``), once per record and per client."""
 TOPICS = (SCENE, TF, TELEMETRY, STATUS, LOG)
-"""Every topic, in the order above."""
+"""Every topic of every run, in the order above (``/fleet/map`` comes only with a map)."""
+MAP_SINK = "fleetd.sink"
+"""Metadata key of the two ``/fleet/map`` channels: ``record`` (the MCAP writer's, logged once at
+its start) and ``live`` (the server's, logged when a client subscribes); each sink sees one."""
 
 MAP_FRAME = "map"
 """The world frame of the fleet config (x, y [m]; z up)."""

@@ -10,18 +10,33 @@ is kept (:func:`fleetd.geometry.nearest_per_sector`), so a 1000-point scan per r
 controller at most ``sectors x (n + 1)`` rows. (The drivers' points older than
 ``sensing.max_age_ms`` are dropped before, in :class:`~fleetd.runtime.inputs.FleetInputs`.)
 
+The site's map (``map:``, issue 21) binds the same way: every tick its blocked cells nearest to
+each offset point and to the centroid, within the range, per angular sector
+(:meth:`fleetd.gridmap.GridMap.sense`: the nearest blocked cell of each query point and the
+nearest met by a ray per sector, through the distance transform precomputed at load), join the
+known points; when they are the only points (no shapes, nothing sensed) they are already the
+nearest per sector and are not reduced again.
+
 Pure: arrays in, arrays out.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fleetd.geometry import Obstacle, nearest_per_sector, sense
 from fleetd.kinematics import offset_points
+
+if TYPE_CHECKING:
+    from fleetd.gridmap import GridMap
+
+MAP_SECTORS = 16
+"""Sectors of the map's rays when ``sensing.sectors`` is 0 (no reduction): a map has too many
+cells to give them all."""
 
 Array = NDArray[np.float64]
 
@@ -32,7 +47,7 @@ class ObstacleStats:
 
     Attributes:
         sensed: points from the drivers (fresh ones).
-        known: points of the configured obstacles.
+        known: points of the configured obstacles and of the map.
         kept: points given to the controller.
         reduced: points dropped by the reduction (``sensed + known - kept``).
     """
@@ -60,7 +75,8 @@ class ObstacleMap:
         offsets: ``l`` per robot ``(n,)`` [m].
         sensing_range: ``safety.sensing_range`` [m].
         sectors: ``sensing.sectors`` per query point; 0 = no reduction.
-        known: add the known shapes' points (``sensing.known_obstacles``).
+        known: add the known shapes' points (``sensing.known_obstacles``), and the map's.
+        grid: the site's map (``FleetConfig.grid_map()``), or None.
     """
 
     def __init__(
@@ -70,8 +86,10 @@ class ObstacleMap:
         sensing_range: float,
         sectors: int,
         known: bool = True,
+        grid: GridMap | None = None,
     ) -> None:
         self.shapes = list(shapes) if known else []
+        self.grid = grid if known else None
         self.offsets = np.asarray(offsets, dtype=float)
         self.sensing_range = float(sensing_range)
         self.sectors = int(sectors)
@@ -94,8 +112,13 @@ class ObstacleMap:
         sensed = np.asarray(sensed, dtype=float).reshape(-1, 2)
         q = self.queries(poses)
         known = sense(self.shapes, q, self.sensing_range)
+        reduce = self.sectors > 0
+        if self.grid is not None:
+            cells = self.grid.sense(q, self.sensing_range, self.sectors or MAP_SECTORS)
+            reduce &= bool(len(known) or len(sensed))  # the cells alone: already reduced
+            known = np.vstack([known, cells]) if len(known) else cells
         cloud = np.vstack([known, sensed]) if len(sensed) else known
-        if self.sectors > 0 and len(cloud):
+        if reduce and len(cloud):
             cloud = cloud[nearest_per_sector(cloud, q, self.sensing_range, self.sectors)]
         total = len(known) + len(sensed)
         return cloud, ObstacleStats(len(sensed), len(known), len(cloud), total - len(cloud))

@@ -7,6 +7,12 @@ foxglove-sdk context, to which an MCAP writer (``--record FILE.mcap``) and a Web
 
 * ``/fleet/telemetry`` every tick, ``/tf`` every tick, ``/fleet/scene`` at :data:`SCENE_HZ`,
   ``/fleet/status`` whenever the host built one (the daemon: 5 Hz), ``/fleet/log`` on events.
+* ``/fleet/map`` (a config with ``map``, issue 21): the site's occupancy grid, latched. Two
+  channels share the topic, each seen by one kind of sink
+  (:data:`~fleetd.runtime.channels.MAP_SINK`):
+  the record's, logged once when the MCAP file opens, and the server's, logged each time a
+  client subscribes to it (the SDK cannot address one client: the clients already subscribed
+  get that copy too; the record never gets more than its one).
 * MCAP: zstd chunks, compressed in the calling thread, flushed every :data:`FLUSH_S` so a killed
   process loses at most that; the record header is the metadata record ``fleetd.header``.
 * The server (Foxglove WebSocket protocol, subprotocol ``foxglove.sdk.v1``; the SDK refuses the
@@ -78,6 +84,42 @@ def parse_hostport(text: str, default_host: str = "127.0.0.1") -> tuple[str, int
     return host, num
 
 
+def _not_for(kind: str) -> Callable[[Any], bool]:
+    """A sink's channel filter: every channel but the ``/fleet/map`` channel of ``kind``."""
+
+    def keep(channel: Any) -> bool:
+        return bool((channel.metadata or {}).get(C.MAP_SINK) != kind)
+
+    return keep
+
+
+class _MapLatch:
+    """The server's listener: a client subscribing to ``/fleet/map`` gets the map at once."""
+
+    def __init__(self, sink: FoxgloveSink) -> None:
+        self.sink = sink
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        """Send the map when the channel is the map's (the subscription is already in place)."""
+        if getattr(channel, "topic", None) == C.MAP:
+            try:
+                self.sink.send_map()
+            except Exception:  # a callback of the SDK's thread: never raise into it
+                log.exception("cannot send the map to a new client")
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        """Nothing to do."""
+
+    def on_client_advertise(self, client: Any, channel: Any) -> None:
+        """Nothing to do."""
+
+    def on_client_unadvertise(self, client: Any, client_channel_id: int) -> None:
+        """Nothing to do."""
+
+    def on_message_data(self, client: Any, client_channel_id: int, data: bytes) -> None:
+        """Nothing to do."""
+
+
 class FoxgloveSink:
     """Writes the fleet's channels to an MCAP file and/or a live Foxglove WebSocket server.
 
@@ -141,6 +183,7 @@ class FoxgloveSink:
         self.log_ch = LogChannel(C.LOG, context=self.ctx)
         self.builder = SceneBuilder(config)
         self._base = time.time()  # wall time of t = 0 for lines without "wall"
+        self._map_setup(config)
         self._last_flush = clock()
         self._scene_slot: int | None = None
         self._prev: dict[str, Any] = {}
@@ -163,6 +206,26 @@ class FoxgloveSink:
             self.close()
             raise
 
+    def _map_setup(self, config: FleetConfig) -> None:
+        """The site's map as a ``foxglove.Grid``, and its two ``/fleet/map`` channels."""
+        from foxglove.channels import GridChannel
+
+        from fleetd.view.scene import map_grid
+
+        grid = config.grid_map()
+        self.map_msg = None if grid is None else map_grid(grid, self._base)
+        self.map_sent = 0
+        self.map_record = self.map_live = None
+        if self.map_msg is not None:
+            self.map_record = GridChannel(C.MAP, context=self.ctx, metadata={C.MAP_SINK: "record"})
+            self.map_live = GridChannel(C.MAP, context=self.ctx, metadata={C.MAP_SINK: "live"})
+
+    def send_map(self) -> None:
+        """The map to every live client subscribed to ``/fleet/map`` (the latch's callback)."""
+        if self.map_live is not None and self.map_msg is not None:
+            self.map_live.log(self.map_msg, log_time=time.time_ns())
+            self.map_sent += 1
+
     def _open_mcap(self, fg: Any, path: Path) -> None:
         from foxglove.mcap import MCAPWriteOptions
 
@@ -173,11 +236,14 @@ class FoxgloveSink:
                 allow_overwrite=self.overwrite,
                 context=self.ctx,
                 writer_options=MCAPWriteOptions(compression_threads=0, profile="fleetd"),
+                channel_filter=_not_for("live"),
             )
         except Exception as exc:
             raise FleetError(f"cannot write record {path}: {exc}") from None
         self.path = path
         self.writer.write_metadata(C.HEADER_METADATA, {"json": encode_line(self.header)})
+        if self.map_record is not None and self.map_msg is not None:  # once, at the start
+            self.map_record.log(self.map_msg, log_time=int(self._base * 1e9))
         self.writer.flush()
 
     def _start_server(self, fg: Any, server: tuple[str, int], source: str) -> None:
@@ -217,6 +283,8 @@ class FoxgloveSink:
                 supported_encodings=["json"],
                 services=services,
                 context=self.ctx,
+                server_listener=_MapLatch(self),
+                channel_filter=_not_for("record"),
             )
         except Exception as exc:
             raise FleetError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None

@@ -35,6 +35,7 @@ from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError, MessageError
 from fleetd.geometry import Circle
 from fleetd.runtime import keys as K
+from fleetd.view.mapview import MapRoutes
 
 log = logging.getLogger("fleetd.view")
 
@@ -179,6 +180,7 @@ def make_server(fleet: FleetState, host: str, port: int) -> ThreadingHTTPServer:
     """The page's HTTP server on ``host:port`` (port 0: a free one); serve it with serve_forever."""
     html = page_html()
     geo = json.dumps(geometry(fleet.config)).encode()
+    site_map = MapRoutes(fleet.config)  # issue 21: the map's routes (fleetd/view/mapview.py)
 
     class Handler(BaseHTTPRequestHandler):
         server_version = "fleetd-view"
@@ -199,6 +201,8 @@ def make_server(fleet: FleetState, host: str, port: int) -> ThreadingHTTPServer:
                 self._send(200, geo)
             elif path == "/api/state":
                 self._send(200, json.dumps(fleet.state(), allow_nan=False).encode())
+            elif (hit := site_map.get(path)) is not None:  # issue 21: /map.js, /api/map(.png)
+                self._send(hit[0], hit[2], hit[1])
             else:
                 self._send(404, b'{"error": "not found"}')
 

@@ -14,6 +14,9 @@ Everything is in the ``map`` frame (the fleet config's world frame, z up) [m]:
   waypoints;
 * ``trail``: the centroid's path (the last :data:`TRAIL_POINTS` samples, every 0.2 s).
 
+The site's map (``map:``, issue 21) is not an entity of the scene: :func:`map_grid` makes it one
+``foxglove.Grid`` for the ``/fleet/map`` channel (sent once, :mod:`fleetd.view.foxglove`).
+
 Needs ``foxglove-sdk`` (the ``view`` extra).
 """
 
@@ -31,8 +34,11 @@ from foxglove.messages import (
     CylinderPrimitive,
     FrameTransform,
     FrameTransforms,
+    Grid,
     LinePrimitive,
     LinePrimitiveLineType,
+    PackedElementField,
+    PackedElementFieldNumericType,
     Point3,
     Pose,
     Quaternion,
@@ -41,11 +47,13 @@ from foxglove.messages import (
     SpherePrimitive,
     TextPrimitive,
     Timestamp,
+    Vector2,
     Vector3,
 )
 
 from fleetd.config import FleetConfig
 from fleetd.geometry import Circle, Obstacle, closest_many, convex_hull
+from fleetd.gridmap import GridMap
 from fleetd.runtime.channels import MAP_FRAME, entity_id, robot_frame
 from fleetd.team import FleetGeometry
 
@@ -93,6 +101,52 @@ def timestamp(t: float) -> Timestamp:
     """A Foxglove timestamp of ``t`` seconds since the epoch."""
     sec = math.floor(t)
     return Timestamp(sec=int(sec), nsec=min(999_999_999, round((t - sec) * 1e9)))
+
+
+MAP_RGBA = {"free": (235, 235, 235, 255), "occupied": (25, 25, 25, 255),
+            "unknown": (128, 128, 128, 160)}
+"""Colours of the map's cells in the ``/fleet/map`` grid (nav2's occupancy in the ``occupancy``
+field; scale / raw values between free and occupied are shaded in between)."""
+MAP_Z = -0.01
+"""Height of the map's grid, under everything else [m]."""
+
+
+def map_rgba(grid: GridMap) -> np.ndarray:
+    """``(rows, cols, 4)`` colours of the map's cells (row 0 at the bottom), uint8."""
+    occ = grid.occupancy
+    rgba = np.empty((*occ.shape, 4), dtype=np.uint8)
+    free, full = np.array(MAP_RGBA["free"], float), np.array(MAP_RGBA["occupied"], float)
+    frac = np.clip(occ, 0, 100).astype(float)[..., None] / 100.0
+    rgba[:] = np.round(free + (full - free) * frac).astype(np.uint8)
+    rgba[occ < 0] = MAP_RGBA["unknown"]
+    return rgba
+
+
+def map_grid(grid: GridMap, t: float) -> Grid:
+    """The map as one ``foxglove.Grid`` in the ``map`` frame, its corner at the map's origin.
+
+    Fields per cell (5 bytes): ``occupancy`` (int8, nav2's -1 / 0..100) and ``red``, ``green``,
+    ``blue``, ``alpha`` (uint8, :data:`MAP_RGBA`), rows from the bottom (the map's row 0).
+    """
+    data = np.empty((grid.rows, grid.cols, 5), dtype=np.uint8)
+    data[..., 0] = grid.occupancy.view(np.uint8)
+    data[..., 1:] = map_rgba(grid)
+    num = PackedElementFieldNumericType
+    fields = [PackedElementField(name="occupancy", offset=0, type=num.Int8)] + [
+        PackedElementField(name=n, offset=1 + k, type=num.Uint8)
+        for k, n in enumerate(("red", "green", "blue", "alpha"))
+    ]
+    return Grid(
+        timestamp=timestamp(t),
+        frame_id=MAP_FRAME,
+        pose=_pose(grid.origin[0], grid.origin[1], MAP_Z),
+        column_count=grid.cols,
+        cell_size=Vector2(x=grid.resolution, y=grid.resolution),
+        row_stride=grid.cols * 5,
+        cell_stride=5,
+        fields=fields,
+        data=data.tobytes(),
+    )
 
 
 def edge_color(err: float | None) -> Color:
