@@ -167,8 +167,11 @@ def test_map_cells_shapes_and_driver_points_are_reduced_together(tmp_path: Path)
 
 
 def test_the_map_binds_where_nothing_is_sensed(tmp_path: Path) -> None:
-    """No driver points, planner none, a goal behind the wall: the map's cells alone keep the
-    centroid at safety.team from the wall (judged exactly) and the fleet comes to rest there."""
+    """With nothing sensed, the map's cells alone keep the fleet at safety.team from a wall.
+
+    Planner none, a goal behind the wall: the centroid's exact distance to the wall never goes
+    below safety.team, and the fleet comes to rest there.
+    """
     from tests import maps
 
     path = maps.rooms(0.0).save(tmp_path)  # no door

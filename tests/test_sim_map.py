@@ -36,8 +36,11 @@ def judged(result: SimResult, judge: maps.Judge, offsets: np.ndarray) -> tuple[f
 
 
 def test_warehouse_route_between_aisles_arrives_with_its_clearances() -> None:
-    """nav2's warehouse: from one aisle to the next around a rack, ARRIVED, the centroid at
-    least safety.team and every offset point safety.individual from any blocked cell."""
+    """On nav2's warehouse map the fleet goes from one aisle to the next around a rack.
+
+    ARRIVED, the centroid at least safety.team and every offset point safety.individual from any
+    blocked cell at every tick.
+    """
     cfg = load_config(WAREHOUSE)
     res = simulate(cfg, (2.04, -18.0, -np.pi / 2), duration=120.0)
     assert res.reason == "arrived", res.detail

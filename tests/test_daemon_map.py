@@ -1,0 +1,57 @@
+"""The daemon on the site's map (issue 21): goals the map refuses, plans on it, its cells sensed.
+
+A daemon in a thread with in-process fake robots over loopback Zenoh (tests/test_daemon.py's
+harness), on a generated map of two rooms (tests/maps.py).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleetd.config import parse_config
+from tests import maps
+from tests.conftest import wait_for
+from tests.test_daemon import Harness, harness  # noqa: F401  (the fixture)
+
+
+@pytest.mark.parametrize("planner", ["visibility", "none"])
+def test_a_goal_in_a_wall_is_rejected_naming_the_goal(
+    harness: Callable[..., Harness], tmp_path: Path, planner: str  # noqa: F811
+) -> None:
+    """last_rejected names the goal and the map; the fleet stays IDLE (with or without planner)."""
+    path = maps.rooms(3.0, 3.0).save(tmp_path)
+    h = harness(parse_config(maps.fleet(path, (4.0, 4.0, 0.0), planner=planner)))
+    h.wait_stage("IDLE")
+    h.put(h.keys.goal, json.dumps({"x": 12.0, "y": 7.0, "theta_deg": 0.0}))
+    st = wait_for(lambda: (s := h.status())["last_rejected"] and s, 5.0, what="last_rejected")
+    reason = st["last_rejected"]["reason"]
+    assert reason.startswith("goal (12, 7) lies in a blocked cell of the map"), reason
+    assert str(path) in reason
+    assert st["goal"] is None and st["stage"] == "IDLE"
+    assert st["counters"]["rejected_goals"] == 1
+
+
+def test_a_goal_beyond_the_door_is_planned_and_the_walls_are_sensed(
+    harness: Callable[..., Harness], tmp_path: Path  # noqa: F811
+) -> None:
+    """The plan goes through the door; the map's cells are among each tick's obstacle points."""
+    path = maps.rooms(3.6).save(tmp_path)  # the door: y in [2.2, 5.8] at x = 12
+    h = harness(parse_config(maps.fleet(path, (4.0, 2.5, 0.0))))
+    first = h.wait_stage("IDLE")
+    assert first["obstacle_points"]["known"] > 0 and first["obstacle_points"]["sensed"] == 0
+    h.put(h.keys.goal, json.dumps({"x": 20.0, "y": 9.0, "theta_deg": 90.0}))
+    st = wait_for(lambda: (s := h.status())["plan"]["status"] == "planned" and s, 10.0,
+                  what="a plan")
+    route = np.asarray(st["plan"]["path"])
+    assert route[-1].tolist() == [20.0, 9.0] and len(route) >= 3
+    k = int(np.flatnonzero(route[:, 0] >= 12.0)[0])  # the leg across the wall
+    a, b = route[k - 1], route[k]
+    y_at_wall = a[1] + (12.0 - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
+    assert 2.2 + 1.4 - 0.01 <= y_at_wall <= 5.8 - 1.4 + 0.01, y_at_wall  # the door, clear
+    assert st["goal"]["x"] == 20.0
+    h.wait_stage(("S1", "S2"), 10.0)
