@@ -140,13 +140,14 @@ def test_cli_writes_the_report(tmp_path: Path) -> None:
     proc = subprocess.run(
         [PYTHON, "-m", "tools.bench", "--sizes", "3",
          "--steps", "5", "--no-e2e", "--no-site", "--no-profile", "--planner-maps", "1",
-         "--out", str(out)],
+         "--no-map", "--out", str(out)],
         capture_output=True, text=True, timeout=240, cwd=str(ROOT), env=child_env(),
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "| n=3 all |" in proc.stdout
     text = out.read_text()
-    assert "## Targets (issues 6, 14 and 15)" in text
+    assert "## Targets (issues 6, 14, 15 and 21)" in text
+    assert "## Site map (issue 21)" in text and "not measured (--no-map)" in text
     assert "site CPU, all processes" in text and "not measured (--no-site)" in text
     assert "## Team planner" in text and "team planner, one goal, 50 obstacles" in text
     assert "| n=3 all | 3 |" in text
@@ -219,3 +220,18 @@ def test_site_run_measures_every_team_and_process() -> None:
     assert all(v > 0.0 for v in r.cpu_pct.values()) and r.total_cpu_pct > r.idle_pct >= 0.0
     text = site_table(r)
     assert "| team0 |" in text and "**whole site**" in text
+
+
+def test_map_bench_plans_and_judges_its_targets() -> None:
+    """tools/bench/maps.py: the planner across 50 x 30 m finds every path; verdicts follow."""
+    from tools.bench.maps import MapBench, measure_plan
+
+    shape, build, times, lengths = measure_plan()
+    assert shape == (1000, 600) and build > 0.0 and len(times) == len(lengths) == 5
+    assert all(45.0 < v < 80.0 for v in lengths)  # across the map, around the racks
+    mb = MapBench(load_s=[1.0], load_mb=[20.0], shape=(1006, 1674), tick_free_us=[100.0],
+                  tick_map_us=[150.0], sim_free_us=1000.0, sim_map_us=2500.0, plan_ms=times,
+                  plan_lengths=lengths)
+    verdicts = {t[0]: t[3] for t in mb.targets()}
+    assert verdicts["tick on the map (sensing + step) / free space (issue 21)"] is True
+    assert verdicts["fleetd sim tick on the map / free space (issue 21)"] is False  # 2.5x

@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the team planner's timing (tools/plan_bench.py)")
     p.add_argument("--planner-maps", type=int, default=20, metavar="K",
                    help="random maps of 50 obstacles in the planner's timing (default 20)")
+    p.add_argument("--no-map", action="store_true",
+                   help="skip the site map's figures (tools/bench/maps.py, issue 21)")
     p.add_argument("--no-profile", action="store_true", help="skip the pyinstrument profile")
     p.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"),
                    help="where to write the report (default BENCHMARKS.md); '-' = do not write")
@@ -112,6 +114,11 @@ def main(argv: list[str] | None = None) -> int:
 
         say(f"team planner, {args.planner_maps} maps of 50 obstacles")
         planner = run_plan_bench(maps=max(1, args.planner_maps))
+    site_map = None
+    if not args.no_map:
+        from tools.bench.maps import run as run_map_bench
+
+        site_map = run_map_bench(progress=say)
     profiles = []
     if not args.no_profile:
         for case in cases:
@@ -122,14 +129,15 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_profile:
         say("profile of the daemon's tick, 4 robots")
         dprof = profile_daemon(4, ticks=min(args.steps, 300))
-    targets = report.targets(results, e2e, site, planner)
-    print(report.console(results, e2e, targets, site, planner))
+    targets = report.targets(results, e2e, site, planner, site_map)
+    print(report.console(results, e2e, targets, site, planner, site_map))
     mach.load_end = os.getloadavg()
     mach.wall_s = time.monotonic() - t_start
     if args.out != "-":
         notes = analysis(results, e2e, targets, profiles, dprof)
         text = report.markdown(
-            mach, results, e2e, targets, profiles, notes, args.steps, dprof, site, planner
+            mach, results, e2e, targets, profiles, notes, args.steps, dprof, site, planner,
+            site_map,
         )
         Path(args.out).write_text(text)
         say(f"wrote {args.out}")

@@ -16,6 +16,7 @@ from pathlib import Path
 from threadpoolctl import threadpool_info, threadpool_limits
 
 from tools.bench.e2e import E2EResult, case_label
+from tools.bench.maps import MapBench
 from tools.bench.profiling import DaemonProfile, Profile
 from tools.bench.site import SiteResult, site_table
 from tools.bench.step_bench import LABELS, CaseResult
@@ -285,9 +286,17 @@ def planner_section(pb: PlanBench | None) -> str:
     )
 
 
+def map_targets(mb: MapBench | None) -> list[Target]:
+    """The site map's targets (issue 21, tools/bench/maps.py)."""
+    if mb is None:
+        return [Target("site map: load, tick, sim tick, plan (issue 21)", "-",
+                       "not measured (--no-map)", None)]
+    return [Target(*t) for t in mb.targets()]
+
+
 def targets(
     results: Sequence[CaseResult], e2e: Sequence[E2EResult], site: SiteResult | None = None,
-    planner: PlanBench | None = None,
+    planner: PlanBench | None = None, site_map: MapBench | None = None,
 ) -> list[Target]:
     """Evaluate every target of issues 6 and 15 on this run."""
     out: list[Target] = []
@@ -358,7 +367,8 @@ def targets(
                          ("loop period jitter, 4 robots, 50 Hz", "p99 <= 2 ms"),
                          ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core")):
             out.append(Target(fig, tgt, "not measured (--no-e2e)", None))
-    return out + ratio_targets(results) + site_targets(site) + planner_targets(planner)
+    return (out + ratio_targets(results) + site_targets(site) + planner_targets(planner)
+            + map_targets(site_map))
 
 
 def targets_table(ts: Sequence[Target]) -> str:
@@ -375,6 +385,7 @@ def console(
     ts: Sequence[Target],
     site: SiteResult | None = None,
     planner: PlanBench | None = None,
+    site_map: MapBench | None = None,
 ) -> str:
     """What ``make bench`` prints."""
     parts = ["Controller.step in S2, closed loop (BLAS pinned to 1 thread):", step_tables(results),
@@ -385,7 +396,9 @@ def console(
         parts += [f"Site ({site.teams} teams of 4 robots, one router):", site_table(site)]
     if planner is not None:
         parts += ["Team planner (issue 14):", "\n".join(planner.lines())]
-    parts += ["Targets (issues 6, 14 and 15):", targets_table(ts)]
+    if site_map is not None:
+        parts += ["Site map (issue 21):", "\n".join(site_map.lines())]
+    parts += ["Targets (issues 6, 14, 15 and 21):", targets_table(ts)]
     return "\n\n".join(parts)
 
 
@@ -400,6 +413,7 @@ def markdown(
     dprof: DaemonProfile | None = None,
     site: SiteResult | None = None,
     planner: PlanBench | None = None,
+    site_map: MapBench | None = None,
 ) -> str:
     """The whole ``BENCHMARKS.md``."""
     v = mach.versions
@@ -509,7 +523,11 @@ def markdown(
         "",
         planner_section(planner),
         "",
-        "## Targets (issues 6, 14 and 15)",
+        "## Site map (issue 21)",
+        "",
+        site_map.section() if site_map is not None else "Not measured in this run (`--no-map`).",
+        "",
+        "## Targets (issues 6, 14, 15 and 21)",
         "",
         targets_table(ts),
         "",
