@@ -33,11 +33,11 @@ COPY config/square4.yaml /etc/fleetd/fleet.yaml
 
 USER fleetd
 WORKDIR /var/lib/fleetd
-# The compiled S2 tick (fleetd/control/compiled.py) and the map's kernels (fleetd/gridmap.py,
-# fleetd/control/gridplan.py) compiled once into numba's cache, as the
-# user that runs the daemon; a host whose CPU differs from the build host's compiles it again at
-# the daemon's first start (some seconds, before the control loop starts).
-RUN python -c "import fleetd.control.compiled, fleetd.gridmap, fleetd.control.gridplan"
+# The compiled S2 tick (fleetd/control/compiled.py) and the map's kernels
+# (fleetd/gridmap_kernels.py, fleetd/control/gridplan.py) compiled once into numba's cache, as
+# the user that runs the daemon; a host whose CPU differs from the build host's compiles them
+# again at the daemon's first start (some seconds, before the control loop starts).
+RUN python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
 # The router's default endpoint (fleetd router); the daemon and drivers connect to it.
 EXPOSE 7447
 ENTRYPOINT ["fleetd"]

@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
 	$(BIN)/python -m pip install --constraint constraints.txt -e '.[dev]'
-	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap, fleetd.control.gridplan"
+	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
 	touch $(STAMP)
 
 lint: $(STAMP)
@@ -26,7 +26,7 @@ lint: $(STAMP)
 # The compiled S2 tick and the map's kernels (issue 21) are loaded (compiled after a change) once,
 # before the suite's processes.
 test: lint
-	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap, fleetd.control.gridplan"
+	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
 	$(BIN)/pytest -q -m "not slow and not hardware"
 
 # Everything but the hardware checks, slow ones included, with hypothesis drawing new examples.

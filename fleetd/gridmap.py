@@ -1,7 +1,9 @@
 """The site's own map: a nav2 ``map_server`` occupancy grid, read once (issue 21).
 
-A leaf module (numpy, scipy, Pillow, numba; nothing of fleetd but the errors), used by the
-config check, the daemon's obstacle points, the planner, the simulator, the plots and the views.
+A leaf module (numpy, PyYAML; Pillow and scipy when a map is read; nothing of fleetd but the
+errors), used by the config check, the daemon's obstacle points, the planner, the simulator,
+the plots and the views. Its compiled queries live in :mod:`fleetd.gridmap_kernels` (numba),
+imported when a map is built: checking a config's map (the drivers do) imports no numba.
 
 **Reading** (:func:`read_meta`, :func:`decode`) follows ``nav2_map_server/src/map_io.cpp``
 (``ros-navigation/navigation2``, read at commit ``a3a97043``; ``docs/maps.md`` lists every
@@ -41,8 +43,9 @@ its nearest blocked cell, and in every direction the first cell a beam meets or 
 not the nearest cell of each sector (a cell at a sector's edge, off its beam, may be missed;
 the nearest cell of the query point bounds its distance anyway). Each cell is handed over as its
 centre moved towards the query point by half a cell's diagonal, so that the controller's
-distance to it never exceeds the true distance to the blocked square. Cost: compiled (numba),
-``(n + 1) x sectors`` beams of a few steps each, independent of the number of cells.
+distance to it never exceeds the true distance to the blocked square. Cost: compiled (numba,
+:mod:`fleetd.gridmap_kernels`), ``(n + 1) x sectors`` beams of a few steps each, independent of
+the number of cells.
 """
 
 from __future__ import annotations
@@ -54,7 +57,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-import numba
 import numpy as np
 import yaml
 from numpy.typing import NDArray
@@ -77,14 +79,6 @@ YAW_TOLERANCE = 1e-9
 HALF_DIAGONAL = 1.0 / math.sqrt(2.0)
 """Half a cell's diagonal, in cells: the clearance reported is the distance to the nearest
 blocked cell's centre minus this (times the resolution)."""
-MARCH_STEPS = 48
-"""At most this many steps per sensing ray."""
-STEP_SLACK = 1.5 * math.sqrt(2.0)
-"""A ray's step is the distance to the nearest blocked cell's centre less this many cells
-(``3 / sqrt(2)``: the point's offset from its cell's centre, twice, and half a diagonal), so
-that it never jumps over a blocked square."""
-MIN_STEP = 0.4
-"""The shortest step of a beam [cells]: a beam grazing a wall goes on along it."""
 REC709 = (0.212656, 0.715158, 0.072186)
 """Weights of R, G, B in a colour image's gray level (ImageMagick 7's default intensity,
 Rec. 709 luma of the sRGB values): nav2 converts with ``Magick::GrayscaleType``."""
@@ -289,142 +283,6 @@ def decode(meta: MapMeta) -> NDArray[np.int8]:
 
 
 # --------------------------------------------------------------------------------------------
-# Compiled queries: nearest blocked cells and the sensing rays
-# --------------------------------------------------------------------------------------------
-
-
-def _jit(signature: str) -> Any:
-    def deco(fn: Any) -> Any:
-        try:
-            return numba.njit(signature, cache=True, nogil=True, error_model="numpy")(fn)
-        except RuntimeError:  # no writable cache locator: compile in memory
-            return numba.njit(signature, nogil=True, error_model="numpy")(fn)
-
-    return deco
-
-
-@_jit("void(int32[:, ::1], float64, float64, float64, float64, float64, int64, int64[::1])")
-def _site(near: Any, ox: float, oy: float, res: float, x: float, y: float, ring: int,
-          out: Any) -> None:  # pragma: no cover - compiled
-    """Nearest blocked cell (padded ``row, col`` into ``out``) to ``(x, y)``.
-
-    ``ring`` 1: the nearest-cell indices of the point's cell and its 8 neighbours, the one
-    nearest to the point itself (exact but for a sliver of the Voronoi regions); 0: the point's
-    cell's own (one array read, for the sensing rays).
-    """
-    rows, cols = near.shape
-    r0 = min(max(math.floor((y - oy) / res) + 1, 0), rows - 1)
-    c0 = min(max(math.floor((x - ox) / res) + 1, 0), cols - 1)
-    if ring == 0:
-        i = near[r0, c0]
-        out[0], out[1] = i // cols, i % cols
-        return
-    best = math.inf
-    br, bc = 0, 0
-    for r in range(max(r0 - 1, 0), min(r0 + 2, rows)):
-        for c in range(max(c0 - 1, 0), min(c0 + 2, cols)):
-            i = near[r, c]
-            sr, sc = i // cols, i % cols
-            sx = ox + (sc - 0.5) * res
-            sy = oy + (sr - 0.5) * res
-            d = (sx - x) * (sx - x) + (sy - y) * (sy - y)
-            if d < best:
-                best, br, bc = d, sr, sc
-    out[0], out[1] = br, bc
-
-
-@_jit("void(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64[:, ::1],"
-      " float64[::1])")
-def _nearest(near: Any, ox: float, oy: float, res: float, pts: Any,
-             sites: Any, dist: Any) -> None:  # pragma: no cover - compiled
-    """Nearest blocked cell centre ``sites[k]`` of each point and its distance ``dist[k]``."""
-    cell = np.zeros(2, dtype=np.int64)
-    for k in range(pts.shape[0]):
-        x, y = pts[k, 0], pts[k, 1]
-        _site(near, ox, oy, res, x, y, 1, cell)
-        sx = ox + (cell[1] - 0.5) * res
-        sy = oy + (cell[0] - 0.5) * res
-        sites[k, 0], sites[k, 1] = sx, sy
-        dist[k] = math.sqrt((sx - x) * (sx - x) + (sy - y) * (sy - y))
-
-
-@_jit("int64(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64, int64,"
-      " float64[:, ::1])")
-def _sense(near: Any, ox: float, oy: float, res: float, queries: Any, rng: float, sectors: int,
-           out: Any) -> int:  # pragma: no cover - compiled
-    """The map's obstacle points of every query point into ``out``; returns how many.
-
-    Per query point: its nearest blocked cell, and per sector a beam along the bisector whose
-    points' nearest cells are candidates, until the beam enters a blocked cell; the nearest
-    candidate of each sector within ``rng`` (once pulled towards the query point by half a
-    cell's diagonal), pulled.
-    """
-    rows, cols = near.shape
-    pull = HALF_DIAGONAL * res
-    two_pi = 2.0 * math.pi
-    best_d = np.empty(sectors)
-    best_x = np.empty(sectors)
-    best_y = np.empty(sectors)
-    cell = np.zeros(2, dtype=np.int64)
-    count = 0
-    for q in range(queries.shape[0]):
-        qx, qy = queries[q, 0], queries[q, 1]
-        for s in range(sectors):
-            best_d[s] = math.inf
-        for s in range(-1, sectors):
-            if s < 0:  # the nearest blocked cell of the point itself
-                _site(near, ox, oy, res, qx, qy, 1, cell)
-                steps = 1
-                dx, dy = 0.0, 0.0
-            else:
-                ang = -math.pi + (s + 0.5) * two_pi / sectors
-                dx, dy = math.cos(ang), math.sin(ang)
-                steps = MARCH_STEPS
-            t = 0.0
-            for _ in range(steps):
-                px, py = qx + t * dx, qy + t * dy
-                inside = False
-                if s >= 0:
-                    r0 = math.floor((py - oy) / res) + 1
-                    c0 = math.floor((px - ox) / res) + 1
-                    if r0 < 0 or r0 >= rows or c0 < 0 or c0 >= cols:
-                        break  # beyond the ring of blocked cells around the image
-                    i = near[r0, c0]
-                    cell[0], cell[1] = i // cols, i % cols
-                    inside = i == r0 * cols + c0
-                sx = ox + (cell[1] - 0.5) * res
-                sy = oy + (cell[0] - 0.5) * res
-                ex, ey = sx - qx, sy - qy
-                dq = math.sqrt(ex * ex + ey * ey)
-                if dq - pull <= rng:
-                    a = math.atan2(ey, ex)
-                    k = min(int((a + math.pi) * sectors / two_pi), sectors - 1)
-                    if dq < best_d[k]:
-                        best_d[k], best_x[k], best_y[k] = dq, sx, sy
-                if inside:
-                    break  # the beam's return
-                dp = math.sqrt((sx - px) * (sx - px) + (sy - py) * (sy - py))
-                # the disc around p free of blocked squares: dp less the distance of p from its
-                # cell's centre (twice: p's nearest centre may be another) and a half diagonal
-                t += max(dp - STEP_SLACK * res, MIN_STEP * res)
-                if t > rng + pull:
-                    break
-        for s in range(sectors):
-            d = best_d[s]
-            if d == math.inf:
-                continue
-            sx, sy = best_x[s], best_y[s]
-            if d <= pull:  # the query point is within the cell: the point itself
-                out[count, 0], out[count, 1] = qx, qy
-            else:
-                f = pull / d
-                out[count, 0] = sx + (qx - sx) * f
-                out[count, 1] = sy + (qy - sy) * f
-            count += 1
-    return count
-
-
-# --------------------------------------------------------------------------------------------
 # The map
 # --------------------------------------------------------------------------------------------
 
@@ -474,6 +332,7 @@ class GridMap:
         del idx, padded
         self._near = near
         self._field: NDArray[np.float32] | None = None
+        from fleetd import gridmap_kernels  # noqa: F401  (compiled or loaded now, not in a tick)
 
     # -- frame --------------------------------------------------------------------------------
 
@@ -525,7 +384,9 @@ class GridMap:
         p = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
         sites = np.empty_like(p)
         dist = np.empty(len(p))
-        _nearest(self._near, self.origin[0], self.origin[1], self.resolution,
+        from fleetd import gridmap_kernels as kern
+
+        kern.nearest(self._near, self.origin[0], self.origin[1], self.resolution,
                  p, sites, dist)
         return sites, dist
 
@@ -572,7 +433,9 @@ class GridMap:
         q = np.ascontiguousarray(np.asarray(queries, dtype=float).reshape(-1, 2))
         s = max(1, int(sectors))
         out = np.empty((len(q) * s, 2))
-        k = _sense(self._near, self.origin[0], self.origin[1], self.resolution,
+        from fleetd import gridmap_kernels as kern
+
+        k = kern.sense(self._near, self.origin[0], self.origin[1], self.resolution,
                    q, float(sensing_range), s, out)
         return out[:k]
 

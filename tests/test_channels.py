@@ -108,7 +108,7 @@ def test_the_layout_opens_the_fleet_channels() -> None:
     assert kinds == ["3D", "Plot", "Plot", "RawMessages", "RosOut", "StateTransitions"]
     three = panels["3D!fleet"]
     assert three["followTf"] == C.MAP_FRAME and three["cameraState"]["perspective"] is False
-    assert set(three["topics"]) <= set(C.TOPICS)
+    assert set(three["topics"]) <= {*C.TOPICS, C.MAP}  # /fleet/map: with a map (issue 21)
     paths = [p["value"] for cfg in panels.values() for p in cfg.get("paths", [])]
     paths += [cfg[k] for cfg in panels.values() for k in ("topicPath", "topicToRender") if k in cfg]
     for path in paths:

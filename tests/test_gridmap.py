@@ -392,3 +392,19 @@ def test_load_reads_a_map_once_and_again_after_a_change(tmp_path: Path) -> None:
     Image.fromarray(np.array([[254, 254, 0, 254]], dtype=np.uint8)).save(tmp_path / "m.png")
     c = G.load(y)
     assert c is not a and c.blocked.tolist() == [[False, False, True, False]]
+
+
+def test_the_kernels_constants_agree_and_a_config_check_needs_no_numba(tmp_path: Path) -> None:
+    """The compiled kernels' half diagonal is gridmap's; checking a map imports no numba."""
+    import subprocess
+    import sys
+
+    from fleetd import gridmap_kernels as K
+
+    assert K.HALF_DIAGONAL == G.HALF_DIAGONAL
+    y = write_map(tmp_path, [[0, 254]])
+    code = ("import sys, fleetd.gridmap as G; G.check(sys.argv[1]); "
+            "print('numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code, str(y)], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120, check=True)
+    assert out.stdout.strip() == "False", out.stderr
