@@ -857,9 +857,13 @@ def load_config(path: str | Path) -> FleetConfig:
     Returns:
         The validated, frozen config.
 
+    A ``map`` is checked too (its YAML's fields and its image's header, not decoded: that is
+    :meth:`FleetConfig.grid_map`'s, once per process).
+
     Raises:
         ConfigError: the file cannot be read or parsed, or a field is invalid; the message names
-            each field path and the reason.
+            each field path and the reason (for the map: ``map.file``, the map's YAML and its
+            field).
     """
     p = Path(path)
     try:

@@ -1,6 +1,10 @@
 """The team's path: the centroid's shortest path around the inflated map, as waypoints.
 
-Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``):
+Pure (numpy, no I/O, no clocks). ``planner: visibility`` (``docs/control.md``); with a site map
+(``map:``, issue 21) :meth:`TeamPlanner.from_config` returns the grid planner of
+:mod:`fleetd.control.gridplan` instead (same interface, :class:`Planner`), and
+:class:`GoalCheck` is the map's refusal of goals (the daemon's goal gate, the simulator). Without
+a map:
 
 1. **Inflate.** Every obstacle grows by ``safety.team + planning.margin`` (the centroid's
    clearance plus a margin) and is approximated from outside by convex polygons: a circle by
