@@ -31,21 +31,21 @@ as its distance to the nearest blocked cell's centre minus half a cell's diagona
 (``res / sqrt(2)``): never more than its true distance to the blocked squares, and at most
 ``0.21 res`` less (:meth:`GridMap.clearance`).
 
-**Sensing** (:meth:`GridMap.sense`) is an ideal lidar with one beam per angular sector, plus
-the nearest cell: for every query point (the offset points and the centroid), its nearest
-blocked cell (exact but for slivers of the Voronoi regions: the nearest-cell indices of the
-point's cell and its 8 neighbours), and per sector a beam along the sector's bisector, marched
-through the distance field (each step as long as the free disc around the point allows, at
-least 0.4 cell) until it enters a blocked cell or leaves the range; the cells met (the nearest
-cell of every point the beam passes, and the cell it enters) are candidates, and the nearest
-candidate of each sector is kept. So every query point gets
-its nearest blocked cell, and in every direction the first cell a beam meets or a nearer one:
-not the nearest cell of each sector (a cell at a sector's edge, off its beam, may be missed;
-the nearest cell of the query point bounds its distance anyway). Each cell is handed over as its
-centre moved towards the query point by half a cell's diagonal, so that the controller's
-distance to it never exceeds the true distance to the blocked square. Cost: compiled (numba,
-:mod:`fleetd.gridmap_kernels`), ``(n + 1) x sectors`` beams of a few steps each, independent of
-the number of cells.
+**Sensing** (:meth:`GridMap.sense`) gives, for every query point (the offset points and the
+centroid), the closest part of each wall, rack or post it sees, as the shapes' sensor gives the
+closest point of each shape: its nearest blocked cell (exact but for slivers of the Voronoi
+regions: the nearest-cell indices of the point's cell and its 8 neighbours) and, per angular
+sector, a beam along the sector's bisector marched through the distance field (each step as
+long as the free disc around the point allows, at least 0.4 cell) until it enters a blocked cell
+or leaves the range; the cells met (the nearest cell of every point the beam passes, and the
+cell it enters) are candidates, the nearest candidate of each sector is the sector's distance,
+and only the sectors where that distance is a local minimum over the sectors are kept (a
+straight wall seen through many sectors gives one point, its closest, not one per sector: fewer
+and less redundant QP rows). Each cell is handed over as its centre moved towards the query
+point by half a cell's diagonal, so that the controller's distance to it never exceeds the true
+distance to the blocked square; a point within 1 mm of one already given is given once. Cost:
+compiled (numba, :mod:`fleetd.gridmap_kernels`), ``(n + 1) x sectors`` beams of a few steps
+each, independent of the number of cells.
 """
 
 from __future__ import annotations
@@ -419,13 +419,16 @@ class GridMap:
             self._field = d
         return self._field
 
-    def sense(self, queries: Array, sensing_range: float, sectors: int) -> Array:
+    def sense(self, queries: Array, sensing_range: float, sectors: int,
+              minima: bool = True) -> Array:
         """The map's obstacle points for the query points ``(q, 2)`` [m] (module docstring).
 
         Args:
             queries: the offset points and the centroid [m].
             sensing_range: farther points are not reported [m].
             sectors: angular sectors per query point (>= 1).
+            minima: keep only the sectors whose point is a local minimum of the distance over
+                the sectors (the closest point of each wall or post); False: every sector's.
 
         Returns:
             ``(k, 2)`` points [m], at most ``q x sectors``.
@@ -436,7 +439,7 @@ class GridMap:
         from fleetd import gridmap_kernels as kern
 
         k = kern.sense(self._near, self.origin[0], self.origin[1], self.resolution,
-                   q, float(sensing_range), s, out)
+                       q, float(sensing_range), s, bool(minima), out)
         return out[:k]
 
     def describe(self) -> str:

@@ -27,6 +27,9 @@ STEP_SLACK = 1.5 * math.sqrt(2.0)
 that it never jumps over a blocked square."""
 MIN_STEP = 0.4
 """The shortest step of a beam [cells]: a beam grazing a wall goes on along it."""
+MERGE = 1e-3
+"""Points within this of one already given are given once [m] (as the shapes' sensor,
+:data:`fleetd.geometry.SENSOR_MERGE`)."""
 
 
 def _jit(signature: str) -> Any:
@@ -85,15 +88,17 @@ def nearest(near: Any, ox: float, oy: float, res: float, pts: Any,
 
 
 @_jit("int64(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64, int64,"
-      " float64[:, ::1])")
+      " boolean, float64[:, ::1])")
 def sense(near: Any, ox: float, oy: float, res: float, queries: Any, rng: float, sectors: int,
-           out: Any) -> int:  # pragma: no cover - compiled
+          minima: bool, out: Any) -> int:  # pragma: no cover - compiled
     """The map's obstacle points of every query point into ``out``; returns how many.
 
     Per query point: its nearest blocked cell, and per sector a beam along the bisector whose
     points' nearest cells are candidates, until the beam enters a blocked cell; the nearest
     candidate of each sector within ``rng`` (once pulled towards the query point by half a
-    cell's diagonal), pulled.
+    cell's diagonal); with ``minima`` only the sectors where that distance is a local minimum
+    over the sectors; pulled; a point within :data:`MERGE` of one already written is not
+    written again.
     """
     rows, cols = near.shape
     pull = HALF_DIAGONAL * res
@@ -149,14 +154,26 @@ def sense(near: Any, ox: float, oy: float, res: float, queries: Any, rng: float,
             d = best_d[s]
             if d == math.inf:
                 continue
+            if sectors > 2 and minima:
+                # only where the distance profile over the sectors has a local minimum: the
+                # closest point of each wall, post or rack as seen from here (a straight wall
+                # seen through many sectors gives one row, not one per sector)
+                if not (d < best_d[(s - 1) % sectors] and d <= best_d[(s + 1) % sectors]):
+                    continue
             sx, sy = best_x[s], best_y[s]
             if d <= pull:  # the query point is within the cell: the point itself
-                out[count, 0], out[count, 1] = qx, qy
+                px, py = qx, qy
             else:
                 f = pull / d
-                out[count, 0] = sx + (qx - sx) * f
-                out[count, 1] = sy + (qy - sy) * f
-            count += 1
+                px, py = sx + (qx - sx) * f, sy + (qy - sy) * f
+            seen = False  # the same point from another query point: once
+            for j in range(count):
+                if abs(out[j, 0] - px) <= MERGE and abs(out[j, 1] - py) <= MERGE:
+                    seen = True
+                    break
+            if not seen:
+                out[count, 0], out[count, 1] = px, py
+                count += 1
     return count
 
 

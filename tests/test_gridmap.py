@@ -348,39 +348,92 @@ def test_sensing_gives_conservative_points_the_nearest_first_per_sector() -> Non
         assert np.all(d_all.min(axis=1) <= rng_m + 1e-9)
 
 
-def test_every_sector_beam_reports_its_first_blocked_cell_or_a_nearer_one() -> None:
-    """Every sector's first blocked cell on its bisector is sensed, or a nearer one that way.
+def _beam_profile(grid: G.GridMap, q: np.ndarray, sectors: int, rng_m: float) -> np.ndarray:
+    """Brute force: the first blocked sample on each sector's bisector, every 1/20 cell [m]."""
+    ts = np.arange(0.0, rng_m, grid.resolution / 20.0)
+    out = np.full(sectors, np.inf)
+    for s in range(sectors):
+        ang = -np.pi + (s + 0.5) * 2 * np.pi / sectors
+        hit = np.flatnonzero(grid.blocked_at(q + ts[:, None] * np.array([np.cos(ang),
+                                                                          np.sin(ang)])))
+        if len(hit):
+            out[s] = ts[hit[0]]
+    return out
 
-    The bisector is cast by brute force, every 1/20 cell.
+
+def test_every_wall_seen_from_a_point_is_sensed_at_its_closest() -> None:
+    """The closest part of every wall or post seen from a point is sensed (98 % or more).
+
+    Brute force over every cell: each local minimum over the sectors of the exact nearest
+    blocked cell per sector has a sensed point at most a cell farther within 1.5 sectors of
+    it; and far fewer points than sectors are given.
     """
-    grid = _random_grid(3, rows=80, cols=80)
-    rng = np.random.default_rng(3)
+    sectors, rng_m = 16, 1.5
+    width = 2 * np.pi / sectors
+    covered = total = 0
+    for seed in range(4):
+        grid = _random_grid(seed, rows=80, cols=80)
+        rng = np.random.default_rng(seed)
+        res = grid.resolution
+        pad = np.ones((grid.rows + 2, grid.cols + 2), dtype=bool)  # outside: blocked
+        pad[1:-1, 1:-1] = grid.blocked
+        r, c = np.nonzero(pad)
+        cells = grid.centres(r - 1, c - 1)
+        x0, x1, y0, y1 = grid.bounds
+        for _ in range(40):
+            q = np.array([rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5)])
+            if grid.blocked_at(q[None])[0]:
+                continue
+            pts = grid.sense(q[None], rng_m, sectors)
+            assert len(pts) <= sectors // 2
+            rel = pts - q
+            p_ang, p_dist = np.arctan2(rel[:, 1], rel[:, 0]), np.hypot(rel[:, 0], rel[:, 1])
+            rc = cells - q
+            d = np.hypot(rc[:, 0], rc[:, 1]) - res / math.sqrt(2)  # as the sensor pulls
+            sec = np.minimum(((np.arctan2(rc[:, 1], rc[:, 0]) + np.pi) / width).astype(int),
+                             sectors - 1)
+            prof = np.full(sectors, np.inf)
+            np.minimum.at(prof, sec[d <= rng_m], d[d <= rng_m])
+            for s in range(sectors):
+                t = prof[s]
+                if not (t < prof[s - 1] and t <= prof[(s + 1) % sectors]) or t > rng_m - 0.15:
+                    continue
+                total += 1
+                bis = -np.pi + (s + 0.5) * width
+                off = np.abs((p_ang - bis + np.pi) % (2 * np.pi) - np.pi)
+                covered += bool(np.any((off <= 1.5 * width) & (p_dist <= t + res)))
+    assert total > 500
+    assert covered / total >= 0.98, (covered, total)
+
+
+def test_every_sector_is_reported_without_the_minima_filter() -> None:
+    """minima=False: every sector's first blocked cell on its bisector, or a nearer one."""
+    grid = _random_grid(5, rows=60, cols=60)
+    rng = np.random.default_rng(5)
     x0, x1, y0, y1 = grid.bounds
-    sectors, rng_m, res = 16, 1.5, grid.resolution
-    ts = np.arange(0.0, rng_m, res / 20.0)
+    sectors, rng_m, res = 16, 1.2, grid.resolution
     checked = 0
-    for _ in range(60):
+    for _ in range(30):
         q = np.array([rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5)])
         if grid.blocked_at(q[None])[0]:
             continue
-        pts = grid.sense(q[None], rng_m, sectors)
+        pts = grid.sense(q[None], rng_m, sectors, minima=False)
         rel = pts - q
         psec = np.minimum(((np.arctan2(rel[:, 1], rel[:, 0]) + np.pi) * sectors / (2 * np.pi))
                           .astype(int), sectors - 1)
         pd = np.hypot(rel[:, 0], rel[:, 1])
+        prof = _beam_profile(grid, q, sectors, rng_m)
         for s in range(sectors):
-            ang = -np.pi + (s + 0.5) * 2 * np.pi / sectors
-            ray = q + ts[:, None] * np.array([np.cos(ang), np.sin(ang)])
-            hit = np.flatnonzero(grid.blocked_at(ray))
-            if not len(hit) or ts[hit[0]] > rng_m - 3 * res:
+            if prof[s] > rng_m - 3 * res:
                 continue
             checked += 1
-            first = ray[hit[0]]
-            got = pd[psec == s]
+            ang = -np.pi + (s + 0.5) * 2 * np.pi / sectors
+            first = q + prof[s] * np.array([np.cos(ang), np.sin(ang)])
             at_hit = np.hypot(*(pts - first).T).min() <= 1.5 * res  # the return itself
-            nearer = len(got) and got.min() <= ts[hit[0]] + res  # or a nearer cell that way
-            assert at_hit or nearer, (q, s, ts[hit[0]])
-    assert checked > 300
+            got = pd[psec == s]
+            nearer = len(got) and got.min() <= prof[s] + res  # or a nearer cell that way
+            assert at_hit or nearer, (q, s, prof[s])
+    assert checked > 100
 
 
 def test_load_reads_a_map_once_and_again_after_a_change(tmp_path: Path) -> None:

@@ -143,7 +143,7 @@ def test_map_cells_are_the_grid_sensor_not_reduced_again(tmp_path: Path) -> None
     q = offset_points(poses, offsets)
     q = np.vstack([q, q.mean(axis=0)])
     np.testing.assert_array_equal(pts, grid.sense(q, 2.5, 16))
-    assert len(pts) > 4 and stats.known == len(pts) and stats.reduced == 0
+    assert len(pts) >= 2 and stats.known == len(pts) and stats.reduced == 0  # the two jambs
     off = ObstacleMap([], offsets, 2.5, sectors=16, known=False, grid=grid)
     assert len(off.points(poses, np.zeros((0, 2)))[0]) == 0
 

@@ -11,11 +11,11 @@ controller at most ``sectors x (n + 1)`` rows. (The drivers' points older than
 ``sensing.max_age_ms`` are dropped before, in :class:`~fleetd.runtime.inputs.FleetInputs`.)
 
 The site's map (``map:``, issue 21) binds the same way: every tick its blocked cells nearest to
-each offset point and to the centroid, within the range, per angular sector
-(:meth:`fleetd.gridmap.GridMap.sense`: the nearest blocked cell of each query point and the
-nearest met by a ray per sector, through the distance transform precomputed at load), join the
-known points; when they are the only points (no shapes, nothing sensed) they are already the
-nearest per sector and are not reduced again.
+each offset point and to the centroid, within the range (:meth:`fleetd.gridmap.GridMap.sense`:
+the nearest blocked cell of each query point and the closest part of each wall or post it sees,
+found by one beam per angular sector through the distance transform precomputed at load), join
+the known points; when they are the only points (no shapes, nothing sensed) they are already at
+most one per sector and are not reduced again.
 
 Pure: arrays in, arrays out.
 """
