@@ -397,10 +397,12 @@ class GridMap:
         than the true distance to the blocked squares, at most ``(1/sqrt(2) - 1/2) res`` less;
         0 in a blocked cell.
         """
-        _, d = self.nearest(points)
-        out = np.maximum(d - HALF_DIAGONAL * self.resolution, 0.0)
-        out[self.blocked_at(points)] = 0.0
-        return np.asarray(out)
+        from fleetd import gridmap_kernels as kern
+
+        p = np.ascontiguousarray(np.asarray(points, dtype=float).reshape(-1, 2))
+        out = np.empty(len(p))
+        kern.clearance(self._near, self.origin[0], self.origin[1], self.resolution, p, out)
+        return out
 
     def clearance_field(self) -> NDArray[np.float32]:
         """:meth:`clearance` of every cell centre ``(rows, cols)`` [m] (computed once)."""

@@ -87,6 +87,27 @@ def nearest(near: Any, ox: float, oy: float, res: float, pts: Any,
         dist[k] = math.sqrt((sx - x) * (sx - x) + (sy - y) * (sy - y))
 
 
+@_jit("void(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64[::1])")
+def clearance(near: Any, ox: float, oy: float, res: float, pts: Any,
+              out: Any) -> None:  # pragma: no cover - compiled
+    """Each point's distance to its nearest blocked cell's centre less half a diagonal, from
+    below (0 in a blocked cell, or outside the image) into ``out`` [m]."""
+    rows, cols = near.shape
+    cell = np.zeros(2, dtype=np.int64)
+    half = HALF_DIAGONAL * res
+    for k in range(pts.shape[0]):
+        x, y = pts[k, 0], pts[k, 1]
+        r0 = min(max(math.floor((y - oy) / res) + 1, 0), rows - 1)
+        c0 = min(max(math.floor((x - ox) / res) + 1, 0), cols - 1)
+        if near[r0, c0] == r0 * cols + c0:
+            out[k] = 0.0  # a blocked cell (the ring around the image is blocked too)
+            continue
+        _site(near, ox, oy, res, x, y, 1, cell)
+        sx = ox + (cell[1] - 0.5) * res
+        sy = oy + (cell[0] - 0.5) * res
+        out[k] = max(math.sqrt((sx - x) * (sx - x) + (sy - y) * (sy - y)) - half, 0.0)
+
+
 @_jit("int64(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64, int64,"
       " boolean, float64[:, ::1])")
 def sense(near: Any, ox: float, oy: float, res: float, queries: Any, rng: float, sectors: int,
@@ -177,4 +198,4 @@ def sense(near: Any, ox: float, oy: float, res: float, queries: Any, rng: float,
     return count
 
 
-__all__ = ["nearest", "sense"]
+__all__ = ["clearance", "nearest", "sense"]

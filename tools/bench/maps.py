@@ -1,15 +1,17 @@
 """The site's map in ``make bench`` (issue 21): loading, the tick, the simulator, the planner.
 
 * **Load**: nav2's warehouse map (``config/maps/warehouse.yaml``, 1006 x 1674 cells of 3 cm),
-  ``fleetd.gridmap.load`` (YAML, image, pixel rules, distance transform) in a fresh process:
-  its wall time and the growth of the process's peak resident memory (``ru_maxrss``) across the
-  call. Targets: under 2 s and under 200 MB.
+  ``fleetd.gridmap.load`` (YAML, image, pixel rules, distance transform) in a fresh process that
+  has imported numba already (as the daemon has, for its compiled controller): its wall time and
+  the growth of the process's peak resident memory (``ru_maxrss``) across the call, the imports
+  of Pillow and scipy included. Targets: under 2 s and under 200 MB.
 * **Tick**: the fleet of ``config/warehouse.yaml`` driving up an aisle of that map in S2, each
   tick ``ObstacleMap.points`` (the map sensed) then ``Controller.step``, beside the same fleet,
   start and goal in free space (the map left out), interleaved runs in this process; the median
   tick of each. Target: the map's at most 2x the free-space tick.
 * **Simulator**: ``fleetd.sim.simulate`` of the same fleet up the aisle, with and without the
-  map: wall time per tick (the acceptance's figure; target 2x).
+  map, three interleaved runs each: the least wall time per tick of each (the acceptance's
+  figure; target 2x).
 * **Planner**: a generated 50 x 30 m warehouse at 5 cm (1000 x 600 cells: racks 1 m wide,
   3 m aisles, a wall across the middle), the planner built once, then plans corner to corner
   and aisle to aisle, each timed by the fastest of 3 runs. Target: every plan within 100 ms.
@@ -40,6 +42,7 @@ LOAD_TARGET_S, LOAD_TARGET_MB, TICK_TARGET, PLAN_TARGET_MS = 2.0, 200.0, 2.0, 10
 _LOAD_SCRIPT = """
 import json, resource, sys, time
 import fleetd.gridmap as G
+import fleetd.gridmap_kernels  # numba, loaded by the controller anyway: not the map's cost
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 t0 = time.perf_counter()
 g = G.load(sys.argv[1])
@@ -206,11 +209,12 @@ def measure_sim(duration: float = 12.0) -> tuple[float, float]:
     cfg = load_config(WAREHOUSE)
     free_cfg = cfg.model_copy(update={"map": None})
     goal = (AISLE[0], AISLE[2], math.pi / 2)
-    out = []
-    for c in (free_cfg, cfg, free_cfg, cfg):
-        r = simulate(c, goal, duration=duration, start=_aisle_start(c))
-        out.append(r.wall_s / len(r.t) * 1e6)
-    return min(out[0], out[2]), min(out[1], out[3])
+    free, on_map = [], []
+    for _ in range(3):
+        for c, out in ((free_cfg, free), (cfg, on_map)):
+            r = simulate(c, goal, duration=duration, start=_aisle_start(c))
+            out.append(r.wall_s / len(r.t) * 1e6)
+    return min(free), min(on_map)
 
 
 def warehouse_grid(tmp: Path) -> Path:
