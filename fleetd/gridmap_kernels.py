@@ -90,8 +90,11 @@ def nearest(near: Any, ox: float, oy: float, res: float, pts: Any,
 @_jit("void(int32[:, ::1], float64, float64, float64, float64[:, ::1], float64[::1])")
 def clearance(near: Any, ox: float, oy: float, res: float, pts: Any,
               out: Any) -> None:  # pragma: no cover - compiled
-    """Each point's distance to its nearest blocked cell's centre less half a diagonal, from
-    below (0 in a blocked cell, or outside the image) into ``out`` [m]."""
+    """Each point's clearance from below into ``out`` [m].
+
+    The distance to its nearest blocked cell's centre less half a diagonal; 0 in a blocked cell
+    or outside the image.
+    """
     rows, cols = near.shape
     cell = np.zeros(2, dtype=np.int64)
     half = HALF_DIAGONAL * res

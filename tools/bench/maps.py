@@ -194,7 +194,8 @@ def measure_tick(reps: int = 3, steps: int = 300) -> tuple[list[float], list[flo
     run(free_cfg, None)  # warm both paths up once
     run(cfg, grid)
     counts.clear()
-    free, on_map = [], []
+    free: list[float] = []
+    on_map: list[float] = []
     for _ in range(reps):
         free.append(run(free_cfg, None))
         on_map.append(run(cfg, grid))
@@ -209,7 +210,8 @@ def measure_sim(duration: float = 12.0) -> tuple[float, float]:
     cfg = load_config(WAREHOUSE)
     free_cfg = cfg.model_copy(update={"map": None})
     goal = (AISLE[0], AISLE[2], math.pi / 2)
-    free, on_map = [], []
+    free: list[float] = []
+    on_map: list[float] = []
     for _ in range(3):
         for c, out in ((free_cfg, free), (cfg, on_map)):
             r = simulate(c, goal, duration=duration, start=_aisle_start(c))
