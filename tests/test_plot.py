@@ -258,3 +258,56 @@ def test_geometry_lives_in_a_leaf_module():
     import fleetd.team
 
     assert fleetd.sim.FleetGeometry is fleetd.team.FleetGeometry
+
+
+def _map_run(tmp_path: Path) -> tuple[Path, Path]:
+    """A short simulated run on a generated walled map; its record and the map's YAML."""
+    from fleetd.config import parse_config
+    from fleetd.sim import simulate
+    from tests import maps
+
+    path = maps.Canvas(12.0, 8.0, res=0.1, origin=(-2.0, -1.0)).border().box(4, 2, 5, 6) \
+        .save(tmp_path)
+    rec = tmp_path / "run.jsonl"
+    res = simulate(parse_config(maps.fleet(path, (1.0, 3.0, 0.0))), (1.5, 4.0, 0.0),
+                   duration=20.0, record=rec)
+    assert res.arrived, res.detail
+    return rec, path
+
+
+def test_trajectories_are_drawn_on_the_map(tmp_path: Path) -> None:
+    """With a map, trajectories.png draws the occupancy grid at the map's bounds, under all."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fleetd.plot import draw_trajectories
+
+    rec, _path = _map_run(tmp_path)
+    s = load_series(rec)
+    fig, ax = plt.subplots()
+    try:
+        draw_trajectories(ax, s)
+        assert len(ax.images) == 1
+        img = ax.images[0]
+        assert tuple(img.get_extent()) == (-2.0, 10.0, -1.0, 7.0)
+        assert img.get_zorder() < min(line.get_zorder() for line in ax.lines)
+        shade = np.asarray(img.get_array())
+        assert shade.shape == (80, 120) and shade[0, 0] < 0.5 and shade[30, 20] == 1.0
+        labels = ax.get_legend_handles_labels()[1] + [t.get_text() for t in
+                                                      ax.get_legend().get_texts()]
+        assert "map: blocked" in labels
+    finally:
+        plt.close(fig)
+    assert (tmp_path / "out").mkdir() is None
+    assert all(p.exists() for p in plot_records([str(rec)], tmp_path / "out"))
+
+
+def test_a_map_that_is_gone_is_left_out_with_a_warning(tmp_path: Path, capsys) -> None:
+    """A record whose map file is missing (another machine) still plots, and says why."""
+    rec, path = _map_run(tmp_path)
+    path.unlink()
+    files = plot_records([str(rec)], tmp_path / "out")
+    assert (tmp_path / "out" / "trajectories.png") in files
+    assert "the map is left out" in capsys.readouterr().err
