@@ -130,7 +130,9 @@ def loopback_config(config_path: str | Path, port: int) -> dict[str, Any]:
     )
     data["zenoh"] = zen
     data.pop("state_file", None)
-    parse_config(data, str(path))
+    cfg = parse_config(data, str(path), path.parent)
+    if cfg.map is not None:  # issue 21: the copy lives elsewhere, so the map's path is absolute
+        data["map"] = cfg.map.model_dump(mode="json")
     return data
 
 
