@@ -55,3 +55,20 @@ def test_a_goal_beyond_the_door_is_planned_and_the_walls_are_sensed(
     assert 2.2 + 1.4 - 0.01 <= y_at_wall <= 5.8 - 1.4 + 0.01, y_at_wall  # the door, clear
     assert st["goal"]["x"] == 20.0
     h.wait_stage(("S1", "S2"), 10.0)
+
+
+def test_the_demos_copy_of_a_config_keeps_its_map(tmp_path: Path) -> None:
+    """The demo writes the config elsewhere: the map's relative path is made absolute."""
+    import yaml
+
+    from fleetd.config import load_config
+    from fleetd.runtime.demo import loopback_config
+    from tests.conftest import ROOT
+
+    data = loopback_config(ROOT / "config" / "warehouse.yaml", 7999)
+    assert data["map"] == {"file": str(ROOT / "config" / "maps" / "warehouse.yaml"),
+                           "unknown": "obstacle"}
+    copy = tmp_path / "fleet.yaml"
+    copy.write_text(yaml.safe_dump(data))
+    cfg = load_config(copy)
+    assert cfg.map is not None and cfg.map.file == data["map"]["file"]
