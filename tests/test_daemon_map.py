@@ -72,3 +72,32 @@ def test_the_demos_copy_of_a_config_keeps_its_map(tmp_path: Path) -> None:
     copy.write_text(yaml.safe_dump(data))
     cfg = load_config(copy)
     assert cfg.map is not None and cfg.map.file == data["map"]["file"]
+
+
+def test_goal_planning_plans_on_the_map_and_replans_with_sensed_points(tmp_path: Path) -> None:
+    """The daemon's planning adapter plans on the grid, and its stall replan adds sensed points.
+
+    A goal beyond the lower door is straight ahead; once sensed points shut that door, the
+    replan goes through the upper one.
+    """
+    from fleetd.runtime.daemon import Measure
+    from fleetd.runtime.planning import GoalPlanning
+
+    path = maps.rooms(3.6, 3.6).save(tmp_path)  # doors at y = 4 and y = 9.5
+    cfg = parse_config(maps.fleet(path, (4.0, 4.0, 0.0)))
+    gp = GoalPlanning(cfg, Measure(cfg))
+    wps = gp.goal_applied([(20.0, 4.0, 0.0)], None)
+    view = gp.view()
+    assert view is not None and view["status"] == "direct" and wps == [(20.0, 4.0, 0.0)]
+    stalled = type("R", (), {"stalled_s": 10.0, "centroid": np.array([9.0, 4.0]),
+                             "heading": 0.0})()
+    door = np.column_stack([np.full(12, 12.0), np.linspace(2.2, 5.8, 12)])  # the low door shut
+    again = gp.on_tick(stalled, door, 0)
+    view = gp.view()
+    assert again is not None and again[-1] == (20.0, 4.0, 0.0) and len(again) >= 2
+    assert view is not None and view["replans"] == 1 and view["sensed_obstacles"] > 0
+    route = np.asarray(view["path"])
+    k = int(np.flatnonzero(route[:, 0] >= 12.0)[0])
+    a, b = route[k - 1], route[k]
+    y_at_wall = a[1] + (12.0 - a[0]) / (b[0] - a[0]) * (b[1] - a[1])
+    assert 7.7 <= y_at_wall <= 11.3, y_at_wall  # through the upper door
