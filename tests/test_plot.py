@@ -260,22 +260,23 @@ def test_geometry_lives_in_a_leaf_module():
     assert fleetd.sim.FleetGeometry is fleetd.team.FleetGeometry
 
 
-def _map_run(tmp_path: Path) -> tuple[Path, Path]:
-    """A short simulated run on a generated walled map; its record and the map's YAML."""
+@pytest.fixture(scope="module")
+def map_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short simulated run on a generated walled map; its JSON-lines record."""
     from fleetd.config import parse_config
     from fleetd.sim import simulate
     from tests import maps
 
-    path = maps.Canvas(12.0, 8.0, res=0.1, origin=(-2.0, -1.0)).border().box(4, 2, 5, 6) \
-        .save(tmp_path)
-    rec = tmp_path / "run.jsonl"
+    d = tmp_path_factory.mktemp("maprun")
+    path = maps.Canvas(12.0, 8.0, res=0.1, origin=(-2.0, -1.0)).border().box(4, 2, 5, 6).save(d)
+    rec = d / "run.jsonl"
     res = simulate(parse_config(maps.fleet(path, (1.0, 3.0, 0.0))), (1.5, 4.0, 0.0),
                    duration=20.0, record=rec)
     assert res.arrived, res.detail
-    return rec, path
+    return rec
 
 
-def test_trajectories_are_drawn_on_the_map(tmp_path: Path) -> None:
+def test_trajectories_are_drawn_on_the_map(map_run: Path, tmp_path: Path) -> None:
     """With a map, trajectories.png draws the occupancy grid at the map's bounds, under all."""
     import matplotlib
 
@@ -284,8 +285,7 @@ def test_trajectories_are_drawn_on_the_map(tmp_path: Path) -> None:
 
     from fleetd.plot import draw_trajectories
 
-    rec, _path = _map_run(tmp_path)
-    s = load_series(rec)
+    s = load_series(map_run)
     fig, ax = plt.subplots()
     try:
         draw_trajectories(ax, s)
@@ -295,19 +295,21 @@ def test_trajectories_are_drawn_on_the_map(tmp_path: Path) -> None:
         assert img.get_zorder() < min(line.get_zorder() for line in ax.lines)
         shade = np.asarray(img.get_array())
         assert shade.shape == (80, 120) and shade[0, 0] < 0.5 and shade[30, 20] == 1.0
-        labels = ax.get_legend_handles_labels()[1] + [t.get_text() for t in
-                                                      ax.get_legend().get_texts()]
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
         assert "map: blocked" in labels
     finally:
         plt.close(fig)
-    assert (tmp_path / "out").mkdir() is None
-    assert all(p.exists() for p in plot_records([str(rec)], tmp_path / "out"))
+    assert all(p.exists() for p in plot_records([str(map_run)], tmp_path / "out"))
 
 
-def test_a_map_that_is_gone_is_left_out_with_a_warning(tmp_path: Path, capsys) -> None:
+def test_a_map_that_is_gone_is_left_out_with_a_warning(map_run: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
     """A record whose map file is missing (another machine) still plots, and says why."""
-    rec, path = _map_run(tmp_path)
-    path.unlink()
-    files = plot_records([str(rec)], tmp_path / "out")
+    lines = map_run.read_text().splitlines()
+    head = json.loads(lines[0])
+    head["header"]["map"]["file"] = str(tmp_path / "elsewhere" / "site.yaml")
+    moved = tmp_path / "moved.jsonl"
+    moved.write_text("\n".join([json.dumps(head), *lines[1:]]) + "\n")
+    files = plot_records([str(moved)], tmp_path / "out")
     assert (tmp_path / "out" / "trajectories.png") in files
     assert "the map is left out" in capsys.readouterr().err
