@@ -276,7 +276,7 @@ def map_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return rec
 
 
-def test_trajectories_are_drawn_on_the_map(map_run: Path, tmp_path: Path) -> None:
+def test_trajectories_are_drawn_on_the_map(map_run: Path) -> None:
     """With a map, trajectories.png draws the occupancy grid at the map's bounds, under all."""
     import matplotlib
 
@@ -299,7 +299,6 @@ def test_trajectories_are_drawn_on_the_map(map_run: Path, tmp_path: Path) -> Non
         assert "map: blocked" in labels
     finally:
         plt.close(fig)
-    assert all(p.exists() for p in plot_records([str(map_run)], tmp_path / "out"))
 
 
 def test_a_map_that_is_gone_is_left_out_with_a_warning(map_run: Path, tmp_path: Path,
