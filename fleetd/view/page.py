@@ -41,6 +41,7 @@ from fleetd.errors import AccessError, ConfigError, MessageError
 from fleetd.geometry import Circle
 from fleetd.runtime import keys as K
 from fleetd.view.actions import ActionWatch, attachment
+from fleetd.view.mapview import MapRoutes
 from fleetd.view.operators import Session, Sessions
 from fleetd.view.webserver import PAGE_CSP, BoundedServer, GuardedHandler, exposure_warnings
 
@@ -263,6 +264,7 @@ class Console:
         self.secure_cookie = secure_cookie
         self.html = page_html()
         self.geo = json.dumps(geometry(fleet.config)).encode()
+        self.site_map = MapRoutes(fleet.config)  # issue 21: /map.js, /api/map(.png)
 
     # ---------------------------------------------------------------- sessions
     def session_of(self, cookie_header: str | None) -> Session | None:
@@ -306,6 +308,8 @@ class Console:
             return 200, json.dumps(self.fleet.state(), allow_nan=False).encode(), "application/json"
         if path == "/api/session":
             return 200, json.dumps(self.session_view(s)).encode(), "application/json"
+        if (hit := self.site_map.get(path)) is not None:
+            return hit[0], hit[2], hit[1]
         return 404, b'{"ok": false, "error": "not found"}', "application/json"
 
     def post(
