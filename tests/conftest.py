@@ -144,12 +144,23 @@ def client(loopback: Loopback) -> Iterator[zenoh.Session]:
     s.close()
 
 
-def child_env(extra: dict[str, str] | None = None) -> dict[str, str]:
-    """Return the environment of fleet subprocesses: repo importable, unbuffered, 1 BLAS thread."""
+def child_env(extra: dict[str, str] | None = None, compiled: bool = False) -> dict[str, str]:
+    """Return the environment of fleet subprocesses: repo importable, unbuffered, 1 BLAS thread.
+
+    Fleet processes run the generic control path (``FLEETD_JIT=0``) unless ``compiled``: loading
+    the compiled S2 tick costs a process about 1.5 s of CPU at start, and the compiled tick is
+    checked against the generic one step by step in-process (``tests/test_compiled.py``). The
+    tests that run the product exactly as shipped (``fleetd demo``, the bench's end-to-end run)
+    keep it.
+    """
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if "PYTHONPATH" in env else "")
     env["PYTHONUNBUFFERED"] = "1"
     env["OPENBLAS_NUM_THREADS"] = "1"
+    if compiled:
+        env.pop("FLEETD_JIT", None)
+    else:
+        env["FLEETD_JIT"] = "0"
     env.pop("NOTIFY_SOCKET", None)
     env.update(extra or {})
     return env

@@ -23,13 +23,15 @@ from tests.conftest import PYTHON, ROOT, Procs, child_env, wait_for
 from tests.zenoh_util import client_conf, free_port
 
 
-def fleetd(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+def fleetd(
+    *args: str, timeout: float = 60.0, compiled: bool = False
+) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [PYTHON, "-m", "fleetd", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
-        env=child_env(),
+        env=child_env(compiled=compiled),
         cwd=str(ROOT),
     )
 
@@ -210,6 +212,7 @@ def test_demo_runs_to_arrival(tmp_path: Path) -> None:
         "--drivers",
         "one-process",
         timeout=150.0,
+        compiled=True,  # the product as shipped: the compiled S2 tick
     )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     assert "ARRIVED" in res.stdout
