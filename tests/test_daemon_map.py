@@ -86,15 +86,24 @@ def test_goal_planning_plans_on_the_map_and_replans_with_sensed_points(tmp_path:
     path = maps.rooms(3.6, 3.6).save(tmp_path)  # doors at y = 4 and y = 9.5
     cfg = parse_config(maps.fleet(path, (4.0, 4.0, 0.0)))
     gp = GoalPlanning(cfg, Measure(cfg))
-    wps = gp.goal_applied([(20.0, 4.0, 0.0)], None)
-    view = gp.view()
-    assert view is not None and view["status"] == "direct" and wps == [(20.0, 4.0, 0.0)]
-    stalled = type("R", (), {"stalled_s": 10.0, "centroid": np.array([9.0, 4.0]),
-                             "heading": 0.0})()
-    door = np.column_stack([np.full(12, 12.0), np.linspace(2.2, 5.8, 12)])  # the low door shut
-    again = gp.on_tick(stalled, door, 0)
-    view = gp.view()
-    assert again is not None and again[-1] == (20.0, 4.0, 0.0) and len(again) >= 2
+    try:
+        assert gp.request_goal([(20.0, 4.0, 0.0)], cfg.start_poses(), {}) is None  # on the worker
+        assert gp.worker is not None and gp.worker.wait(30.0)
+        planned = gp.poll()
+        view = gp.view()
+        assert planned is not None and planned.waypoints == [(20.0, 4.0, 0.0)]
+        assert view is not None and view["status"] == "direct"
+        stalled = type("R", (), {"stalled_s": 10.0, "centroid": np.array([9.0, 4.0]),
+                                 "heading": 0.0})()
+        door = np.column_stack([np.full(12, 12.0), np.linspace(2.2, 5.8, 12)])  # low door shut
+        assert gp.on_tick(stalled, door, 0) is True
+        assert gp.worker.wait(30.0)
+        again = gp.poll()
+        view = gp.view()
+    finally:
+        gp.close()
+    assert again is not None and again.waypoints is not None
+    assert again.waypoints[-1] == (20.0, 4.0, 0.0) and len(again.waypoints) >= 2
     assert view is not None and view["replans"] == 1 and view["sensed_obstacles"] > 0
     route = np.asarray(view["path"])
     k = int(np.flatnonzero(route[:, 0] >= 12.0)[0])

@@ -672,6 +672,7 @@ def test_a_wall_clock_step_back_never_blocks_new_commands(
     wall = WallClock()
     backend = SpyBackend(CFG, 0)
     driver = Driver(CFG, "r1", backend, s, wall_clock=wall)
+    connected(driver, op)
     assert put_cmd(driver, op, cmd(0.5, 0.0, t=wall.now))
     in_force = driver._cmd
     assert in_force is not None

@@ -219,11 +219,11 @@ def test_a_driver_whose_commands_never_arrive_holds_the_fleet(fleet: Fleet) -> N
         fleet.start_driver(victim, cfg2)
     finally:
         fleet.driver_args.pop(victim)
-    held = fleet.wait_status(
-        lambda st: st["stage"] == "HOLD" and "deadman" in st["reason"], 30.0,
+    # (on a loaded machine another robot's deadman may show for a moment too: wait for the victim's)
+    fleet.wait_status(
+        lambda st: st["stage"] == "HOLD" and f"robot {victim}: in deadman" in st["reason"], 30.0,
         f"HOLD naming {victim}'s deadman",
     )
-    assert f"robot {victim}: in deadman" in held["reason"], held["reason"]
     fleet.put(fleet.keys.goal, K.encode(DEADMAN_GOAL))
     fleet.wait_status(lambda st: st["goal"] is not None and st["goal"]["x"] == 10.0, 10.0,
                       "the goal taken")
