@@ -205,8 +205,13 @@ GOAL_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         **_GOAL_POSE["properties"],
-        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1, "maxItems": MAX_WAYPOINTS,
-                      "description": "poses passed in order; the last one is the goal"},
+        "waypoints": {
+            "type": "array",
+            "items": _GOAL_POSE,
+            "minItems": 1,
+            "maxItems": MAX_WAYPOINTS,
+            "description": "poses passed in order; the last one is the goal",
+        },
         "cancel": {"const": True, "description": "cancel the goal"},
         "t": {"type": "number", "description": "sender's wall clock [s] (optional)"},
         "seq": {"type": "integer", "minimum": 0, "description": "sender's counter (optional)"},
