@@ -39,7 +39,7 @@ from typing import Any
 
 from drivers.backends.base import MotorBackend, get_backend
 from drivers.driver import Driver, run_drivers
-from fleetd.cli import add_connect, add_zenoh_config
+from fleetd.args import add_connect, add_zenoh_config
 from fleetd.config import load_config
 from fleetd.errors import ConfigError, DriverError, FleetError
 from fleetd.runtime.session import open_session_retry, with_zenoh_file, zenoh_config

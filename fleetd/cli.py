@@ -1,6 +1,6 @@
 """The ``fleetd`` command line: ``fleetd run | router | demo`` (and the subcommands of the table).
 
-Subcommands are registered from :data:`SUBCOMMANDS`: each entry names a function
+Subcommands are registered from :data:`fleetd.args.SUBCOMMANDS`: each entry names a function
 ``add_parser(sub)`` that adds its parser to the argparse subparsers ``sub`` and sets
 ``func=<handler(args) -> exit code>``. Adding a subcommand is one line in the table.
 
@@ -17,75 +17,18 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from fleetd.args import (
+    SUBCOMMANDS,
+    add_connect,
+    add_foxglove,
+    add_foxglove_operator,
+    add_zenoh_config,
+    parse_hostport,
+)
 from fleetd.errors import ConfigError, FleetError
 from fleetd.runtime.signals import ignore_signals, stop_on_signals
 
-SUBCOMMANDS: list[tuple[str, str]] = [
-    ("run", "fleetd.cli:add_run"),
-    ("router", "fleetd.cli:add_router"),
-    ("demo", "fleetd.runtime.demo:add_parser"),
-    ("sim", "fleetd.sim:add_parser"),
-    ("plot", "fleetd.plot:add_parser"),
-    ("view", "fleetd.view.page:add_parser"),
-]
-"""``(name, "module:add_parser")`` of every subcommand, in ``--help`` order."""
-
 log = logging.getLogger("fleetd")
-
-
-def add_foxglove(p: argparse.ArgumentParser) -> None:
-    """Add ``--foxglove [HOST:]PORT`` (the live Foxglove WebSocket server) to a parser.
-
-    Used by ``fleetd run``, ``fleetd sim`` and ``fleetd demo``.
-    """
-    p.add_argument(
-        "--foxglove",
-        metavar="[HOST:]PORT",
-        help="serve the live view to Foxglove / Lichtblick on ws://HOST:PORT (host 127.0.0.1 "
-        "unless given: the protocol has no authentication; docs/view.md)",
-    )
-
-
-def add_foxglove_operator(p: argparse.ArgumentParser) -> None:
-    """Add ``--foxglove-operator`` (goals and cancel/resume/confirm from Foxglove) to a parser.
-
-    Used by ``fleetd run`` and ``fleetd demo``.
-    """
-    p.add_argument(
-        "--foxglove-operator",
-        action="store_true",
-        help="with --foxglove: a client may publish goals on /fleet/goal (json, schema "
-        "fleetd.Goal) and call the cancel, resume and confirm services; anyone who reaches the "
-        "port may then move the fleet (docs/view.md)",
-    )
-
-
-def add_connect(p: argparse.ArgumentParser) -> None:
-    """Add a client's ``--connect ENDPOINT`` (repeatable; overrides ``zenoh.connect``).
-
-    Used by ``fleetd run``, ``fleetd view`` and ``fleet-driver`` (``fleetd router``'s
-    ``--connect`` is another router's, ``zenoh.router_connect``).
-    """
-    p.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
-        "overrides zenoh.connect)",
-    )
-
-
-def add_zenoh_config(p: argparse.ArgumentParser) -> None:
-    """Add ``--zenoh-config FILE.json5`` (overrides ``zenoh.file``) to a parser.
-
-    Used by ``fleetd run``, ``fleetd router`` and ``fleet-driver``.
-    """
-    p.add_argument(
-        "--zenoh-config",
-        metavar="FILE.json5",
-        help="zenoh json5 config of this process (overrides zenoh.file; e.g. the secure "
-        "router's config or this process's client config)",
-    )
 
 
 # ---------------------------------------------------------------------------- fleetd run
@@ -129,7 +72,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if operator and not args.foxglove:
         raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
     if args.foxglove:
-        from fleetd.view.foxglove import parse_hostport, require_foxglove
+        from fleetd.view.foxglove import require_foxglove
 
         live = parse_hostport(args.foxglove)  # bad input: exit 2 before anything starts
         require_foxglove()  # not installed: a clear error before anything starts

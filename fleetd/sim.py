@@ -1026,7 +1026,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--record", metavar="FILE.jsonl|FILE.mcap", default=None,
                    help="write the record (the daemon's format): .jsonl JSON lines, .mcap MCAP "
                         "with the live view's channels")
-    from fleetd.cli import add_foxglove
+    from fleetd.args import add_foxglove
 
     add_foxglove(p)
     p.add_argument("--plots", metavar="DIR", default=None,

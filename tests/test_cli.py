@@ -16,8 +16,8 @@ import pytest
 import zenoh
 
 from fleetd.cli import SUBCOMMANDS, build_parser
+from fleetd.demo import Progress, loopback_config
 from fleetd.runtime import keys as K
-from fleetd.runtime.demo import Progress, loopback_config
 from fleetd.runtime.record import read_record
 from tests.conftest import PYTHON, ROOT, Procs, child_env, wait_for
 from tests.zenoh_util import client_conf, free_port

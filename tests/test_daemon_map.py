@@ -62,7 +62,7 @@ def test_the_demos_copy_of_a_config_keeps_its_map(tmp_path: Path) -> None:
     import yaml
 
     from fleetd.config import load_config
-    from fleetd.runtime.demo import loopback_config
+    from fleetd.demo import loopback_config
     from tests.conftest import ROOT
 
     data = loopback_config(ROOT / "config" / "warehouse.yaml", 7999)

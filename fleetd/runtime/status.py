@@ -21,9 +21,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from fleetd.encoding import jsonable
 from fleetd.runtime import keys as K
 from fleetd.runtime.rate import percentiles
-from fleetd.runtime.record import jsonable
 from fleetd.runtime.state import Pose
 
 log = logging.getLogger("fleetd.status")

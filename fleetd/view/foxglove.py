@@ -42,10 +42,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from fleetd.args import parse_hostport  # noqa: F401 (kept importable from here)
 from fleetd.config import FleetConfig
-from fleetd.errors import ConfigError, FleetError
+from fleetd.encoding import encode_line, fleetd_version, jsonable
+from fleetd.errors import FleetError
 from fleetd.runtime import channels as C
-from fleetd.runtime.record import encode_line, fleetd_version, jsonable
 from fleetd.view.actions import LEAVES, attachment, describe_action
 from fleetd.view.webserver import exposure_warnings
 
@@ -76,26 +77,6 @@ def require_foxglove() -> Any:
             f"the live view and .mcap records need foxglove-sdk: {INSTALL_HINT}"
         ) from None
     return foxglove
-
-
-def parse_hostport(text: str, default_host: str = "127.0.0.1") -> tuple[str, int]:
-    """``"PORT"`` or ``"HOST:PORT"`` -> ``(host, port)``; port 0 means a free one.
-
-    Raises:
-        ConfigError: not a port number in 0..65535.
-
-    """
-    host, sep, port = str(text).rpartition(":")
-    if not sep:
-        host = default_host
-    host = host.strip("[]") or default_host
-    try:
-        num = int(port)
-    except ValueError:
-        raise ConfigError(f"expected [HOST:]PORT, got {text!r}") from None
-    if not 0 <= num <= 65535:
-        raise ConfigError(f"port must be in 0..65535, got {num}")
-    return host, num
 
 
 def _service_schema(name: str, request: str) -> Any:

@@ -442,7 +442,7 @@ def make_server(
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """``fleetd view [--listen 127.0.0.1:8080] [--config C] [--operator-token-file F] [...]``."""
-    from fleetd.cli import add_connect, add_zenoh_config
+    from fleetd.args import add_connect, add_zenoh_config
 
     p = sub.add_parser(
         "view",
@@ -481,10 +481,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def cmd_view(args: argparse.Namespace) -> int:
     """Serve the page until SIGINT/SIGTERM."""
+    from fleetd.args import parse_hostport
     from fleetd.config import load_config
     from fleetd.runtime.session import open_session_retry, with_zenoh_file, zenoh_config
     from fleetd.runtime.signals import ignore_signals, stop_on_signals
-    from fleetd.view.foxglove import parse_hostport
     from fleetd.view.operators import load_operators
     from fleetd.view.webserver import parse_origins, tls_context
 

@@ -41,8 +41,7 @@ import numpy as np
 import yaml
 
 from fleetd.config import ZenohConfig, parse_config
-from fleetd.runtime import keys as K
-from fleetd.runtime.demo import (
+from fleetd.demo import (
     Child,
     child_env,
     free_port,
@@ -50,6 +49,7 @@ from fleetd.runtime.demo import (
     python_cmd,
     wait_port,
 )
+from fleetd.runtime import keys as K
 from fleetd.runtime.session import open_session, zenoh_config
 from tools.bench.scenario import Case, polygon
 
@@ -214,7 +214,7 @@ class Children:
         self.children: list[Child] = []
 
     def spawn(self, name: str, cmd: list[str]) -> Child:
-        """Start ``cmd`` (see :func:`fleetd.runtime.demo.python_cmd`) as child ``name``."""
+        """Start ``cmd`` (see :func:`fleetd.demo.python_cmd`) as child ``name``."""
         path = self.folder / f"{name}.log"
         log = path.open("wb")
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,

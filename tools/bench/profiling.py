@@ -104,10 +104,10 @@ def profile_daemon(n: int = 4, ticks: int = 300, lines: int = 40) -> DaemonProfi
     import numpy as np
 
     from fleetd.config import ZenohConfig
+    from fleetd.demo import free_port
     from fleetd.kinematics import integrate_unicycle
     from fleetd.runtime import keys as K
     from fleetd.runtime.daemon import Daemon
-    from fleetd.runtime.demo import free_port
     from fleetd.runtime.session import open_session, zenoh_config
     from tools.bench.scenario import DT, start_poses
 

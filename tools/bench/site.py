@@ -12,7 +12,7 @@ team is sent to a goal 9 m ahead; once every team moves, the bench measures for 
 - the CPU of every process (``utime + stime`` from ``/proc``) as a share of one core [%], beside
   an idle process on the daemon's timer (:mod:`tools.bench.probe`) over the same window.
 
-Targets (issue 15): the whole site under 100 % of one core (half this 2-core machine), late
+Targets (issues 15 and 24): the whole site under 60 % of one core (100 % in issue 15), late
 ticks under 0.5 %, no HOLD.
 """
 
@@ -30,8 +30,8 @@ from typing import Any
 import yaml
 
 from fleetd.config import ZenohConfig, parse_config
+from fleetd.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime import keys as K
-from fleetd.runtime.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime.session import open_session, zenoh_config
 from tools.bench.e2e import SQUARE4, Children, E2EResult, _analyse, _cpu_s, _Observer
 

@@ -41,9 +41,9 @@ import numpy as np
 import yaml
 
 from fleetd.config import ZenohConfig, parse_config
+from fleetd.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Daemon
-from fleetd.runtime.demo import free_port, loopback_config, python_cmd
 from fleetd.runtime.plan_worker import PlanRequest, make_worker
 from fleetd.runtime.record import read_record
 from fleetd.runtime.session import open_session, zenoh_config

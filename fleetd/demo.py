@@ -78,7 +78,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="the daemon's record (default <out>/record.jsonl; .mcap: MCAP with the live view's "
         "channels)",
     )
-    from fleetd.cli import add_foxglove, add_foxglove_operator
+    from fleetd.args import add_foxglove, add_foxglove_operator
 
     add_foxglove(p)
     add_foxglove_operator(p)
@@ -164,7 +164,7 @@ def python_cmd(module: str, *args: str) -> list[str]:
 def child_env() -> dict[str, str]:
     """Environment of the children: unbuffered output, one BLAS thread, this package importable."""
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
+    root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["PYTHONUNBUFFERED"] = "1"
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -295,7 +295,8 @@ class Demo:
         if self.foxglove_operator and foxglove is None:
             raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
         if foxglove is not None:
-            from fleetd.view.foxglove import parse_hostport, require_foxglove
+            from fleetd.args import parse_hostport
+            from fleetd.view.foxglove import require_foxglove
 
             parse_hostport(foxglove)  # bad input: exit 2 before anything starts
             require_foxglove()
@@ -541,7 +542,7 @@ class Demo:
         )
 
     def _plot(self) -> None:
-        from fleetd.cli import SUBCOMMANDS
+        from fleetd.args import SUBCOMMANDS
 
         if "plot" not in {name for name, _ in SUBCOMMANDS}:
             return
