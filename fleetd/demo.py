@@ -269,7 +269,7 @@ class Demo:
             raise ConfigError(f"--goal must be finite numbers, got {list(goal)}")
         if not timeout > 0:
             raise ConfigError(f"--timeout must be positive, got {timeout}")
-        from fleetd.runtime.daemon import GoalGate
+        from fleetd.runtime.goal_gate import GoalGate
 
         self.goal_payload = json.dumps(
             {"x": self.goal[0], "y": self.goal[1], "theta_deg": self.goal[2]}

@@ -17,9 +17,12 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from fleetd.runtime.record import Sink, Sinks
+from fleetd.config import FleetConfig
+from fleetd.runtime.record import Sink, Sinks, open_record
 
 log = logging.getLogger("fleetd.record")
 
@@ -157,4 +160,19 @@ class SinkWriter:
                 self._queue.task_done()
 
 
-__all__ = ["CLOSE_S", "RECORD_QUEUE", "SinkWriter"]
+def open_sinks(
+    config: FleetConfig, record: str | Path | None, sinks: Sequence[Sink] | None = None
+) -> tuple[Sink | None, SinkWriter]:
+    """The daemon's record (``record``: a path, or None) and its other sinks, on one writer.
+
+    Returns:
+        ``(the record's sink or None, the writer over the record first, then ``sinks``)``.
+
+    Raises:
+        FleetError: the record cannot be created (:func:`~fleetd.runtime.record.open_record`).
+    """
+    recorder = open_record(record, config, source="daemon") if record else None
+    return recorder, SinkWriter(Sinks([*([recorder] if recorder else []), *(sinks or [])]))
+
+
+__all__ = ["CLOSE_S", "RECORD_QUEUE", "SinkWriter", "open_sinks"]

@@ -7,20 +7,25 @@ waypoint index changes, so a crash never leaves half a file. Format (JSON)::
 
 A daemon started with a state file holding a goal comes up in HOLD ("restarted: waiting for
 resume") with that goal restored, from the saved waypoint on, and moves only after a put on
-``fleet/<fleet>/resume``.
+``fleet/<fleet>/resume``. :class:`GoalStore` is the daemon's side: what to restore at start,
+and a save each time the goal or the waypoint index changes.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from fleetd.errors import FleetError
+
+log = logging.getLogger("fleetd.daemon")
 
 Pose = tuple[float, float, float]
 
@@ -111,3 +116,72 @@ class StateFile:
                 pass
             raise FleetError(f"cannot write state file {self.path}: {exc.strerror}") from None
         self.saves += 1
+
+
+@dataclass(frozen=True)
+class Restored:
+    """What a daemon found in its state file at start.
+
+    Attributes:
+        goal: the saved goal's waypoints ``[(x [m], y [m], theta [rad]), ...]``, or None when the
+            file was not used.
+        index: the waypoint to track from (clamped to the goal).
+        error: why the file was not used (unreadable, invalid, or its goal refused), or None.
+    """
+
+    goal: list[Pose] | None
+    index: int = 0
+    error: str | None = None
+
+
+class GoalStore:
+    """The daemon's goal across restarts: restored at start, saved whenever it changes.
+
+    Args:
+        path: the state file (None: no state file; then nothing is restored or saved).
+    """
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.file = StateFile(path) if path else None
+        self._saved: tuple[tuple[Pose, ...] | None, int] | None = None
+
+    def restore(self, check: Callable[[list[Pose]], None]) -> Restored | None:
+        """Load the saved goal; None when there is none to restore.
+
+        Args:
+            check: raises :class:`~fleetd.errors.FleetError` when a goal is not allowed (the
+                daemon's goal gate: the workspace, the obstacles and the map may have changed).
+
+        Returns:
+            The goal from its saved waypoint on, or the error that made the file unusable.
+        """
+        if self.file is None:
+            return None
+        try:
+            saved = self.file.load()
+            if saved is not None and saved.goal:
+                check(saved.goal)
+        except FleetError as exc:
+            return Restored(None, 0, str(exc))
+        if saved is None or saved.goal is None or saved.remaining() is None:
+            return None
+        goal = list(saved.goal)
+        index = min(max(saved.waypoint_index, 0), len(goal) - 1)
+        self._saved = (tuple(goal), index)
+        return Restored(goal, index)
+
+    def save(self, goal: list[Pose] | None, index: int) -> None:
+        """Write the goal and its waypoint index when they changed since the last save.
+
+        A failure is logged, never raised (the loop goes on; the next change tries again).
+        """
+        if self.file is None:
+            return
+        key = (None if goal is None else tuple(goal), index)
+        if key == self._saved:
+            return
+        try:
+            self.file.save(SavedState(goal=goal, waypoint_index=index))
+            self._saved = key
+        except FleetError as exc:
+            log.error("%s", exc)

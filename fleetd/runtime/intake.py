@@ -1,0 +1,164 @@
+"""What comes into the daemon: its Zenoh subscriptions, and the snapshot of each tick.
+
+:class:`Intake` declares the daemon's subscribers, its liveliness subscriber and token and the
+status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
+
+* the drivers' samples (``robot/*/pose``, ``wheels``, ``obstacles``, ``state``) go to
+  :meth:`FleetInputs.on_sample <fleetd.runtime.inputs.FleetInputs.on_sample>`, which parses,
+  validates and stores them;
+* the other teams' poses (``site.avoid_teams``) wait in ring channels that the tick drains
+  (:meth:`OtherTeams.drain <fleetd.runtime.site.OtherTeams.drain>`);
+* the drivers' liveliness tokens (``alive/<id>``) go to :meth:`FleetInputs.on_alive`;
+* the operator's keys (``goal``, ``confirm``, ``estop``, ``resume``) and the status queries go
+  to the handlers the daemon gives (:class:`Handlers`).
+
+A callback never raises into Zenoh: an exception is logged and counted
+(``counters.callback_errors``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from fleetd.config import RESERVED_ID
+from fleetd.runtime import keys as K
+from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
+from fleetd.runtime.site import OTHER_TEAMS_RING, OtherTeams
+
+log = logging.getLogger("fleetd.daemon")
+
+
+@dataclass(frozen=True)
+class Handlers:
+    """The daemon's handlers of the operator's keys and of the status queries (any thread).
+
+    Attributes:
+        goal: a put on ``goal`` (the payload).
+        confirm: a put on ``confirm``.
+        estop: a put on ``estop``.
+        resume: a put on ``resume``.
+        query: a ``get`` on ``status`` (the query).
+    """
+
+    goal: Callable[[bytes], None]
+    confirm: Callable[[], None]
+    estop: Callable[[], None]
+    resume: Callable[[], None]
+    query: Callable[[Any], None]
+
+
+class Intake:
+    """The daemon's subscriptions and the tick's snapshot.
+
+    Args:
+        keys: the fleet's keys.
+        inputs: the drivers' latest samples.
+        others: the other teams' robots.
+        counters: the daemon's counters (``callback_errors``).
+    """
+
+    def __init__(
+        self, keys: K.Keys, inputs: FleetInputs, others: OtherTeams, counters: dict[str, int]
+    ) -> None:
+        self.keys = keys
+        self.inputs = inputs
+        self.others = others
+        self.counters = counters
+        self._subs: list[Any] = []
+        self._other_subs: list[Any] = []
+        self._entities: list[Any] = []
+
+    def declare(self, session: zenoh.Session, on: Handlers) -> None:
+        """Declare every subscription, the queryable and the daemon's token ``alive/fleetd``.
+
+        Raises:
+            Exception: whatever zenoh raises (the daemon turns it into a FleetError).
+        """
+        s, k = session, self.keys
+        self._subs = [
+            s.declare_subscriber(k.robot_wildcard(leaf), self._guard(self._sample_cb(leaf)))
+            for leaf in LEAVES
+        ]
+        self._subs += [
+            s.declare_subscriber(k.goal, self._guard(_put(lambda smp: on.goal(
+                smp.payload.to_bytes())))),
+            s.declare_subscriber(k.confirm, self._guard(_put(lambda _smp: on.confirm()))),
+            s.declare_subscriber(k.estop, self._guard(_put(lambda _smp: on.estop()))),
+            s.declare_subscriber(k.resume, self._guard(_put(lambda _smp: on.resume()))),
+        ]
+        # site.avoid_teams: the other teams' poses wait in a ring channel for the next tick
+        # (no callback thread woken per sample: half of a site daemon's samples)
+        self._other_subs = [
+            s.declare_subscriber(key, zenoh.handlers.RingChannel(OTHER_TEAMS_RING))
+            for key in self.others.keys()
+        ]
+        self._subs += self._other_subs
+        alive = s.liveliness().declare_subscriber(
+            k.alive_wildcard, self._guard(self._on_alive), history=True
+        )
+        queryable = s.declare_queryable(k.status, self._guard(on.query))
+        token = s.liveliness().declare_token(k.alive(RESERVED_ID))
+        self._entities = [alive, queryable, token]
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        def wrapped(arg: Any) -> None:
+            try:
+                fn(arg)
+            except Exception:  # a callback must never raise into zenoh
+                self.counters["callback_errors"] += 1
+                log.exception("error in a zenoh callback")
+
+        return wrapped
+
+    def _sample_cb(self, leaf: str) -> Callable[[zenoh.Sample], None]:
+        def cb(sample: zenoh.Sample) -> None:
+            if sample.kind != zenoh.SampleKind.PUT:
+                return
+            rid = self.keys.robot_id_of(str(sample.key_expr))
+            if rid is None:
+                return
+            self.inputs.on_sample(leaf, rid, sample.payload.to_bytes())
+
+        return cb
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        rid = self.keys.robot_id_of(str(sample.key_expr))
+        if rid is None or rid == RESERVED_ID:
+            return
+        self.inputs.on_alive(rid, sample.kind == zenoh.SampleKind.PUT)
+
+    def snapshot(self, now: float) -> Snapshot:
+        """The tick's inputs at monotonic time ``now`` [s] (other teams' poses drained first)."""
+        if self._other_subs:
+            try:
+                self.others.drain(self._other_subs)
+            except Exception:  # like a callback: never into the loop
+                self.counters["callback_errors"] += 1
+                log.exception("error taking the other teams' poses")
+        return self.inputs.snapshot(now)
+
+    def undeclare(self) -> None:
+        """Undeclare every subscription, the queryable and the token (errors ignored)."""
+        for ent in [*self._subs, *self._entities]:
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
+
+
+def _put(fn: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
+    """Call ``fn`` for puts only (a delete on an operator key means nothing)."""
+
+    def cb(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            fn(sample)
+
+    return cb
+
+
+__all__ = ["Handlers", "Intake"]
