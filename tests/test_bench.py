@@ -4,17 +4,20 @@ from __future__ import annotations
 
 import itertools
 import json
+import signal
 import subprocess
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import zenoh
 
 from fleetd.control import Controller
 from fleetd.control.hqp import build_problem
 from fleetd.control.tasks.base import FleetState
-from tests.conftest import PYTHON, ROOT, child_env
+from tests.conftest import PYTHON, ROOT, Loopback, child_env, wait_for
 from tools.bench import report
 from tools.bench.baselines import CvxpyHQP, NaiveProxsuiteHQP, WheelProblem
 from tools.bench.scenario import GOAL, OBSTACLES, Case, closed_loop, fleet_config, start_poses
@@ -146,7 +149,8 @@ def test_cli_writes_the_report(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "| n=3 all |" in proc.stdout
     text = out.read_text()
-    assert "## Targets (issues 6, 14, 15 and 21)" in text
+    assert "## Targets (issues 6, 14, 15, 21 and 24)" in text
+    assert "daemon CPU over its I/O floor" in text and "not measured (--no-e2e)" in text
     assert "## Site map (issue 21)" in text and "not measured (--no-map)" in text
     assert "site CPU, all processes" in text and "not measured (--no-site)" in text
     assert "## Team planner" in text and "team planner, one goal, 50 obstacles" in text
@@ -178,12 +182,59 @@ def test_e2e_measures_pose_to_command() -> None:
     assert r.p("latency_ms", 50) < 1000.0
     assert r.cpu_pct > 0.0
     assert r.jitter_ms and r.step_us
+    # the I/O floor ran over the same window: its commands reached the bench's subscriber
+    # (4 robots, 50 Hz, 2 s: about 400), its samples were the fleet's
+    assert r.floor_cpu_pct > 0.0 and r.floor_ratio == r.cpu_pct / r.floor_cpu_pct
+    assert 200 <= r.floor_cmds <= 440, r.floor_cmds
+    assert r.floor_samples.get("pose", 0) > 100 and r.floor_samples.get("wheels", 0) > 100
     # the idle-process baseline ran over the same window: about one period per 20 ms
     assert 50 <= len(r.baseline_jitter_ms) <= 101 and min(r.baseline_jitter_ms) >= 0.0
     # The fleet moved during the window; a HOLD tick (a pose late past the watchdog on a busy
     # machine) is the daemon doing its job, reported by the bench, not a bench failure.
     assert set(r.stages) <= {"S1", "S2", "WAIT_CONFIRM", "ARRIVED", "HOLD"}
     assert r.stages.get("S1", 0) + r.stages.get("S2", 0) > r.stages.get("HOLD", 0)
+
+
+def test_floor_process_parses_the_fleets_samples_and_commands_on_keys_of_its_own(
+    loopback: Loopback, client: zenoh.Session
+) -> None:
+    """The floor process parses every sample of the fleet and commands on keys of its own."""
+    got: list[tuple[str, dict[str, Any]]] = []
+
+    def on(smp: zenoh.Sample) -> None:
+        if "/floor/" in str(smp.key_expr):
+            got.append((str(smp.key_expr), json.loads(smp.payload.to_bytes())))
+
+    sub = client.declare_subscriber("fleet/fl/**", on)
+    floor = subprocess.Popen(
+        [PYTHON, "-m", "tools.bench.floor", "--connect", loopback.endpoint, "--fleet", "fl",
+         "--robots", "a,b", "--rate", "50"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env(),
+    )
+    try:
+        wait_for(lambda: len(got) >= 4, 60.0, what="the floor's commands")  # it is up
+        client.put("fleet/fl/robot/b/wheels", b"not json")
+        client.put("fleet/fl/robot/b/state", json.dumps({"t": 1.0, "seq": 0, "backend": "x"}))
+        for k in range(10):
+            client.put("fleet/fl/robot/a/pose", json.dumps(
+                {"t": 1.0, "seq": k, "x": 0.0, "y": 0.0, "theta": 0.0}))
+        wait_for(lambda: any(m.get("pose_seq") == 9 for _k, m in got), 30.0, what="pose 9")
+    finally:
+        floor.send_signal(signal.SIGINT)
+        out, err = floor.communicate(timeout=60)
+        sub.undeclare()
+    assert floor.returncode == 0, err
+    counts = json.loads(out.strip().splitlines()[-1])
+    assert counts["samples"] == {"pose": 10, "wheels": 1, "state": 1}
+    assert counts["bad"] == 1
+    assert {k for k, _ in got} == {"fleet/fl/floor/a/cmd", "fleet/fl/floor/b/cmd"}
+    assert len(got) <= counts["cmds"]
+    assert "pose_seq" not in got[0][1] and got[0][1]["v"] == 0.0  # before any pose
+    bad = subprocess.run(
+        [PYTHON, "-m", "tools.bench.floor", "--connect", "tcp/10.0.0.1:7447", "--fleet", "fl",
+         "--robots", "a"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+        env=child_env())
+    assert bad.returncode == 2 and "loopback" in bad.stderr
 
 
 def test_probe_measures_an_idle_loop_on_the_daemons_timer() -> None:

@@ -20,6 +20,10 @@ Figures, over a window of ``seconds`` while the fleet forms up and drives to its
 - **loop period jitter** p99 [ms]: ``|period_ms - 1000 / rate_hz|`` of the daemon's telemetry;
 - **daemon CPU** [% of one core]: ``utime + stime`` of the daemon process (``/proc/<pid>/stat``)
   over the window, divided by the window's length;
+- **the I/O floor's CPU** [% of one core], over the same window: a minimal zenoh-python process
+  started in the same run (:mod:`tools.bench.floor`) that subscribes to the fleet's pose, wheels
+  and state keys, parses every sample as JSON and puts one JSON command per robot per period on
+  keys of its own; the daemon's CPU over the floor's is the ratio of issue 24 (target <= 2x);
 - the daemon's own ``step_us`` and ``tick_us`` (telemetry) for reference.
 """
 
@@ -51,6 +55,7 @@ from fleetd.demo import (
 )
 from fleetd.runtime import keys as K
 from fleetd.runtime.session import open_session, zenoh_config
+from tools.bench.floor import floor_key
 from tools.bench.scenario import Case, polygon
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -76,6 +81,9 @@ class E2EResult:
         step_us: the daemon's ``Controller.step`` times [us].
         tick_us: the daemon's whole tick work times [us].
         cpu_pct: daemon CPU over the window [% of one core].
+        floor_cpu_pct: the I/O floor process's CPU over the same window [% of one core].
+        floor_cmds: commands of the floor received by the observer in the window.
+        floor_samples: samples the floor received over its life, per key leaf.
         cpu_threads: the same by thread (``main`` = the control loop; the others are zenoh's
             runtime threads, which also run the subscriber callbacks) [% of one core].
         stages: telemetry stages seen in the window, with counts.
@@ -98,6 +106,9 @@ class E2EResult:
     tick_us: list[float] = field(default_factory=list)
     cpu_pct: float = float("nan")
     cpu_threads: dict[str, float] = field(default_factory=dict)
+    floor_cpu_pct: float = float("nan")
+    floor_cmds: int = 0
+    floor_samples: dict[str, int] = field(default_factory=dict)
     stages: dict[str, int] = field(default_factory=dict)
     unmatched: int = 0
     late_ticks: int = 0
@@ -111,6 +122,13 @@ class E2EResult:
     def p(self, what: str, q: float) -> float:
         """``q``-th percentile of the list attribute ``what``."""
         return self._pct(getattr(self, what), q)
+
+    @property
+    def floor_ratio(self) -> float:
+        """The daemon's CPU over its I/O floor's, same window [-] (NaN without a floor)."""
+        if not self.floor_cpu_pct > 0:
+            return float("nan")
+        return self.cpu_pct / self.floor_cpu_pct
 
 
 def _fleet_data(n: int, port: int) -> dict[str, Any]:
@@ -179,6 +197,7 @@ class _Observer:
         self.telemetry: list[tuple[float, bytes]] = []
         self.recording = False
         self.last_stage: str | None = None
+        self.floor_cmds = 0
 
     def on(self, kind: str) -> Any:
         store = {"pose": self.poses, "cmd": self.cmds}[kind]
@@ -189,6 +208,11 @@ class _Observer:
                 store.append((mono, wall, str(sample.key_expr), sample.payload.to_bytes()))
 
         return cb
+
+    def on_floor(self, sample: Any) -> None:
+        """A command of the I/O floor (counted in the window only)."""
+        if self.recording:
+            self.floor_cmds += 1
 
     def on_telemetry(self, sample: Any) -> None:
         mono = time.monotonic()
@@ -255,13 +279,16 @@ def run_e2e(
     n: int = 4,
     seconds: float = 15.0,
     startup_timeout: float = 90.0,
-    settle: float = 2.0,
+    settle: float = 1.0,
     progress: Any = None,
+    floor: bool = True,
 ) -> E2EResult:
     """Run router, daemon and ``n`` fake drivers; measure over ``seconds`` of motion.
 
-    The window opens ``settle`` [s] after the fleet started moving (S1), so that the start-up of
-    the processes is not in it.
+    The window opens ``settle`` [s] after the fleet entered S2 (it drives to its goal), so that
+    the start-up of the processes and the forming up are not in it. With ``floor``, the I/O
+    floor process (:mod:`tools.bench.floor`) runs beside the daemon from before the goal, and
+    its CPU is measured over the same window.
     """
     say = progress or (lambda _msg: None)
     port = free_port()
@@ -282,6 +309,12 @@ def run_e2e(
         for rid in config.robot_ids():
             spawn(f"driver-{rid}", python_cmd("drivers.cli", "--config", str(cfg_path),
                                               "--robot", rid, "--backend", "fake"))
+        floor_proc = None
+        if floor:
+            floor_proc = spawn("floor", python_cmd(
+                "tools.bench.floor", "--connect", f"tcp/127.0.0.1:{port}", "--fleet",
+                config.fleet, "--robots", ",".join(config.robot_ids()),
+                "--rate", f"{config.rate_hz:g}"))
         zc = ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
                          multicast_scouting=False)
         session = open_session(zenoh_config(zc))
@@ -289,6 +322,8 @@ def run_e2e(
             session.declare_subscriber(keys.robot_wildcard("pose"), obs.on("pose")),
             session.declare_subscriber(keys.robot_wildcard("cmd"), obs.on("cmd")),
             session.declare_subscriber(keys.telemetry, obs.on_telemetry),
+            # the floor's commands reach a subscriber too, as the daemon's reach the drivers
+            session.declare_subscriber(floor_key(config.fleet, "*"), obs.on_floor),
         ]
         say(f"e2e n={n}: waiting for the daemon and {n} drivers")
         deadline = time.monotonic() + startup_timeout
@@ -301,15 +336,19 @@ def run_e2e(
                                    f"(stage {obs.last_stage}):\n{daemon.tail()}")
             time.sleep(0.1)
         session.put(keys.goal, json.dumps(_goal(n)))
-        while obs.last_stage not in ("S1", "S2", "WAIT_CONFIRM"):
+        while obs.last_stage != "S2":
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the fleet did not start moving (stage {obs.last_stage})")
+                raise RuntimeError(f"the fleet did not drive in S2 (stage {obs.last_stage})")
             time.sleep(0.02)
         time.sleep(settle)
+        if floor_proc is not None and floor_proc.proc.poll() is not None:
+            raise RuntimeError(f"the floor process exited:\n{floor_proc.tail()}")
         say(f"e2e n={n}: measuring {seconds:g} s")
         out.load = (os.getloadavg()[0], float("nan"))
         pid = daemon.proc.pid
+        fpid = None if floor_proc is None else floor_proc.proc.pid
         th0, cpu0, t0 = _thread_cpu_s(pid), _cpu_s(pid), time.monotonic()
+        fcpu0 = None if fpid is None else _cpu_s(fpid)
         probe = subprocess.Popen(
             python_cmd("tools.bench.probe", "--seconds", f"{seconds:g}",
                        "--rate", f"{config.rate_hz:g}"),
@@ -323,8 +362,11 @@ def run_e2e(
         except (subprocess.TimeoutExpired, ValueError, KeyError, TypeError):
             probe.kill()
         th1, cpu1, t1 = _thread_cpu_s(pid), _cpu_s(pid), time.monotonic()
+        if fpid is not None and fcpu0 is not None:
+            out.floor_cpu_pct = 100.0 * (_cpu_s(fpid) - fcpu0) / (t1 - t0)
         out.load = (out.load[0], os.getloadavg()[0])
         out.cpu_pct = 100.0 * (cpu1 - cpu0) / (t1 - t0)
+        out.floor_cmds = obs.floor_cmds
         out.cpu_threads = {
             k: 100.0 * (v - th0.get(k, 0.0)) / (t1 - t0) for k, v in sorted(th1.items())
         }
@@ -332,6 +374,8 @@ def run_e2e(
         for s in subs:
             s.undeclare()
         _analyse(out, obs, keys)
+        if floor_proc is not None:
+            out.floor_samples = _stop_floor(floor_proc)
     except Exception as exc:
         out.error = f"{exc} (logs in {folder})"
     finally:
@@ -386,6 +430,22 @@ def _analyse(out: E2EResult, obs: _Observer, keys: K.Keys) -> None:
         if line.get("tick_us") is not None:
             out.tick_us.append(float(line["tick_us"]))
         out.late_ticks += int(bool(line.get("late")))
+
+
+def _stop_floor(child: Child) -> dict[str, int]:
+    """SIGINT the floor process; return its samples per leaf from its last line (or ``{}``)."""
+    child.proc.send_signal(signal.SIGINT)
+    try:
+        child.proc.wait(10.0)
+    except subprocess.TimeoutExpired:
+        child.proc.kill()
+        child.proc.wait()
+    child.log_file.flush()
+    try:
+        last = child.log_path.read_text().strip().splitlines()[-1]
+        return {str(k): int(v) for k, v in json.loads(last)["samples"].items()}
+    except (OSError, IndexError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
 
 
 def _stop(children: list[Child]) -> None:

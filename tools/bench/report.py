@@ -23,6 +23,13 @@ from tools.bench.step_bench import LABELS, CaseResult
 from tools.plan_bench import TARGET_MEDIAN_MS, TARGET_WORST_MS, PlanBench
 
 PACKAGES = ("numpy", "proxsuite", "cvxpy", "clarabel", "eclipse-zenoh", "pyinstrument")
+FLOOR_FIGURE = "daemon CPU over its I/O floor, 4 robots, 50 Hz (issue 24)"
+FLOOR_RATIO = 2.0
+"""Issue 24: the daemon's CPU at most this many times its I/O floor's, same run [-]."""
+FLOOR_STRETCH = 1.5
+"""Issue 24's stretch goal for the same ratio [-]."""
+SITE_CPU_PCT = 60.0
+"""Issue 24: the site run (3 teams x 4 robots) under this share of one core [%]."""
 
 
 @dataclass
@@ -196,7 +203,7 @@ def e2e_table(results: Sequence[E2EResult]) -> str:
     head = ["fleet", "window", "pose-to-command p50 / p99 [ms]",
             "wait for the tick p50 / p99 [ms]", "tick start to command p50 / p99 [ms]",
             "period jitter p99 [ms]", "idle 50 Hz process jitter p99 / max [ms]", "late ticks",
-            "daemon CPU [% of a core]",
+            "daemon CPU [% of a core]", "I/O floor CPU [% of a core]", "daemon / floor",
             "daemon step_us p50 / p99", "daemon tick_us p50 / p99", "stages", "load 1 min"]
     rows = []
     for e in results:
@@ -214,6 +221,8 @@ def e2e_table(results: Sequence[E2EResult]) -> str:
             f"{e.p('baseline_jitter_ms', 99):.2f} / {e.p('baseline_jitter_ms', 100):.2f}",
             str(e.late_ticks),
             f"{e.cpu_pct:.1f}",
+            f"{e.floor_cpu_pct:.1f}",
+            "-" if not math.isfinite(e.floor_ratio) else f"{e.floor_ratio:.2f}x",
             f"{_us(e.p('step_us', 50))} / {_us(e.p('step_us', 99))}",
             f"{_us(e.p('tick_us', 50))} / {_us(e.p('tick_us', 99))}",
             ", ".join(f"{k} {v}" for k, v in sorted(e.stages.items())),
@@ -239,7 +248,8 @@ def _by(value: float, limit: float, unit: str) -> str:
 
 def site_targets(site: SiteResult | None) -> list[Target]:
     """The site run's targets (issue 15): under one core in all, late ticks < 0.5 %, no HOLD."""
-    names = ("site CPU, all processes", "site late ticks, every team", "site HOLD ticks")
+    names = ("site CPU, all processes (issue 24)", "site late ticks, every team",
+             "site HOLD ticks")
     if site is None or site.error:
         why = "not measured (--no-site)" if site is None else f"failed: {site.error}"
         return [Target(n, "-", why, None) for n in names]
@@ -247,8 +257,8 @@ def site_targets(site: SiteResult | None) -> list[Target]:
     late = max(site.late_share(t) for t in site.per_team)
     hold = sum(e.stages.get("HOLD", 0) for e in site.per_team.values())
     return [
-        Target(names[0], "< 100% of one core (half this machine)", f"{cpu:.0f}%", cpu < 100.0,
-               "" if cpu < 100.0 else _by(cpu, 100.0, "% of a core")),
+        Target(names[0], f"< {SITE_CPU_PCT:g}% of one core", f"{cpu:.0f}%", cpu < SITE_CPU_PCT,
+               "" if cpu < SITE_CPU_PCT else _by(cpu, SITE_CPU_PCT, "% of a core")),
         Target(names[1], "< 0.5% of the ticks", f"worst team {late:.2f}%", late < 0.5,
                "" if late < 0.5 else _by(late, 0.5, "%")),
         Target(names[2], "none", f"{hold}", hold == 0, "" if hold == 0 else f"{hold} HOLD ticks"),
@@ -362,10 +372,18 @@ def targets(
         out.append(Target("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core",
                           f"{e4.cpu_pct:.1f}%", e4.cpu_pct <= 15.0,
                           "" if e4.cpu_pct <= 15.0 else _by(e4.cpu_pct, 15.0, "% of a core")))
+        r = e4.floor_ratio
+        fl = f"{e4.cpu_pct:.1f}% / {e4.floor_cpu_pct:.1f}% = {r:.2f}x"
+        stretch = " (stretch goal 1.5x met)" if r <= FLOOR_STRETCH else ""
+        out.append(Target(FLOOR_FIGURE, f"<= {FLOOR_RATIO:g}x (stretch {FLOOR_STRETCH:g}x)",
+                          fl + stretch if math.isfinite(r) else "not measured (no floor)",
+                          (r <= FLOOR_RATIO) if math.isfinite(r) else None,
+                          "" if r <= FLOOR_RATIO else f"{r:.2f}x > {FLOOR_RATIO:g}x"))
     else:
         for fig, tgt in (("pose-to-command, 4 robots, 50 Hz", "p50 <= 2 ms, p99 <= 10 ms"),
                          ("loop period jitter, 4 robots, 50 Hz", "p99 <= 2 ms"),
-                         ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core")):
+                         ("daemon CPU, 4 robots, 50 Hz", "<= 15% of one core"),
+                         (FLOOR_FIGURE, f"<= {FLOOR_RATIO:g}x")):
             out.append(Target(fig, tgt, "not measured (--no-e2e)", None))
     return (out + ratio_targets(results) + site_targets(site) + planner_targets(planner)
             + map_targets(site_map))
@@ -398,7 +416,7 @@ def console(
         parts += ["Team planner (issue 14):", "\n".join(planner.lines())]
     if site_map is not None:
         parts += ["Site map (issue 21):", "\n".join(site_map.lines())]
-    parts += ["Targets (issues 6, 14, 15 and 21):", targets_table(ts)]
+    parts += ["Targets (issues 6, 14, 15, 21 and 24):", targets_table(ts)]
     return "\n\n".join(parts)
 
 
@@ -502,7 +520,14 @@ def markdown(
         "receipt of that pose; it splits into the wait for the daemon tick that used the pose "
         "(pose receipt to the tick's start, = telemetry `wall - tick_us`) and the tick's work "
         "plus the way back (tick start to command receipt). Jitter = `|period_ms - 20|` from the "
-        "telemetry. CPU = daemon `utime + stime` (`/proc/<pid>/stat`) over the window.",
+        "telemetry. CPU = daemon `utime + stime` (`/proc/<pid>/stat`) over the window, which "
+        "opens 1 s after the fleet entered S2. The I/O floor (issue 24) is a minimal "
+        "zenoh-python process started in the same run (`tools/bench/floor.py`): it subscribes "
+        "to the fleet's `robot/*/pose`, `wheels` and `state` keys with callbacks, parses every "
+        "sample with `json.loads` and puts one JSON command per robot per period on keys of its "
+        "own (`fleet/<fleet>/floor/<id>/cmd`, which the bench's subscriber receives, as the "
+        "drivers receive the daemon's); its CPU is measured over the same window, and "
+        "`daemon / floor` is the ratio of the two.",
         "",
         e2e_table(e2e) if e2e else "Not measured in this run (`--no-e2e`).",
         "",
@@ -527,7 +552,7 @@ def markdown(
         "",
         site_map.section() if site_map is not None else "Not measured in this run (`--no-map`).",
         "",
-        "## Targets (issues 6, 14, 15 and 21)",
+        "## Targets (issues 6, 14, 15, 21 and 24)",
         "",
         targets_table(ts),
         "",
