@@ -8,6 +8,8 @@ of shape ``(n,)`` so that a fleet may mix robot models.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -127,6 +129,29 @@ def integrate_unicycle(poses: Array, u: Array, dt: float | Array) -> Array:
     nx = x + ds * (cx * s1 - sx * c1)
     ny = y + ds * (sx * s1 + cx * c1)
     return np.stack([nx, ny, wrap_angle(th + dth)], axis=1)
+
+
+def integrate_one(
+    x: float, y: float, th: float, v: float, om: float, dt: float
+) -> tuple[float, float, float]:
+    """:func:`integrate_unicycle` for one pose ``x, y`` [m], ``th`` [rad], in scalars.
+
+    ``v`` [m/s], ``om`` [rad/s] constant over ``dt`` [s]; the heading wrapped to ``(-pi, pi]``.
+    The same formulas, in the same order, as the array version (a few microseconds instead of
+    a dozen numpy calls, for the loops that integrate a handful of poses: the fake robot, the
+    daemon's prediction); with the C library's ``sin`` and ``cos`` behind both, the results
+    are the same bits.
+    """
+    dth = om * dt
+    if abs(dth) < 1e-6:  # sin(dth)/dth and (1 - cos(dth))/dth by their series near 0
+        s1, c1 = 1.0 - dth**2 / 6.0, dth / 2.0 - dth**3 / 24.0
+    else:
+        s1, c1 = math.sin(dth) / dth, (1.0 - math.cos(dth)) / dth
+    ds = v * dt
+    cx, sx = math.cos(th), math.sin(th)
+    w = (th + dth + math.pi) % (2.0 * math.pi) - math.pi
+    nx, ny = x + ds * (cx * s1 - sx * c1), y + ds * (sx * s1 + cx * c1)
+    return nx, ny, math.pi if w == -math.pi else w
 
 
 def wrap_angle(a: Array | float) -> Array:

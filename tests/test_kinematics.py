@@ -11,6 +11,7 @@ from fleetd.kinematics import (
     b_matrices,
     block_diag,
     from_wheels,
+    integrate_one,
     integrate_unicycle,
     jx,
     offset_points,
@@ -149,3 +150,19 @@ def test_integrate_unicycle_takes_one_duration_per_robot() -> None:
     for i in range(5):
         one = integrate_unicycle(poses[i : i + 1], u[i : i + 1], float(dt[i]))
         np.testing.assert_allclose(both[i], one[0], rtol=0.0, atol=1e-15)
+
+
+def test_integrate_one_is_integrate_unicycle_in_scalars() -> None:
+    """integrate_one gives integrate_unicycle's bits: arcs, lines, tiny turns, wrapped headings."""
+    rng = np.random.default_rng(24)
+    n = 4000
+    poses = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-20, 20, n),
+                             rng.uniform(-math.pi, math.pi, n)])
+    poses[:50, 2] = math.pi  # on the wrap
+    u = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-3, 3, n)])
+    u[50:400, 1] = rng.uniform(-1e-5, 1e-5, 350)  # the series near a straight line
+    u[400:450, 1] = 0.0
+    dt = rng.uniform(0.0, 0.3, n)
+    want = integrate_unicycle(poses, u, dt)
+    got = np.array([integrate_one(*poses[i], *u[i], dt[i]) for i in range(n)])
+    assert got.tobytes() == want.tobytes()

@@ -285,3 +285,29 @@ def test_max_horizon_shorter_than_lead_is_config_error() -> None:
     with pytest.raises(ConfigError) as exc:
         StatePredictor(make_config(timing={"cmd_latency_ms": 100, "max_horizon_ms": 50}))
     assert exc.value.errors[0][0] == "timing.max_horizon_ms"
+
+
+def _roll_numpy(h: CommandHistory, poses: np.ndarray, t_from: np.ndarray, t_to: float) -> Any:
+    """The roll as arrays, segment by segment (the reference of the scalar loops)."""
+    p = np.array(poses, dtype=float)
+    idx = np.arange(h.n)
+    for a, b, u in h.segments(float(t_from.min()), t_to):
+        dt = b - np.maximum(a, t_from)
+        moving = dt > 0.0
+        if moving.any():
+            p[moving] = integrate_unicycle(p[moving], u[idx[moving]], dt[moving])
+    return p
+
+
+def test_roll_gives_the_array_integration_bit_for_bit() -> None:
+    """The scalar roll equals integrating the segments with integrate_unicycle, to the bit."""
+    rng = np.random.default_rng(8)
+    for _ in range(200):
+        h = CommandHistory(4, 1.0)
+        for k in range(int(rng.integers(0, 8))):
+            h.record(T0 + k * DT + rng.uniform(0, DT / 2), rng.uniform(-2, 2, (4, 2)))
+        poses = np.column_stack([rng.uniform(-5, 5, (4, 2)), rng.uniform(-3.1, 3.1, 4)])
+        t_from = T0 + rng.uniform(-0.05, 0.2, 4)
+        t_to = T0 + rng.uniform(0.0, 0.25)
+        got = h.roll(poses, t_from, t_to)
+        assert got.tobytes() == _roll_numpy(h, poses, t_from, t_to).tobytes()

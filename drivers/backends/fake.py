@@ -30,7 +30,6 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections import deque
@@ -49,25 +48,7 @@ from drivers.backends.base import (
 from fleetd.config import FleetConfig
 from fleetd.errors import ConfigError
 from fleetd.geometry import sense
-
-
-def _arc(
-    x: float, y: float, th: float, v: float, om: float, dt: float
-) -> tuple[float, float, float]:
-    """:func:`fleetd.kinematics.integrate_unicycle` for one pose ``[m, m, rad]``, in scalars.
-
-    ``v`` [m/s], ``om`` [rad/s] constant over ``dt`` [s]; the heading wrapped to ``(-pi, pi]``.
-    """
-    dth = om * dt
-    if abs(dth) < 1e-6:  # sin(dth)/dth and (1 - cos(dth))/dth by their series near 0
-        s1, c1 = 1.0 - dth**2 / 6.0, dth / 2.0 - dth**3 / 24.0
-    else:
-        s1, c1 = math.sin(dth) / dth, (1.0 - math.cos(dth)) / dth
-    ds = v * dt
-    cx, sx = math.cos(th), math.sin(th)
-    w = (th + dth + math.pi) % (2.0 * math.pi) - math.pi
-    nx, ny = x + ds * (cx * s1 - sx * c1), y + ds * (sx * s1 + cx * c1)
-    return nx, ny, math.pi if w == -math.pi else w
+from fleetd.kinematics import integrate_one
 
 
 @register_backend("fake")
@@ -186,7 +167,7 @@ class FakeBackend(MotorBackend):
         # the same formulas, without a dozen numpy calls on (1, n) arrays per tick
         v, om = 0.5 * r * (left + right), r * (right - left) / b  # [m/s, rad/s]
         x, y, th = (float(c) for c in self._pose)
-        self._pose = np.array(_arc(x, y, th, v, om, dt), dtype=float)
+        self._pose = np.array(integrate_one(x, y, th, v, om, dt), dtype=float)
         self._travelled += abs(v) * dt
         self._wheel_pos[0] += self._wheels[0] * dt
         self._wheel_pos[1] += self._wheels[1] * dt

@@ -47,7 +47,7 @@ import numpy as np
 
 from fleetd.config import FleetConfig, TimingConfig
 from fleetd.errors import ConfigError, ControlError
-from fleetd.kinematics import Array, integrate_unicycle
+from fleetd.kinematics import Array, integrate_one, integrate_unicycle
 
 __all__ = [
     "CommandHistory",
@@ -222,13 +222,21 @@ class CommandHistory:
             )
         if len(idx) == 0:
             return p
+        # In scalars (kinematics.integrate_one: integrate_unicycle's formulas, the same bits):
+        # a handful of poses over a few segments, where a dozen numpy calls per segment cost
+        # more than the arithmetic.
+        rows_l = p.tolist()
+        tf_l = tf.tolist()
+        idx_l = idx.tolist()
         for a, b, u in self.segments(float(tf.min()), t_to):
-            dt = b - np.maximum(a, tf)  # (k,) [s]; <= 0 for robots whose pose is after b
-            moving = dt > 0.0
-            if not moving.any():
-                continue
-            p[moving] = integrate_unicycle(p[moving], u[idx[moving]], dt[moving])
-        return p
+            ul = u.tolist()
+            for j, t0 in enumerate(tf_l):
+                dt = b - (a if a >= t0 else t0)  # <= 0 (or NaN) for a pose after b: not moved
+                if dt > 0.0:
+                    x, y, th = rows_l[j]
+                    v, om = ul[idx_l[j]]
+                    rows_l[j] = list(integrate_one(x, y, th, v, om, dt))
+        return np.array(rows_l, dtype=float).reshape(p.shape)
 
 
 @dataclass(frozen=True)
