@@ -311,3 +311,28 @@ def test_roll_gives_the_array_integration_bit_for_bit() -> None:
         t_to = T0 + rng.uniform(0.0, 0.25)
         got = h.roll(poses, t_from, t_to)
         assert got.tobytes() == _roll_numpy(h, poses, t_from, t_to).tobytes()
+
+
+@pytest.mark.parametrize("synced", [True, False])
+def test_latency_prediction_gives_the_array_computation_bit_for_bit(synced: bool) -> None:
+    """Horizons clamped at both ends, receipt times or stamps: the arrays' results, to the bit."""
+    timing = {"cmd_latency_ms": 30.0, "max_horizon_ms": 150.0, "clocks_synced": synced,
+              "pose_latency_ms": 12.0}
+    pred = StatePredictor(make_config(prediction="latency", timing=timing))
+    rng = np.random.default_rng(3 if synced else 4)
+    for k in range(60):
+        pred.record_published(T0 + k * DT, rng.uniform(-1.5, 1.5, (4, 2)))
+    for _ in range(100):
+        now = T0 + rng.uniform(0.5, 1.2)
+        times = now - rng.uniform(-0.05, 0.4, 4)  # a future stamp, fresh ones, capped ones
+        poses = np.column_stack([rng.uniform(-5, 5, (4, 2)), rng.uniform(-3.1, 3.1, 4)])
+        got = pred.predict(poses, times, now)
+        target = pred.target_time(now)
+        tp = pred.pose_times(times)
+        raw = target - tp
+        horizon = np.clip(raw, 0.0, pred.max_horizon)
+        clamped = horizon != raw
+        start = np.where(clamped, target - horizon, tp)
+        assert got.horizon.tobytes() == horizon.tobytes()
+        assert got.clamped.tolist() == clamped.tolist() and got.target_time == target
+        assert got.poses.tobytes() == _roll_numpy(pred.history, poses, start, target).tobytes()

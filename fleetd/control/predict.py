@@ -77,9 +77,17 @@ def observed_to_daemon_time(timing: TimingConfig, t: Array | float) -> Array:
     return a - timing.pose_latency_ms * 1e-3
 
 
-def _check_finite(name: str, a: Array) -> None:
-    if not np.all(np.isfinite(a)):
-        raise ControlError(f"{name} must be finite, got {a.tolist()}")
+def _check_finite(name: str, a: Array) -> list[float]:
+    """Raise when ``a`` holds a non-finite value; return its values, flat, as floats.
+
+    In Python over the list: for the few numbers of a tick, a numpy reduction's dispatch costs
+    more than the checks.
+    """
+    flat = a.ravel().tolist()
+    for v in flat:
+        if not math.isfinite(v):
+            raise ControlError(f"{name} must be finite, got {a.tolist()}")
+    return flat
 
 
 class CommandHistory:
@@ -222,21 +230,30 @@ class CommandHistory:
             )
         if len(idx) == 0:
             return p
-        # In scalars (kinematics.integrate_one: integrate_unicycle's formulas, the same bits):
-        # a handful of poses over a few segments, where a dozen numpy calls per segment cost
-        # more than the arithmetic.
-        rows_l = p.tolist()
-        tf_l = tf.tolist()
-        idx_l = idx.tolist()
-        for a, b, u in self.segments(float(tf.min()), t_to):
+        rolled = self.roll_rows(p.tolist(), tf.tolist(), t_to, idx.tolist())
+        return np.array(rolled, dtype=float).reshape(p.shape)
+
+    def roll_rows(
+        self, poses: list[list[float]], t_from: list[float], t_to: float, rows: list[int]
+    ) -> list[list[float]]:
+        """:meth:`roll` on lists (checked by the caller): ``poses`` ``k x 3``, ``t_from`` ``k``.
+
+        In scalars (:func:`~fleetd.kinematics.integrate_one`: integrate_unicycle's formulas,
+        the same bits): a handful of poses over a few segments, where a dozen numpy calls per
+        segment cost more than the arithmetic.
+        """
+        out = [list(q) for q in poses]
+        if not out:
+            return out
+        for a, b, u in self.segments(min(t_from), t_to):
             ul = u.tolist()
-            for j, t0 in enumerate(tf_l):
+            for j, t0 in enumerate(t_from):
                 dt = b - (a if a >= t0 else t0)  # <= 0 (or NaN) for a pose after b: not moved
                 if dt > 0.0:
-                    x, y, th = rows_l[j]
-                    v, om = ul[idx_l[j]]
-                    rows_l[j] = list(integrate_one(x, y, th, v, om, dt))
-        return np.array(rows_l, dtype=float).reshape(p.shape)
+                    x, y, th = out[j]
+                    v, om = ul[rows[j]]
+                    out[j] = list(integrate_one(x, y, th, v, om, dt))
+        return out
 
 
 @dataclass(frozen=True)
@@ -354,28 +371,37 @@ class StatePredictor:
         p = np.array(poses, dtype=float)
         if p.shape != (self.n, 3):
             raise ControlError(f"poses must have shape ({self.n}, 3), got {p.shape}")
-        _check_finite("poses", p)
+        flat = _check_finite("poses", p)
         now_f = float(now)
         if not math.isfinite(now_f):
             raise ControlError(f"now must be finite [s], got {now}")
         tp = np.asarray(pose_times, dtype=float)
         if tp.shape != (self.n,):
             raise ControlError(f"pose_times must have shape ({self.n},), got {tp.shape}")
-        _check_finite("pose_times", tp)
-        zeros = np.zeros(self.n)
-        no = np.zeros(self.n, dtype=bool)
+        times = _check_finite("pose_times", tp)
         if self.mode == "none":
-            return Prediction(p, zeros, now_f, "none", no)
+            zeros = np.zeros(self.n)
+            return Prediction(p, zeros, now_f, "none", np.zeros(self.n, dtype=bool))
         target = self.target_time(now_f)
         if self.mode == "step":
             u = self.history.newest()
             out = integrate_unicycle(p, u, 0.5 * self.dt)
+            no = np.zeros(self.n, dtype=bool)
             return Prediction(out, np.full(self.n, 0.5 * self.dt), target, "step", no)
-        if observed:
-            tp = self.pose_times(tp)
-        raw = target - tp  # (n,) [s]
-        horizon = np.clip(raw, 0.0, self.max_horizon)
-        clamped = horizon != raw
-        start = np.where(clamped, target - horizon, tp)  # (n,) [s]
-        out = self.history.roll(p, start, target)  # a pose with horizon 0 is left as given
-        return Prediction(out, horizon, target, "latency", clamped)
+        if observed and not self.timing.clocks_synced:  # receipt times -> pose times
+            lat = self.timing.pose_latency_ms * 1e-3
+            times = [t - lat for t in times]
+        # The horizon of each pose, clamped to [0, max_horizon] (in scalars: n numbers)
+        horizon = [min(max(target - t, 0.0), self.max_horizon) for t in times]
+        clamped = [h != target - t for h, t in zip(horizon, times, strict=True)]
+        start = [target - h if c else t for h, c, t in zip(horizon, clamped, times, strict=True)]
+        rows = [flat[3 * i : 3 * i + 3] for i in range(self.n)]
+        # a pose with horizon 0 is left as given
+        rolled = self.history.roll_rows(rows, start, target, list(range(self.n)))
+        return Prediction(
+            np.array(rolled, dtype=float).reshape(self.n, 3),
+            np.array(horizon, dtype=float),
+            target,
+            "latency",
+            np.array(clamped, dtype=bool),
+        )
