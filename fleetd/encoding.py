@@ -77,4 +77,21 @@ def encode_line(obj: dict[str, Any]) -> str:
     return json.dumps(jsonable(obj), separators=(",", ":"), allow_nan=False)
 
 
-__all__ = ["encode_line", "fleetd_version", "jsonable"]
+def encode_json(obj: dict[str, Any]) -> bytes:
+    """:func:`encode_line` as UTF-8 bytes (a payload): the same JSON values, encoded once."""
+    if _orjson is not None:
+        try:
+            return bytes(_orjson.dumps(obj, default=_orjson_default, option=_NUMPY))
+        except (TypeError, _orjson.JSONEncodeError):
+            pass
+    return json.dumps(jsonable(obj), separators=(",", ":"), allow_nan=False).encode()
+
+
+def read_json(payload: bytes) -> Any:
+    """Decode what :func:`encode_json` wrote (plain dicts, lists, numbers, strings, None)."""
+    if _orjson is not None:
+        return _orjson.loads(payload)
+    return json.loads(payload)
+
+
+__all__ = ["encode_json", "encode_line", "fleetd_version", "jsonable", "read_json"]

@@ -7,6 +7,7 @@ and goal validation all use it, so there is one copy of the sensor geometry
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,6 +77,9 @@ Obstacle = Circle | Polygon
 
 SENSOR_MERGE = 1e-3
 """Sensed points closer than this to one already reported are merged [m]."""
+SMALL = 256
+"""Pairs of points (obstacles x query points, candidates x query points) up to which the
+sensor's functions work in scalars instead of arrays (the same results, to the bit)."""
 
 
 def closest_many(obstacle: Obstacle, pts: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -115,16 +119,79 @@ def closest_all(
     pts = np.asarray(pts, dtype=float).reshape(-1, 2)
     if not obstacles:
         return np.zeros((0, len(pts), 2)), np.zeros((0, len(pts)))
+    if len(obstacles) * len(pts) <= SMALL:
+        return _closest_all_small(obstacles, pts)
     cp = np.stack([closest_many(o, pts) for o in obstacles])
     return cp, np.linalg.norm(cp - pts[None], axis=2)
 
 
+def _closest_all_small(
+    obstacles: list[Obstacle], pts: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`closest_all` in scalars: the array version's operations, one pair at a time.
+
+    For the daemon's every tick (a few obstacles, the offset points and the centroid), where a
+    hundred numpy calls on two-element rows cost more than the arithmetic. The same operations
+    in the same order (elementwise IEEE products, sums and square roots), so the same bits
+    (``tests/test_geometry.py`` compares them).
+    """
+    ql = pts.tolist()
+    cps: list[list[list[float]]] = []
+    dists: list[list[float]] = []
+    for o in obstacles:
+        row = [_closest_circle(o, q) if isinstance(o, Circle) else _closest_polygon(o, q)
+               for q in ql]
+        cps.append(row)
+        dists.append([math.sqrt((c[0] - q[0]) * (c[0] - q[0]) + (c[1] - q[1]) * (c[1] - q[1]))
+                      for c, q in zip(row, ql, strict=True)])
+    return np.array(cps, dtype=float).reshape(len(obstacles), len(ql), 2), np.array(
+        dists, dtype=float
+    ).reshape(len(obstacles), len(ql))
+
+
+def _closest_circle(c: Circle, q: list[float]) -> list[float]:
+    """The closest point of circle ``c`` to ``q`` (``q`` inside), as :func:`closest_many`."""
+    cx, cy = float(c.center[0]), float(c.center[1])
+    dx, dy = q[0] - cx, q[1] - cy
+    r = math.sqrt(dx * dx + dy * dy)
+    if r <= c.radius:
+        return [q[0], q[1]]
+    scale = c.radius / r
+    return [cx + dx * scale, cy + dy * scale]
+
+
+def _closest_polygon(poly: Polygon, q: list[float]) -> list[float]:
+    """The closest boundary point of ``poly`` to ``q`` (``q`` inside), as :func:`closest_many`."""
+    x, y = q
+    v = poly.vertices
+    best: list[float] = []
+    best_d = math.inf
+    inside = False
+    for k in range(len(v)):
+        ax, ay = float(v[k][0]), float(v[k][1])
+        bx, by = float(v[(k + 1) % len(v)][0]), float(v[(k + 1) % len(v)][1])
+        abx, aby = bx - ax, by - ay
+        t = ((x - ax) * abx + (y - ay) * aby) / max(abx * abx + aby * aby, 1e-18)
+        t = min(max(t, 0.0), 1.0)
+        qx, qy = ax + t * abx, ay + t * aby
+        d = math.sqrt((qx - x) * (qx - x) + (qy - y) * (qy - y))
+        if d < best_d or not best:  # the first of equal distances, as argmin
+            best_d, best = d, [qx, qy]
+        if (ay > y) != (by > y) and x < ax + (y - ay) * (bx - ax) / (by - ay):
+            inside = not inside  # even-odd, as Polygon.contains
+    return [x, y] if inside else best
+
+
 def _merge(pts: NDArray[np.float64]) -> NDArray[np.float64]:
     # The same spot seen twice (e.g. by a robot on the line from the centroid to the obstacle)
-    # is reported once: points within SENSOR_MERGE of an earlier one are dropped.
+    # is reported once: points within SENSOR_MERGE of an earlier one are dropped. (In scalars:
+    # sqrt(dx * dx + dy * dy), the row norm of the array version, per pair kept.)
+    pl = pts.tolist()
     keep = [0]
-    for k in range(1, len(pts)):
-        if float(np.min(np.linalg.norm(pts[keep] - pts[k], axis=1))) > SENSOR_MERGE:
+    for k in range(1, len(pl)):
+        x, y = pl[k]
+        if all(math.sqrt((pl[j][0] - x) * (pl[j][0] - x) + (pl[j][1] - y) * (pl[j][1] - y))
+               > SENSOR_MERGE for j in keep):
             keep.append(k)
     return np.asarray(pts[keep])
 
@@ -165,8 +232,35 @@ def sense(
     """
     if not obstacles:
         return np.zeros((0, 2))
-    cp, dist = closest_all(obstacles, queries)
+    qs = np.asarray(queries, dtype=float).reshape(-1, 2)
+    if len(obstacles) * len(qs) <= SMALL:
+        return _sense_small(obstacles, qs.tolist(), sensing_range)
+    cp, dist = closest_all(obstacles, qs)
     return sensed(cp, dist, sensing_range)
+
+
+def _sense_small(
+    obstacles: list[Obstacle], queries: list[list[float]], sensing_range: float
+) -> NDArray[np.float64]:
+    """:func:`sense` in one pass of scalars (query-major, in range, merged): the same bits."""
+    kept: list[list[float]] = []
+    for q in queries:
+        qx, qy = q
+        for o in obstacles:
+            c = _closest_circle(o, q) if isinstance(o, Circle) else _closest_polygon(o, q)
+            cx, cy = c
+            if not math.sqrt((cx - qx) * (cx - qx) + (cy - qy) * (cy - qy)) <= sensing_range:
+                continue  # (NaN: not sensed, as the arrays' mask)
+            for k in kept:
+                if not math.sqrt((k[0] - cx) * (k[0] - cx) + (k[1] - cy) * (k[1] - cy)) > (
+                    SENSOR_MERGE
+                ):
+                    break  # the same spot as an earlier point (NaN too, as the arrays' min)
+            else:
+                kept.append(c)
+    if not kept:
+        return np.zeros((0, 2))
+    return np.array(kept, dtype=float)
 
 
 def clearance(obstacles: list[Obstacle], p: NDArray[np.float64]) -> float:
@@ -201,6 +295,8 @@ def nearest_per_sector(
     qs = np.asarray(queries, dtype=float).reshape(-1, 2)
     if len(pts) == 0 or len(qs) == 0:
         return np.zeros(0, dtype=np.int64)
+    if len(pts) * len(qs) <= SMALL:
+        return _nearest_per_sector_small(pts, qs, sensing_range, sectors)
     # Cheap first cut: the box around the query points grown by the range.
     lo, hi = qs.min(axis=0) - sensing_range, qs.max(axis=0) + sensing_range
     cand = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
@@ -220,6 +316,38 @@ def nearest_per_sector(
     best = np.full(len(qs) * sectors, np.inf)
     np.minimum.at(best, key, d)
     return np.unique(cand[ci[d <= best[key]]]).astype(np.int64)
+
+
+def _nearest_per_sector_small(
+    pts: NDArray[np.float64], qs: NDArray[np.float64], sensing_range: float, sectors: int
+) -> NDArray[np.int64]:
+    """:func:`nearest_per_sector` in scalars (the same box, distances, angles and ties)."""
+    rng = sensing_range
+    xs, ys = qs[:, 0].tolist(), qs[:, 1].tolist()
+    lo_x, hi_x, lo_y, hi_y = min(xs) - rng, max(xs) + rng, min(ys) - rng, max(ys) + rng
+    cand = [(i, p[0], p[1]) for i, p in enumerate(pts.tolist())
+            if lo_x <= p[0] <= hi_x and lo_y <= p[1] <= hi_y]
+    if not cand:
+        return np.zeros(0, dtype=np.int64)
+    dx = [px - qx for qx in xs for _i, px, _py in cand]  # query-major, as the arrays'
+    dy = [py - qy for qy in ys for _i, _px, py in cand]
+    dist = np.hypot(dx, dy).tolist()  # numpy's hypot (the C library's), as the array path
+    per = sectors / (2.0 * math.pi)
+    best: dict[int, float] = {}
+    hits: list[tuple[int, int, float]] = []  # (key, candidate, distance)
+    k = 0
+    for qi in range(len(xs)):
+        base = qi * sectors
+        for i, _px, _py in cand:
+            d = dist[k]
+            if d <= rng:
+                key = base + min(int((math.atan2(dy[k], dx[k]) + math.pi) * per), sectors - 1)
+                hits.append((key, i, d))
+                b = best.get(key)
+                if b is None or d < b:
+                    best[key] = d
+            k += 1
+    return np.array(sorted({i for key, i, d in hits if d <= best[key]}), dtype=np.int64)
 
 
 def convex_hull(points: NDArray[np.float64]) -> list[int]:

@@ -5,8 +5,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from fleetd.geometry import Circle, Obstacle, Polygon, clearance, closest_many, sense
+from fleetd import geometry
+from fleetd.geometry import (
+    Circle,
+    Obstacle,
+    Polygon,
+    clearance,
+    closest_all,
+    closest_many,
+    nearest_per_sector,
+    sense,
+)
 
 
 def brute_boundary_distance(poly: Polygon, p: np.ndarray, k: int = 4000) -> float:
@@ -113,3 +124,58 @@ def test_clearance_is_the_nearest_obstacle_distance() -> None:
     ]
     assert clearance(obs, np.array([0.0, 0.0])) == 2.5
     assert clearance([], np.array([0.0, 0.0])) == math.inf
+
+
+def _random_obstacles(rng: np.random.Generator, k: int) -> list[Obstacle]:
+    out: list[Obstacle] = []
+    for _ in range(k):
+        c = rng.uniform(-6, 6, 2)
+        if rng.random() < 0.5:
+            out.append(Circle((float(c[0]), float(c[1])), float(rng.uniform(0.1, 2.0))))
+        else:
+            ang = np.sort(rng.uniform(0, 2 * math.pi, int(rng.integers(3, 7))))
+            rad = rng.uniform(0.3, 2.0, len(ang))
+            out.append(Polygon(tuple((float(c[0] + r * math.cos(a)), float(c[1] + r * math.sin(a)))
+                                     for a, r in zip(ang, rad, strict=True))))
+    return out
+
+
+def test_the_small_sensor_paths_give_the_arrays_bits(monkeypatch: pytest.MonkeyPatch) -> None:
+    """closest_all, sense and nearest_per_sector in scalars equal their array paths, bitwise."""
+    rng = np.random.default_rng(11)
+    cases = []
+    for _ in range(300):
+        obstacles = _random_obstacles(rng, int(rng.integers(1, 5)))
+        queries = rng.uniform(-7, 7, (int(rng.integers(1, 6)), 2))
+        if rng.random() < 0.2:  # on a vertex, on a circle's centre
+            o = obstacles[0]
+            queries[0] = o.center if isinstance(o, Circle) else o.vertices[0]
+        cloud = np.vstack([rng.uniform(-7, 7, (int(rng.integers(0, 30)), 2)),
+                           np.repeat(rng.uniform(-7, 7, (1, 2)), 2, axis=0)])  # a tie
+        cases.append((obstacles, queries, cloud, float(rng.uniform(0.5, 6.0)),
+                      int(rng.integers(1, 17))))
+    small = []
+    for obstacles, queries, cloud, rng_m, sectors in cases:
+        small.append((closest_all(obstacles, queries), sense(obstacles, queries, rng_m),
+                      nearest_per_sector(cloud, queries, rng_m, sectors)))
+    monkeypatch.setattr(geometry, "SMALL", -1)  # every call on the array path
+    for (obstacles, queries, cloud, rng_m, sectors), (ca, se, nps) in zip(cases, small,
+                                                                          strict=True):
+        cp, dist = closest_all(obstacles, queries)
+        assert ca[0].tobytes() == cp.tobytes() and ca[1].tobytes() == dist.tobytes()
+        assert ca[0].shape == cp.shape and ca[1].shape == dist.shape
+        assert se.tobytes() == sense(obstacles, queries, rng_m).tobytes()
+        assert nps.tolist() == nearest_per_sector(cloud, queries, rng_m, sectors).tolist()
+        assert nps.dtype == np.int64
+
+
+def test_merging_drops_the_same_points_as_the_row_norms() -> None:
+    """The merge keeps exactly the points the arrays' row norms keep (ties at 1 mm included)."""
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        pts = rng.uniform(-1, 1, (int(rng.integers(1, 25)), 2)) * rng.choice([1e-3, 1.0])
+        keep = [0]
+        for k in range(1, len(pts)):
+            if float(np.min(np.linalg.norm(pts[keep] - pts[k], axis=1))) > geometry.SENSOR_MERGE:
+                keep.append(k)
+        assert geometry._merge(pts).tobytes() == pts[keep].tobytes()

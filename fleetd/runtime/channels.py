@@ -205,7 +205,8 @@ GOAL_SCHEMA: dict[str, Any] = {
     "type": "object",
     "properties": {
         **_GOAL_POSE["properties"],
-        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1, "maxItems": MAX_WAYPOINTS,
+        "waypoints": {"type": "array", "items": _GOAL_POSE, "minItems": 1,
+                      "maxItems": MAX_WAYPOINTS,
                       "description": "poses passed in order; the last one is the goal"},
         "cancel": {"const": True, "description": "cancel the goal"},
         "t": {"type": "number", "description": "sender's wall clock [s] (optional)"},

@@ -123,11 +123,16 @@ class ControlStage:
         if res is not None:
             u_r = np.asarray(res.u, dtype=float)
             w_r = np.asarray(res.wheels, dtype=float)
-            if u_r.shape == (self.n, 2) and np.isfinite(u_r).all() and np.isfinite(w_r).all():
+            if u_r.shape == (self.n, 2) and _finite(u_r) and _finite(w_r):
                 u, wheels = u_r, w_r
             else:
                 stage, reason = "HOLD", "control error: non-finite or misshaped command"
         return Command(u, wheels, stage, reason)
+
+
+def _finite(a: np.ndarray) -> bool:
+    """Every value of ``a`` finite (over a list: a handful of numbers, no numpy reduction)."""
+    return all(math.isfinite(v) for v in a.ravel().tolist())
 
 
 __all__ = ["MOVING_STAGES", "Command", "ControlStage"]

@@ -249,7 +249,7 @@ class Daemon:
     # ------------------------------------------------------------------ the tick
     def tick(self) -> dict[str, Any]:
         """Run one tick now (the loop calls it at each deadline); returns the telemetry line."""
-        snap = self.intake.snapshot(self.clock())  # 1. inputs
+        snap = self.intake.snapshot(self.clock)  # 1. inputs
         self.goals.apply(self.events.take(), snap)
         wall_now = self.wall()  # the prediction's "now", on the clock of the pose stamps
         t_obs = self.prediction.observation_times(snap, wall_now)  # 2. measure
@@ -389,7 +389,8 @@ class Daemon:
                         break
                     if wait_s > 0.0:
                         # The drivers published at this boundary too: take their fresh poses.
-                        self.inputs.wait_fresh(start - 0.5 * self.timer.period, start + wait_s)
+                        since = start - 0.5 * self.timer.period
+                        self.intake.wait_fresh(since, start + wait_s)
                     try:
                         self.tick()
                         self.health.ok()

@@ -67,7 +67,7 @@ MAX_UNKNOWN_IDS = 32
 """Distinct unknown robot ids counted by name; the rest only in the total."""
 
 
-@dataclass
+@dataclass(slots=True)
 class _Latest:
     msg: Any
     rx_mono: float
@@ -174,9 +174,13 @@ class FleetInputs:
         self.wd = config.watchdog
         self.clock = clock
         self.wall = wall
+        self._synced = config.timing.clocks_synced
+        self._future_s = self.wd.future_tolerance_ms / 1e3  # [s]
+        self._latency_s = config.timing.pose_latency_ms / 1e3  # a pose's age at receipt [s]
         self.lock = threading.Lock()
         self.fresh = threading.Condition(self.lock)
-        """Notified whenever a pose is accepted (see :meth:`wait_fresh`)."""
+        """Notified when the pose :meth:`wait_fresh` waits for is accepted."""
+        self._waiting_since: float | None = None
         self.slots = {r.id: RobotSlot(id=r.id, index=i) for i, r in enumerate(config.robots)}
         self.order = config.robot_ids()
         self.unknown_total = 0
@@ -223,8 +227,12 @@ class FleetInputs:
         msg: Any = None
         points: np.ndarray | None = None
         try:
-            if leaf == "obstacles":  # dense scans: one array check, then thinned
-                msg, pts = K.parse_obstacles(payload)
+            if leaf == "pose":  # the messages of every tick: their values, checked once
+                msg = K.parse_pose(payload)
+            elif leaf == "wheels":
+                msg = K.parse_wheels(payload)
+            elif leaf == "obstacles":  # dense scans: one array check, then thinned
+                msg, pts = K.parse_scan(payload)
                 points = self._thin(robot_id, pts)
             else:
                 msg = K.parse(model, payload)
@@ -238,12 +246,16 @@ class FleetInputs:
             if reason is not None:
                 return self._drop(slot, leaf, reason)
             age = self._age_at_rx(float(msg.t), rx_wall)
+            if points is not None:
+                points.setflags(write=False)  # shared with the snapshots that take it
             slot.latest[leaf] = _Latest(msg=msg, rx_mono=rx_mono, age_at_rx=age, points=points)
             slot.bad_in_row[leaf] = 0
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
             if leaf == "pose":
                 self.jumps.accept(robot_id, msg.x, msg.y)
-                self.fresh.notify_all()
+                since = self._waiting_since
+                if since is not None and self._all_fresh(since):
+                    self.fresh.notify_all()  # the loop waits for this one: wake it, once
             elif leaf == "state":
                 excused = msg.estopped or msg.fault is not None or msg.hardware_estop is not None
                 self.deadman.state(robot_id, msg.deadman, excused, rx_mono)
@@ -264,19 +276,26 @@ class FleetInputs:
             True when every live robot had a fresh pose, False on the deadline.
         """
         with self.fresh:
-            while True:
-                stale = [
-                    s
-                    for s in self.slots.values()
-                    if s.alive is not False
-                    and ("pose" not in s.latest or s.latest["pose"].rx_mono < since)
-                ]
-                if not stale:
-                    return True
-                left = deadline - self.clock()
-                if left <= 0.0:
+            self._waiting_since = since
+            try:
+                while True:
+                    if self._all_fresh(since):
+                        return True
+                    left = deadline - self.clock()
+                    if left <= 0.0:
+                        return False
+                    self.fresh.wait(left)
+            finally:
+                self._waiting_since = None
+
+    def _all_fresh(self, since: float) -> bool:
+        """Whether every live robot has a pose received at or after ``since`` (under the lock)."""
+        for s in self.slots.values():
+            if s.alive is not False:
+                p = s.latest.get("pose")
+                if p is None or p.rx_mono < since:
                     return False
-                self.fresh.wait(left)
+        return True
 
     def on_alive(self, robot_id: str, alive: bool) -> None:
         """Note that the token ``alive/<id>`` appeared (True) or disappeared (False)."""
@@ -287,6 +306,8 @@ class FleetInputs:
             slot.alive = alive
             if not alive:
                 self.deadman.forget(robot_id)
+                if self._waiting_since is not None:
+                    self.fresh.notify_all()  # a robot gone is not waited for
 
     def commanded(self, now: float | None = None) -> None:
         """The daemon published a command to every robot (at monotonic time ``now`` [s])."""
@@ -329,9 +350,9 @@ class FleetInputs:
 
     # ---------------------------------------------------------------- checks
     def _age_at_rx(self, t: float, rx_wall: float) -> float:
-        if self.config.timing.clocks_synced:
+        if self._synced:
             return max(0.0, rx_wall - t)
-        return self.config.timing.pose_latency_ms / 1e3
+        return self._latency_s
 
     def _drop(self, slot: RobotSlot, leaf: str, reason: str) -> str:
         slot.dropped[reason] = slot.dropped.get(reason, 0) + 1
@@ -342,7 +363,7 @@ class FleetInputs:
         self, slot: RobotSlot, leaf: str, msg: Any, rx_mono: float, rx_wall: float
     ) -> str | None:
         t = float(msg.t)
-        if self.config.timing.clocks_synced and t > rx_wall + self.wd.future_tolerance_ms / 1e3:
+        if self._synced and t > rx_wall + self._future_s:
             return "future"
         prev = slot.latest.get(leaf)
         if prev is not None and t < float(prev.msg.t) and self._time_order_holds(slot, rx_mono):
@@ -406,10 +427,13 @@ class FleetInputs:
         """Take the inputs for one tick at monotonic time ``now``; updates each robot's health."""
         now = self.clock() if now is None else now
         n = len(self.order)
-        poses = np.full((n, 3), np.nan)
-        pose_t = np.full(n, np.nan)
-        pose_age = np.full(n, np.nan)
-        wheels = np.full((n, 2), np.nan)
+        nan = math.nan
+        # rows as lists, one array each at the end (NaN where missing): a numpy row store per
+        # robot and key costs more than the tick's other bookkeeping
+        poses_l: list[tuple[float, float, float]] = [(nan, nan, nan)] * n
+        pose_t_l: list[float] = [nan] * n
+        pose_age_l: list[float] = [nan] * n
+        wheels_l: list[tuple[float, float]] = [(nan, nan)] * n
         seqs: list[int | None] = [None] * n
         pts: list[np.ndarray] = []
         old_points = 0
@@ -422,13 +446,14 @@ class FleetInputs:
                 slot = self.slots[rid]
                 p = slot.latest.get("pose")
                 if p is not None:
-                    poses[i] = (p.msg.x, p.msg.y, p.msg.theta)
-                    pose_t[i] = p.msg.t
-                    seqs[i] = int(p.msg.seq)
-                    pose_age[i] = slot.age("pose", now)
+                    m = p.msg
+                    poses_l[i] = (float(m.x), float(m.y), float(m.theta))
+                    pose_t_l[i] = float(m.t)
+                    seqs[i] = int(m.seq)
+                    pose_age_l[i] = max(0.0, now - p.rx_mono + p.age_at_rx)  # slot.age("pose")
                 w = slot.latest.get("wheels")
                 if w is not None:
-                    wheels[i] = (w.msg.left, w.msg.right)
+                    wheels_l[i] = (float(w.msg.left), float(w.msg.right))
                 o = slot.latest.get("obstacles")
                 if o is not None and o.points is not None and len(o.points):
                     o_age = slot.age("obstacles", now)
@@ -451,13 +476,15 @@ class FleetInputs:
                 if healthy_for < self.config.watchdog.recover_s:
                     recovering[rid] = healthy_for
         obstacles = np.concatenate(pts, axis=0) if pts else np.zeros((0, 2))
+        if len(pts) == 1:
+            obstacles = pts[0]  # read-only since its receipt: shared, not copied
         return Snapshot(
             now=now,
-            poses=poses,
-            pose_t=pose_t,
+            poses=np.array(poses_l, dtype=float).reshape(n, 3),
+            pose_t=np.array(pose_t_l, dtype=float),
             pose_seq=seqs,
-            pose_age=pose_age,
-            wheels=wheels,
+            pose_age=np.array(pose_age_l, dtype=float),
+            wheels=np.array(wheels_l, dtype=float).reshape(n, 2),
             obstacles=obstacles,
             problems=problems,
             recovering=recovering,

@@ -3,9 +3,17 @@
 :class:`Intake` declares the daemon's subscribers, its liveliness subscriber and token and the
 status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
 
-* the drivers' samples (``robot/*/pose``, ``wheels``, ``obstacles``, ``state``) go to
-  :meth:`FleetInputs.on_sample <fleetd.runtime.inputs.FleetInputs.on_sample>`, which parses,
-  validates and stores them;
+* the drivers' poses (``robot/*/pose``) go to :meth:`FleetInputs.on_sample
+  <fleetd.runtime.inputs.FleetInputs.on_sample>` from their subscriber's callback, which parses,
+  validates and stores them at once (their receipt time is the pose's observation time without
+  synchronized clocks, and the loop waits for them: :meth:`Intake.wait_fresh`);
+* the drivers' other samples (``wheels``, ``obstacles``, ``state``) wait in ring channels
+  (:data:`SAMPLE_RING` each, the newest kept) that the loop drains (:meth:`Intake.drain`) into
+  the same :meth:`FleetInputs.on_sample`, before it waits for the period's poses and when it
+  takes its snapshot: no thread is woken per sample, and the interpreter lock is not handed
+  back and forth while the loop works (issue 24); their receipt time is when they are drained,
+  at most a tick after they arrived (their ages allow for it: ``sensing.max_age_ms``, the
+  deadman's timeout);
 * the other teams' poses (``site.avoid_teams``) wait in ring channels that the tick drains
   (:meth:`OtherTeams.drain <fleetd.runtime.site.OtherTeams.drain>`);
 * the drivers' liveliness tokens (``alive/<id>``) go to :meth:`FleetInputs.on_alive`;
@@ -31,6 +39,18 @@ from fleetd.runtime.inputs import LEAVES, FleetInputs, Snapshot
 from fleetd.runtime.site import OTHER_TEAMS_RING, OtherTeams
 
 log = logging.getLogger("fleetd.daemon")
+
+CALLBACK_LEAVES = ("pose",)
+"""Driver keys whose samples are taken by a subscriber callback, as they arrive."""
+DRAINED_LEAVES = tuple(leaf for leaf in LEAVES if leaf not in CALLBACK_LEAVES)
+"""Driver keys whose samples wait in a ring channel for the loop: ``wheels``, ``obstacles``,
+``state``."""
+MAX_KEYS = 4096
+"""Keys whose robot id is kept between drains (the fleet's own: a few per robot)."""
+_PUT = zenoh.SampleKind.PUT
+SAMPLE_RING = 1024
+"""Samples held per drained key (every robot's) between two drains: 20 ticks' worth for 50
+robots; a flood of more drops the oldest before they are parsed."""
 
 
 @dataclass(frozen=True)
@@ -63,13 +83,19 @@ class Intake:
     """
 
     def __init__(
-        self, keys: K.Keys, inputs: FleetInputs, others: OtherTeams, counters: dict[str, int]
+        self,
+        keys: K.Keys,
+        inputs: FleetInputs,
+        others: OtherTeams,
+        counters: dict[str, int],
     ) -> None:
         self.keys = keys
         self.inputs = inputs
         self.others = others
         self.counters = counters
         self._subs: list[Any] = []
+        self._rings: list[tuple[str, Any]] = []
+        self._rids: dict[str, str] = {}  # key -> robot id, as robot_id_of says
         self._other_subs: list[Any] = []
         self._entities: list[Any] = []
 
@@ -82,8 +108,14 @@ class Intake:
         s, k = session, self.keys
         self._subs = [
             s.declare_subscriber(k.robot_wildcard(leaf), self._guard(self._sample_cb(leaf)))
-            for leaf in LEAVES
+            for leaf in CALLBACK_LEAVES
         ]
+        self._rings = [
+            (leaf, s.declare_subscriber(k.robot_wildcard(leaf),
+                                        zenoh.handlers.RingChannel(SAMPLE_RING)))
+            for leaf in DRAINED_LEAVES
+        ]
+        self._subs += [sub for _leaf, sub in self._rings]
         self._subs += [
             s.declare_subscriber(k.goal, self._guard(_put(lambda smp: on.goal(
                 smp.payload.to_bytes())))),
@@ -132,15 +164,70 @@ class Intake:
             return
         self.inputs.on_alive(rid, sample.kind == zenoh.SampleKind.PUT)
 
-    def snapshot(self, now: float) -> Snapshot:
-        """The tick's inputs at monotonic time ``now`` [s] (other teams' poses drained first)."""
+    def drain(self) -> int:
+        """Hand every sample waiting in the ring channels to the inputs; returns how many.
+
+        Each is stamped with the time it is taken (its receipt time for the inputs: at most a
+        tick late, which the ages of ``wheels``, ``obstacles`` and ``state`` allow for).
+        """
+        taken = 0
+        rids = self._rids
+        for leaf, sub in self._rings:
+            for _ in range(SAMPLE_RING):
+                try:
+                    sample = sub.try_recv()
+                    if sample is None:
+                        break
+                    if sample.kind != _PUT:
+                        continue
+                    key = str(sample.key_expr)
+                    rid = rids.get(key)
+                    if rid is None:
+                        rid = self.keys.robot_id_of(key)
+                        if rid is None:
+                            continue
+                        if len(rids) < MAX_KEYS:  # the fleet's own keys, a stranger's bounded
+                            rids[key] = rid
+                    self.inputs.on_sample(leaf, rid, sample.payload.to_bytes())
+                    taken += 1
+                except Exception:  # like a callback: never into the loop
+                    self.counters["callback_errors"] += 1
+                    log.exception("error taking a %s sample", leaf)
+        return taken
+
+    def wait_fresh(self, since: float, deadline: float) -> bool:
+        """Drain the rings, then wait until every live robot has a pose received since ``since``.
+
+        The loop calls it at the start of a tick so that it computes from the poses the drivers
+        published at this period's boundary rather than the previous period's
+        (:meth:`FleetInputs.wait_fresh <fleetd.runtime.inputs.FleetInputs.wait_fresh>`: robots
+        whose token is gone are not waited for). The samples already waiting are taken first,
+        so that the tick has less to do once the last pose is in.
+
+        Args:
+            since: monotonic time [s]; a pose received before it is not fresh.
+            deadline: monotonic time [s] after which the wait gives up.
+
+        Returns:
+            True when every live robot had a fresh pose, False on the deadline.
+        """
+        self.drain()
+        return self.inputs.wait_fresh(since, deadline)
+
+    def snapshot(self, clock: Callable[[], float]) -> Snapshot:
+        """The tick's inputs: the samples waiting drained, then the snapshot at ``clock()``.
+
+        The other teams' poses are drained first (:meth:`OtherTeams.drain
+        <fleetd.runtime.site.OtherTeams.drain>`), then the drivers' (:meth:`drain`).
+        """
         if self._other_subs:
             try:
                 self.others.drain(self._other_subs)
             except Exception:  # like a callback: never into the loop
                 self.counters["callback_errors"] += 1
                 log.exception("error taking the other teams' poses")
-        return self.inputs.snapshot(now)
+        self.drain()
+        return self.inputs.snapshot(clock())
 
     def undeclare(self) -> None:
         """Undeclare every subscription, the queryable and the token (errors ignored)."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, NamedTuple, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
@@ -371,16 +371,58 @@ def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[Obst
     Dense scans (1000 points, 10 times a second per robot) skip the per-number model check in
     the common case: a payload with exactly the keys ``t``, ``seq``, ``points`` and no string,
     ``true``, ``false`` or ``null`` in it is checked as one numpy array (shape ``(k, 2)`` with
-    ``k <= MAX_POINTS``, finite; ``t`` a finite number, ``seq`` a non-negative integer). Anything
-    else goes through :func:`parse`, so the verdict is the model's either way.
+    ``k <= MAX_POINTS``, finite; ``t`` a finite number, ``seq`` a non-negative integer); the
+    message returned then has no points (they are in the array). Anything else goes through
+    :func:`parse`, so the verdict is the model's either way.
 
     Raises:
         MessageError: as :func:`parse`.
     """
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    fast = _scan_fast(raw)
+    if fast is not None:
+        t, seq, arr = fast
+        return ObstaclesMsg.model_validate({"t": t, "seq": seq, "points": []}), arr
+    msg = parse(ObstaclesMsg, raw)
+    return msg, _points_array(msg.points)
+
+
+SMALL_SCAN = 64
+"""Points of a scan up to which :func:`parse_scan` checks them in Python rather than numpy."""
+
+
+class Stamp(NamedTuple):
+    """A valid message's stamp: ``t`` [s], ``seq`` (what the daemon keeps of a scan)."""
+
+    t: float
+    seq: int
+
+
+def parse_scan(payload: bytes | bytearray | memoryview | str) -> tuple[Stamp, Any]:
+    """:func:`parse_obstacles` for the daemon: the scan's stamp and its points ``(k, 2)`` [m].
+
+    The same verdict and the same points, without building a model of the common payload.
+
+    Raises:
+        MessageError: as :func:`parse`.
+    """
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    fast = _scan_fast(raw)
+    if fast is not None:
+        return Stamp(fast[0], fast[1]), fast[2]
+    msg = parse(ObstaclesMsg, raw)
+    return Stamp(msg.t, msg.seq), _points_array(msg.points)
+
+
+def _points_array(points: Any) -> Any:
     import numpy as np
 
-    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
-    if (
+    return np.asarray(points, dtype=float).reshape(-1, 2)
+
+
+def _scan_fast(raw: bytes) -> tuple[float, int, Any] | None:
+    """``(t, seq, points (k, 2))`` of a plain scan payload, or None: the model decides."""
+    if not (
         len(raw) <= ObstaclesMsg.MAX_BYTES
         and raw.count(b'"') == 6
         and raw.count(b"[") <= ObstaclesMsg.MAX_BRACKETS
@@ -388,29 +430,116 @@ def parse_obstacles(payload: bytes | bytearray | memoryview | str) -> tuple[Obst
         and b"false" not in raw
         and b"null" not in raw
     ):
-        data = decode_json(raw)
-        if isinstance(data, dict) and data.keys() == {"t", "seq", "points"}:
-            t, seq, pts = data["t"], data["seq"], data["points"]
-            if (
-                (type(t) is float or (type(t) is int and abs(t) < 2**63))
-                and math.isfinite(t)
-                and type(seq) is int
-                and 0 <= seq <= MAX_INT
-                and type(pts) is list
-                and len(pts) <= MAX_POINTS
-            ):
-                try:
-                    arr = np.array(pts, dtype=float) if pts else np.zeros((0, 2))
-                except (ValueError, TypeError):  # ragged, or not numbers
-                    arr = None
-                # (an empty scan, every tick of a robot that sees nothing, is finite as it is;
-                # validating the three plain fields costs less than model_construct)
-                if arr is not None and arr.shape == (len(pts), 2):
-                    if not len(pts) or np.isfinite(arr).all():
-                        msg = ObstaclesMsg.model_validate({"t": float(t), "seq": seq, "points": []})
-                        return msg, arr
-    msg = parse(ObstaclesMsg, raw)
-    return msg, np.asarray(msg.points, dtype=float).reshape(-1, 2)
+        return None
+    import numpy as np
+
+    data = decode_json(raw)
+    if not (isinstance(data, dict) and data.keys() == {"t", "seq", "points"}):
+        return None
+    t, seq, pts = data["t"], data["seq"], data["points"]
+    if not (
+        (type(t) is float or (type(t) is int and abs(t) < 2**63))
+        and math.isfinite(t)
+        and type(seq) is int
+        and 0 <= seq <= MAX_INT
+        and type(pts) is list
+        and len(pts) <= MAX_POINTS
+    ):
+        return None
+    if not pts:  # an empty scan, every tick of a robot that sees nothing
+        return float(t), seq, np.zeros((0, 2))
+    if len(pts) <= SMALL_SCAN:  # a few points: checked in Python, cheaper than numpy's calls
+        for p in pts:
+            if type(p) is not list or len(p) != 2:
+                return None
+            for v in p:
+                if (type(v) is not float and type(v) is not int) or not math.isfinite(v):
+                    return None
+        return float(t), seq, np.array(pts, dtype=float)
+    try:
+        arr = np.array(pts, dtype=float)
+    except (ValueError, TypeError):  # ragged, or not numbers
+        return None
+    if arr.shape != (len(pts), 2) or not np.isfinite(arr).all():
+        return None
+    return float(t), seq, arr
+
+
+class PoseSample(NamedTuple):
+    """A valid :class:`PoseMsg`'s values: ``t`` [s], ``seq``, ``x, y`` [m], ``theta`` [rad]."""
+
+    t: float
+    seq: int
+    x: float
+    y: float
+    theta: float
+
+
+class WheelsSample(NamedTuple):
+    """A valid :class:`WheelsMsg`'s values: ``t`` [s], ``seq``, ``left, right`` [rad/s]."""
+
+    t: float
+    seq: int
+    left: float
+    right: float
+
+
+_POSE_KEYS = frozenset(PoseMsg.model_fields)
+_WHEELS_KEYS = frozenset(WheelsMsg.model_fields)
+
+
+def _plain(data: Any, keys: frozenset[str], floats: tuple[str, ...]) -> bool:
+    """Whether ``data`` is exactly ``keys`` with finite float ``floats`` and an int ``seq``."""
+    if type(data) is not dict or data.keys() != keys:
+        return False
+    seq = data["seq"]
+    if type(seq) is not int or not 0 <= seq <= MAX_INT:
+        return False
+    for name in floats:
+        v = data[name]
+        if type(v) is not float or not math.isfinite(v):
+            return False
+    return True
+
+
+def parse_pose(payload: bytes | bytearray | memoryview | str) -> PoseSample:
+    """Parse a :class:`PoseMsg` (20 of them a second per robot): its values, checked once.
+
+    The common payload (exactly the five fields, finite floats, a non-negative integer
+    ``seq``) is checked on the decoded JSON in a few microseconds; anything else goes through
+    :func:`parse`, so the verdict is the model's either way.
+
+    Raises:
+        MessageError: as :func:`parse`.
+    """
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    if _orjson is not None and len(raw) <= PoseMsg.MAX_BYTES:
+        try:
+            data = _orjson.loads(raw)
+        except _orjson.JSONDecodeError:
+            data = None
+        if _plain(data, _POSE_KEYS, ("t", "x", "y", "theta")):
+            return PoseSample(data["t"], data["seq"], data["x"], data["y"], data["theta"])
+    m = parse(PoseMsg, raw)
+    return PoseSample(m.t, m.seq, m.x, m.y, m.theta)
+
+
+def parse_wheels(payload: bytes | bytearray | memoryview | str) -> WheelsSample:
+    """Parse a :class:`WheelsMsg` as :func:`parse_pose` parses a pose.
+
+    Raises:
+        MessageError: as :func:`parse`.
+    """
+    raw = payload.encode() if isinstance(payload, str) else bytes(payload)
+    if _orjson is not None and len(raw) <= WheelsMsg.MAX_BYTES:
+        try:
+            data = _orjson.loads(raw)
+        except _orjson.JSONDecodeError:
+            data = None
+        if _plain(data, _WHEELS_KEYS, ("t", "left", "right")):
+            return WheelsSample(data["t"], data["seq"], data["left"], data["right"])
+    m = parse(WheelsMsg, raw)
+    return WheelsSample(m.t, m.seq, m.left, m.right)
 
 
 def encode(msg: BaseModel | dict[str, Any]) -> bytes:

@@ -424,8 +424,15 @@ class ProcessPlanWorker:
             self._fail(f"planning took longer than {PLAN_TIMEOUT_S:g} s")
 
     def poll(self) -> Outcome | None:
-        """The outcome of the latest submission once it is done (returned once), else None."""
+        """The outcome of the latest submission once it is done (returned once), else None.
+
+        With nothing submitted the pipe is not read (the loop polls every tick: no system call
+        then); answers of cancelled requests wait in it and are dropped at the next poll that
+        wants one.
+        """
         with self._lock:
+            if not self._wanted:
+                return None
             self._receive()
             done = self._done
             if done is None or done.ticket != self._wanted:

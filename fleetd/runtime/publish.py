@@ -5,6 +5,8 @@
 publish, and no motion command leaves after an e-stop was received (the loop checks the latch
 under the same lock). Every command published, zeros included, is reported to ``sent`` (the
 prediction's command history, the deadman watch), so what the robots were told is known.
+The commands are put with Zenoh's real-time priority and express (not batched), so that they
+leave ahead of the telemetry and reach the drivers with no wait for a batch to fill.
 """
 
 from __future__ import annotations
@@ -18,6 +20,9 @@ import numpy as np
 import zenoh
 
 from fleetd.runtime import keys as K
+
+CMD_PRIORITY = zenoh.Priority.REAL_TIME
+"""Zenoh priority of the ``cmd`` publications (the highest; express as well)."""
 
 
 class Outputs:
@@ -49,7 +54,12 @@ class Outputs:
         self.lock = threading.Lock()
         """The e-stop latch and the command publishing."""
         self.seq = 0
-        self._cmd: list[Any] = [session.declare_publisher(keys.cmd(i)) for i in ids]
+        # Commands are the loop's reason to be: sent at once (express: not held for a batch)
+        # and ahead of the samples and telemetry on the same links (real-time priority).
+        self._cmd: list[Any] = [
+            session.declare_publisher(keys.cmd(i), priority=CMD_PRIORITY, express=True)
+            for i in ids
+        ]
         self._status = session.declare_publisher(keys.status)
         self._telemetry = session.declare_publisher(keys.telemetry)
 
@@ -70,7 +80,9 @@ class Outputs:
         t = self.wall()
         self.seq += 1
         ul, wl = u.tolist(), wheels.tolist()
-        finite = bool(np.isfinite(u).all() and np.isfinite(wheels).all()) and math.isfinite(t)
+        finite = math.isfinite(t) and all(
+            math.isfinite(v) for rows in (ul, wl) for row in rows for v in row
+        )
         enc = K.encode_finite if finite else K.encode  # else as before: MessageError
         for i, pub in enumerate(self._cmd):
             msg: dict[str, Any] = {
@@ -109,4 +121,4 @@ class Outputs:
                 pass
 
 
-__all__ = ["Outputs"]
+__all__ = ["CMD_PRIORITY", "Outputs"]

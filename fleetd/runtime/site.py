@@ -125,13 +125,16 @@ class OtherTeams:
         """
         kept = 0
         rx = self.wall()
+        own = f"fleet/{self.fleet}/"  # this team's own poses (fleet/*/robot/*/pose has them)
         for receiver in receivers:
             for _ in range(limit):
                 sample = receiver.try_recv()
                 if sample is None:
                     break
                 if sample.kind == zenoh.SampleKind.PUT:
-                    kept += self.offer(str(sample.key_expr), sample.payload.to_bytes(), rx)
+                    key = str(sample.key_expr)
+                    if not key.startswith(own):  # never offered: skip the payload's copy
+                        kept += self.offer(key, sample.payload.to_bytes(), rx)
         return kept
 
     def points(self, now: float | None = None) -> NDArray[np.float64]:

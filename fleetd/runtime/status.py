@@ -21,8 +21,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from fleetd.encoding import jsonable
-from fleetd.runtime import keys as K
+from fleetd.encoding import encode_json, read_json
 from fleetd.runtime.rate import percentiles
 from fleetd.runtime.state import Pose
 
@@ -120,7 +119,7 @@ class StatusBuilder:
         self.seq += 1
         sinks = p.sinks
         record = None if not sinks else ("ok" if sinks.healthy else "degraded")
-        status = jsonable(
+        status = (
             {
                 "t": self.wall(),
                 "seq": self.seq,
@@ -153,8 +152,10 @@ class StatusBuilder:
                 "prediction": facts.prediction or None,
             }
         )
-        self.payload = K.encode(status)
-        return dict(status)
+        # encoded once (orjson: numpy values as lists, NaN as null), and read back as the plain
+        # values jsonable() would give, for the sinks and the caller
+        self.payload = encode_json(status)
+        return dict(read_json(self.payload))
 
     # ------------------------------------------------------------------ queries
     def ask(self, query: Any) -> None:

@@ -84,7 +84,7 @@ class TickLine:
         dist = None
         if final is not None and centroid is not None:
             dist = float(math.hypot(centroid[0] - final[0], centroid[1] - final[1]))
-        fe_max = None if fe is None or len(fe) == 0 else float(np.max(np.abs(fe)))
+        fe_max = None if fe is None or len(fe) == 0 else _max_abs(fe.tolist())
         t = self.timer
         return {
             "t": snap.now - self.t_start,
@@ -118,6 +118,18 @@ class TickLine:
             "status": None if res is None else str(res.status),
             "stalled_s": None if res is None else res.stalled_s,
         }
+
+
+def _max_abs(values: list[float]) -> float:
+    """``max |v|`` as numpy's (NaN when any is NaN), over a list of a few numbers."""
+    out = 0.0
+    for v in values:
+        a = abs(v)
+        if a != a:  # NaN
+            return math.nan
+        if a > out:
+            out = a
+    return out if values else math.nan
 
 
 __all__ = ["STEP_WINDOW", "TickLine"]

@@ -82,6 +82,7 @@ class E2EResult:
         tick_us: the daemon's whole tick work times [us].
         cpu_pct: daemon CPU over the window [% of one core].
         floor_cpu_pct: the I/O floor process's CPU over the same window [% of one core].
+        floor_threads: the same by thread (``python`` are its callback threads).
         floor_cmds: commands of the floor received by the observer in the window.
         floor_samples: samples the floor received over its life, per key leaf.
         cpu_threads: the same by thread (``main`` = the control loop; the others are zenoh's
@@ -107,6 +108,7 @@ class E2EResult:
     cpu_pct: float = float("nan")
     cpu_threads: dict[str, float] = field(default_factory=dict)
     floor_cpu_pct: float = float("nan")
+    floor_threads: dict[str, float] = field(default_factory=dict)
     floor_cmds: int = 0
     floor_samples: dict[str, int] = field(default_factory=dict)
     stages: dict[str, int] = field(default_factory=dict)
@@ -349,6 +351,7 @@ def run_e2e(
         fpid = None if floor_proc is None else floor_proc.proc.pid
         th0, cpu0, t0 = _thread_cpu_s(pid), _cpu_s(pid), time.monotonic()
         fcpu0 = None if fpid is None else _cpu_s(fpid)
+        fth0 = {} if fpid is None else _thread_cpu_s(fpid)
         probe = subprocess.Popen(
             python_cmd("tools.bench.probe", "--seconds", f"{seconds:g}",
                        "--rate", f"{config.rate_hz:g}"),
@@ -364,6 +367,10 @@ def run_e2e(
         th1, cpu1, t1 = _thread_cpu_s(pid), _cpu_s(pid), time.monotonic()
         if fpid is not None and fcpu0 is not None:
             out.floor_cpu_pct = 100.0 * (_cpu_s(fpid) - fcpu0) / (t1 - t0)
+            out.floor_threads = {
+                k: 100.0 * (v - fth0.get(k, 0.0)) / (t1 - t0)
+                for k, v in sorted(_thread_cpu_s(fpid).items())
+            }
         out.load = (out.load[0], os.getloadavg()[0])
         out.cpu_pct = 100.0 * (cpu1 - cpu0) / (t1 - t0)
         out.floor_cmds = obs.floor_cmds
