@@ -101,8 +101,13 @@ class StateFile:
             "waypoint_index": int(state.waypoint_index),
             "saved": time.time(),
         }
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=self.path.parent)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=self.path.name + ".", dir=self.path.parent)
+        except OSError as exc:  # the folder cannot be made (a file is in the way, no right)
+            raise FleetError(
+                f"cannot write state file {self.path}: {exc.strerror or exc}"
+            ) from None
         try:
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 json.dump(data, f)
