@@ -84,9 +84,8 @@ def _check_finite(name: str, a: Array) -> list[float]:
     more than the checks.
     """
     flat = a.ravel().tolist()
-    for v in flat:
-        if not math.isfinite(v):
-            raise ControlError(f"{name} must be finite, got {a.tolist()}")
+    if not all(map(math.isfinite, flat)):
+        raise ControlError(f"{name} must be finite, got {a.tolist()}")
     return flat
 
 

@@ -132,7 +132,7 @@ class ControlStage:
 
 def _finite(a: np.ndarray) -> bool:
     """Every value of ``a`` finite (over a list: a handful of numbers, no numpy reduction)."""
-    return all(math.isfinite(v) for v in a.ravel().tolist())
+    return all(map(math.isfinite, a.ravel().tolist()))
 
 
 __all__ = ["MOVING_STAGES", "Command", "ControlStage"]

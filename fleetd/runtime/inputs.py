@@ -383,7 +383,13 @@ class FleetInputs:
         age = slot.age("pose", now)
         return age is not None and age <= self.wd.pose_timeout_ms / 1e3
 
-    def _problem(self, slot: RobotSlot, now: float) -> str | None:
+    def _problem(
+        self, slot: RobotSlot, now: float, pose: tuple[str | None, str | None] | None = None
+    ) -> str | None:
+        """Why robot ``slot`` is unhealthy at ``now``, or None.
+
+        ``pose``: its latched jump's and its pose age's problems, when the caller has them.
+        """
         if slot.alive is None:
             return f"robot {slot.id}: no liveliness token (driver not seen)"
         if slot.alive is False:
@@ -399,7 +405,7 @@ class FleetInputs:
             )
         if state is not None and state.msg.estopped:
             return f"robot {slot.id}: its driver is e-stopped (put on {self._resume} to release)"
-        jump = self.jumps.problem(slot.id)
+        jump = self.jumps.problem(slot.id) if pose is None else pose[0]
         if jump is not None:
             return jump
         if state is not None:
@@ -420,7 +426,7 @@ class FleetInputs:
         for leaf, n in slot.bad_in_row.items():
             if n >= self.wd.bad_samples_stale:
                 return f"robot {slot.id}: {n} bad {leaf} samples in a row"
-        return self._pose_age_problem(slot, now)
+        return self._pose_age_problem(slot, now) if pose is None else pose[1]
 
     # ---------------------------------------------------------------- the loop's side
     def snapshot(self, now: float | None = None) -> Snapshot:
@@ -461,10 +467,12 @@ class FleetInputs:
                         old_points += len(o.points)
                     else:
                         pts.append(o.points)
-                stale_pose = self._pose_problem(slot, now)
+                jump = self.jumps.problem(rid)
+                age_problem = self._pose_age_problem(slot, now)
+                stale_pose = jump if jump is not None else age_problem  # as _pose_problem
                 if stale_pose is not None:
                     pose_problems[rid] = stale_pose
-                problem = self._problem(slot, now)
+                problem = self._problem(slot, now, (jump, age_problem))
                 if problem is not None:
                     problems[rid] = problem
                     slot.last_problem = problem

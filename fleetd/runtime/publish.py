@@ -81,7 +81,7 @@ class Outputs:
         self.seq += 1
         ul, wl = u.tolist(), wheels.tolist()
         finite = math.isfinite(t) and all(
-            math.isfinite(v) for rows in (ul, wl) for row in rows for v in row
+            all(map(math.isfinite, row)) for rows in (ul, wl) for row in rows
         )
         enc = K.encode_finite if finite else K.encode  # else as before: MessageError
         for i, pub in enumerate(self._cmd):
