@@ -14,9 +14,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from fleetd.config import FleetConfig
-from fleetd.control import Controller, HQPSolver, Level, build_problem
+from fleetd.control import Controller, HQPSolver, Level, build_problem, hqp
 from fleetd.control.hqp import _nnls
 from fleetd.control.tasks import FleetState
+from fleetd.errors import NoSolutionFound
 from fleetd.kinematics import integrate_unicycle, jx
 from tests.fleets import (
     make_config,
@@ -27,6 +28,7 @@ from tests.fleets import (
     rotation,
 )
 
+DATA = Path(__file__).parent / "data"
 TOL = 1e-6
 """Agreement required between fleetd and the independent solves [task units / s]."""
 
@@ -330,11 +332,14 @@ def test_obstacle_exactly_on_an_offset_point_is_handled() -> None:
 
 
 def test_a_qp_that_does_not_solve_gives_a_safe_command() -> None:
-    """With proxsuite starved of iterations the step reports it and stays within limits."""
+    """With proxsuite starved of iterations (and no active-set solver) the step says so.
+
+    The command stays within the limits.
+    """
     rng = np.random.default_rng(6)
     cfg = random_config(rng, 5)
     poses = poses_on_shape(cfg, (0.0, 0.0), 0.0, rng=rng, noise=0.4)
-    ctrl = Controller(cfg, solver=HQPSolver(max_iter=1, warm_start=False))
+    ctrl = Controller(cfg, solver=HQPSolver(max_iter=1, warm_start=False, active_set=False))
     res = ctrl.step(poses, goal=(30.0, 0.0, 0.0), stage="S2")
     assert not res.solved
     assert "did not solve" in res.status
@@ -371,19 +376,23 @@ def test_rigid_edges_for_a_large_fleet() -> None:
     assert len(ctrl.edges) == 97
 
 
+@pytest.mark.parametrize("active_set", [True, False], ids=["active-set", "proxsuite"])
 @pytest.mark.parametrize(("n", "goal"), [(5, (15.0, 0.0, 0.0)), (6, (15.0, 3.0, 0.3)),
                                          (14, (-10.0, 5.0, 1.0))])
-def test_a_symmetric_fleet_at_its_wheel_limits_is_polished_exactly(n: int, goal: tuple) -> None:
+def test_a_symmetric_fleet_at_its_wheel_limits_is_polished_exactly(
+    n: int, goal: tuple, active_set: bool
+) -> None:
     """Every wheel at its limit at once: level 2's optimum is a degenerate vertex.
 
     A regular polygon, all robots heading the same way: the multipliers at the optimum are
-    spread over many rows. Before the degenerate polish, every tick was two proxsuite solves
-    whose answer was used unverified ("unpolished"); now a basic subset of those rows is found
-    and checked, the next ticks reuse it, and each answer is still eq. 24's optimum (quadprog).
+    spread over many rows. The active-set solver answers with an independent subset of them
+    (no proxsuite call); with it off, proxsuite's answer is polished by a basic subset (before
+    that polish every tick was two proxsuite solves used unverified, "unpolished"). Either
+    way the next ticks reuse the set, and each answer is still eq. 24's optimum (quadprog).
     """
     cfg = make_config(regular_polygon(n, 0.5 * n), edges="all" if n < 10 else "rigid")
     poses = poses_on_shape(cfg, (0.0, 0.0), 0.0)
-    ctrl = Controller(cfg)
+    ctrl = Controller(cfg, solver=HQPSolver(active_set=active_set))
     for k in range(40):
         res = ctrl.step(poses, goal=goal, stage="S2")
         assert res.solved, res.status
@@ -397,8 +406,14 @@ def test_a_symmetric_fleet_at_its_wheel_limits_is_polished_exactly(n: int, goal:
             assert np.all(p.G @ res.u.ravel() <= p.h + 1e-9)
         poses = integrate_unicycle(poses, res.u, 0.02)
     stats = ctrl.solver.stats
-    assert stats["degenerate"] >= 1 and stats["unpolished"] == 0, stats
-    assert stats["proxsuite_solves"] <= 3, stats  # the other ticks reuse the polished set
+    assert stats["unpolished"] == 0, stats
+    if active_set:
+        assert stats["active_set_solves"] >= 1 and stats["active_set_failures"] == 0, stats
+        assert stats["proxsuite_solves"] == 0, stats
+    else:
+        assert stats["degenerate"] >= 1, stats
+        assert stats["proxsuite_solves"] <= 3, stats  # the other ticks reuse the polished set
+    assert stats["kkt_hits"] >= 30, stats
 
 
 @pytest.mark.parametrize("seed", range(40))
@@ -418,24 +433,112 @@ def test_nnls_finds_a_basic_non_negative_solution(seed: int) -> None:
     assert _nnls(np.eye(3)[:, :2], np.array([1.0, -1.0, 0.0])) is None
 
 
-def test_a_degenerate_level2_qp_is_answered_exactly_by_one_cold_solve() -> None:
-    """A captured level-2 QP that made proxsuite stall is answered at once, and exactly.
+def captured_qps() -> list[tuple[np.ndarray, ...]]:
+    """The captured level-2 QPs: the degenerate one of 20 robots, then the warehouse route's."""
+    d = np.load(DATA / "degenerate_level2_qp.npz")
+    out = [(d["H"], d["g"], d["C"], d["l"], d["u"])]
+    w = np.load(DATA / "warehouse_level2_qps.npz")
+    out += [(w[f"H{i}"], w[f"g{i}"], w[f"C{i}"], w[f"l{i}"], w[f"u{i}"])
+            for i in range(int(w["count"]))]
+    return out
 
-    20 robots turning at their wheel limits: 3 variables, 40 rows, many meeting at the optimum.
-    With its preconditioner proxsuite ran 118,765 inner iterations on it (7.7 s here) and
-    stopped at its iteration limit. For such small QPs the unpreconditioned solve goes first,
-    and an answer out of iterations is kept when its active set passes the KKT check.
-    """
+
+def quadprog_answer(H: np.ndarray, g: np.ndarray, C: np.ndarray, lo: np.ndarray,
+                    hi: np.ndarray) -> np.ndarray:
     import quadprog
 
-    d = np.load(Path(__file__).parent / "data" / "degenerate_level2_qp.npz")
-    H, g, C, lo, hi = d["H"], d["g"], d["C"], d["l"], d["u"]
-    solver = HQPSolver()
-    x = solver._pool.solve(1, "objective", H, g, C, lo, hi, try_kkt=False)
-    assert solver.stats["cold_solves"] == 1, solver.stats
     rows = np.vstack([C, -C])
     bounds = np.concatenate([lo, -hi])
     keep = np.abs(bounds) < 1e19
-    ref = quadprog.solve_qp(H, -g, rows[keep].T, bounds[keep])[0]
-    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-8)
-    assert np.all(C @ x <= hi + 1e-9) and np.all(C @ x >= lo - 1e-9)
+    return np.asarray(quadprog.solve_qp(H, -g, rows[keep].T, bounds[keep])[0])
+
+
+def test_captured_level2_qps_are_answered_exactly_without_proxsuite() -> None:
+    """The QPs on which proxsuite stalled for seconds: the active-set solver, quadprog's optimum.
+
+    20 robots turning at their wheel limits (3 variables, 40 rows, many meeting at the optimum:
+    118,765 inner iterations, 7.7 s with proxsuite's preconditioner), and the warehouse
+    route's level 2 by the outer wall (3 variables, 12-14 rows: proxsuite ran out of 1000
+    outer iterations, up to 590,722 inner ones, 1-11 s, and the level failed).
+    """
+    for H, g, C, lo, hi in captured_qps():
+        solver = HQPSolver()
+        x = solver._pool.solve(1, "objective", H, g, C, lo, hi, try_kkt=False)
+        st = solver.stats
+        assert st["active_set_solves"] == 1 and st["active_set_failures"] == 0, st
+        assert st["proxsuite_solves"] == 0, st
+        np.testing.assert_allclose(x, quadprog_answer(H, g, C, lo, hi), rtol=0, atol=1e-8)
+        assert np.all(C @ x <= hi + 1e-9) and np.all(C @ x >= lo - 1e-9)
+
+
+def test_proxsuite_alone_stops_within_its_bound_on_the_captured_qps() -> None:
+    """Without the active-set solver every proxsuite call stays within its iteration bound.
+
+    The degenerate QP is still answered by one cold (unpreconditioned) solve whose active set
+    passes the KKT check; the warehouse QPs end, within the bound, in the fallback of
+    ``NoSolutionFound`` (the hierarchy then keeps the previous level's command).
+    """
+    bound = hqp.MAX_ITER * (hqp.MAX_ITER_IN + 1)
+    for k, (H, g, C, lo, hi) in enumerate(captured_qps()):
+        solver = HQPSolver(active_set=False)
+        try:
+            x = solver._pool.solve(1, "objective", H, g, C, lo, hi, try_kkt=False)
+        except NoSolutionFound as exc:
+            assert k > 0, "the degenerate QP is answered"
+            assert "MAX_ITER" in exc.status
+        else:
+            np.testing.assert_allclose(x, quadprog_answer(H, g, C, lo, hi), rtol=0, atol=1e-8)
+        st = solver.stats
+        assert st["proxsuite_max_iterations"] <= bound, st
+        assert st["cold_solves"] <= 2 and st["active_set_solves"] == 0, st
+        if k == 0:
+            assert st["cold_solves"] == 1, st
+
+
+WALL_GOAL = (-12.595, -21.895, 0.24)
+"""The goal of the warehouse route along the outer wall (docs/maps.md) [m, m, rad]."""
+
+
+class StepCounts(Controller):
+    """A Controller that records its solver's counters after every step."""
+
+    def __init__(self, cfg: FleetConfig) -> None:
+        super().__init__(cfg)
+        self.after: list[dict[str, int]] = []
+
+    def step(self, *args: object, **kwargs: object) -> object:  # type: ignore[override]
+        res = super().step(*args, **kwargs)  # type: ignore[arg-type]
+        self.after.append(dict(self.solver.stats))
+        return res
+
+
+def test_the_warehouse_wall_route_solves_every_tick_with_bounded_work() -> None:
+    """By the warehouse's outer wall every tick solves, each QP in a few active-set steps.
+
+    The route of docs/maps.md from (3.035, -18.385, 1.59 rad) to (-12.595, -21.895, 0.24 rad),
+    resumed at 44 s from its recorded poses, for 4 s: level 2 needs a QP on several ticks
+    there (3 variables, the wheel rows active at a vertex). Before the active-set solver
+    proxsuite ran to its iteration limit on them (a tick of 5 s of CPU in this segment, and a
+    failed level 2); now each is answered exactly, proxsuite is never called, and no tick
+    does more than a bounded number of steps. The clearances hold.
+    """
+    from fleetd.config import load_config
+    from fleetd.control import smallqp
+    from fleetd.sim import simulate
+    from tests.conftest import ROOT
+
+    cfg = load_config(ROOT / "config" / "warehouse.yaml")
+    start = np.load(DATA / "warehouse_wall_poses.npz")["poses"]
+    ctrl = StepCounts(cfg)
+    res = simulate(cfg, WALL_GOAL, start=start, controller=ctrl, duration=4.0)
+    assert res.reason == "timeout" and res.unsolved_ticks == 0, res.detail
+    st = ctrl.solver.stats
+    assert st["active_set_solves"] >= 5 and st["active_set_failures"] == 0, st
+    assert st["proxsuite_solves"] == 0 and st["proxsuite_limit_hits"] == 0, st
+    # Work per tick: at most one QP per level, and at most as many active-set steps as the
+    # bound of a 3-variable QP with the wheel rows alone (30; each step is tens of us).
+    steps = np.diff([0] + [a["active_set_iterations"] for a in ctrl.after])
+    assert 0 < steps.max() <= smallqp.iteration_bound(3, 2 * len(cfg.robots)), steps.max()
+    solves = np.diff([0] + [a["solves"] for a in ctrl.after])
+    assert solves.max() <= len(ctrl.hierarchies["S2"]), solves.max()
+    assert res.min_team_clearance >= cfg.safety.team

@@ -1,6 +1,7 @@
 """Strict-priority hierarchical QP over wheel speeds (eq. 23-24, Table I), on proxsuite.
 
-This is the only module that calls a QP solver. Design (see ``docs/control.md``):
+This is the only module that calls proxsuite (its small QPs go to :mod:`fleetd.control.smallqp`
+first). Design (see ``docs/control.md``):
 
 1. **Wheel speeds are the decision variables.** ``w = (omega_l1, omega_r1, ...)`` [rad/s], so the
    wheel limits (eq. 21-22) are box bounds, hard at every level (``w = 0`` always meets them).
@@ -19,13 +20,17 @@ This is the only module that calls a QP solver. Design (see ``docs/control.md``)
 4. **Final minimal-norm choice**: over what is left of the null space, ``min ||u||^2`` (the paper's
    pseudo-inverse choice, in ``(v, omega)`` space) under every inequality.
 5. **Fast paths**: when a level's least-squares solution meets every inequality and the box it is
-   the QP optimum and proxsuite is skipped. Otherwise the previous tick's active set is tried
+   the QP optimum and no QP is solved. Otherwise the previous tick's active set is tried
    first (its KKT system, accepted only when the KKT conditions hold, so the answer is exact);
-   then proxsuite, whose workspaces are kept from tick to tick and warm started. Every proxsuite
-   answer is polished the same way (its active set's KKT system); a warm answer that cannot be
-   polished, or does not report solved, is redone cold.
-6. **Degenerate QPs** (the current point on a corner of the box): a cold solve is retried without
-   proxsuite's preconditioner, then the current point is tested for optimality directly.
+   then, for QPs of at most :data:`fleetd.control.smallqp.MAX_VARS` variables, the exact
+   active-set solver of :mod:`fleetd.control.smallqp` (bounded work, its active set checked by
+   the same KKT test); then proxsuite, whose workspaces are kept from tick to tick and warm
+   started. Every proxsuite answer is polished the same way (its active set's KKT system); a
+   warm answer that cannot be polished, or does not report solved, is redone cold.
+6. **Bounded work**: every proxsuite call stops after ``max_iter`` outer iterations of at most
+   ``max_iter_in`` inner ones (:data:`MAX_ITER`, :data:`MAX_ITER_IN`); a QP makes at most three
+   calls. Degenerate QPs (the current point on a corner of the box): a cold solve is retried
+   with the other preconditioning, then the current point is tested for optimality directly.
 7. **Never fails**: when a QP still does not solve, :meth:`HQPSolver.solve` returns the last
    verified feasible point (the previous level's answer, or zero), with ``solved=False`` and a
    status saying what happened.
@@ -42,7 +47,7 @@ import numpy as np
 from numpy.typing import NDArray
 from proxsuite import proxqp
 
-from fleetd.control import linalg
+from fleetd.control import linalg, smallqp
 from fleetd.control.tasks.base import (
     Array,
     FleetState,
@@ -64,8 +69,13 @@ NULL_REG = 1e-10
 """Relative weight of the term that makes a full-space level's QP strictly convex [-]."""
 RELAX_MARGIN = 1e-9
 """Added to a relaxed row so that the slack QP's own point stays strictly feasible [m/s]."""
+MAX_ITER = 30
+"""proxsuite's outer iteration limit per call (``HQPSolver(max_iter=...)``) [-]."""
+MAX_ITER_IN = 5
+"""proxsuite's inner iteration limit per outer iteration (``HQPSolver(max_iter_in=...)``) [-]."""
 _INF = 1e20
 _SOLVED = proxqp.QPSolverOutput.PROXQP_SOLVED
+_MAX_ITER = proxqp.QPSolverOutput.PROXQP_MAX_ITER_REACHED
 
 
 @dataclass(frozen=True)
@@ -330,20 +340,29 @@ class _Rows(NamedTuple):
 
 @dataclass
 class _Pool:
-    """proxsuite dense QP workspaces, kept per (role, size) and warm started.
+    """The QP solvers of the hierarchy: the previous active set, the exact small solver, proxsuite.
+
+    A QP is answered by the first of: the previous tick's active set of the same (level, role,
+    size) when its KKT conditions hold; :func:`fleetd.control.smallqp.solve` (a dense dual
+    active-set method) for QPs of at most :data:`~fleetd.control.smallqp.MAX_VARS` variables,
+    its answer kept when its active set passes the same KKT check; proxsuite, with workspaces
+    kept per (role, size) and warm started, every call bounded by ``max_iter`` outer and
+    ``max_iter_in`` inner iterations.
 
     Every answer is made exact by its active set: the rows where proxsuite's multipliers are
     non-zero are taken as equalities and the KKT system is solved; the point is kept when it
     meets every row and every multiplier has the sign of its bound (the KKT conditions of the
     convex QP, so it is an optimum to machine precision). Measured here: warm-started proxsuite
     answers were 1e-6 suboptimal although reported solved; the polished ones are not. The same
-    test makes the previous tick's active set a guess tried before proxsuite (most ticks keep
-    their active set), and a warm solve that cannot be polished is redone cold.
+    test makes the previous tick's active set a guess tried first (most ticks keep their
+    active set), and a warm solve that cannot be polished is redone cold.
     """
 
     eps_abs: float
     max_iter: int
     warm_start: bool
+    max_iter_in: int = 1500
+    active_set: bool = True
     qps: dict[tuple[Any, ...], Any] = field(default_factory=dict)
     active: dict[tuple[Any, ...], tuple[NDArray[Any], NDArray[Any]]] = field(default_factory=dict)
     solves: int = 0
@@ -355,12 +374,22 @@ class _Pool:
     origin_certified: int = 0
     degenerate: int = 0
     certified: int = 0
+    active_set_solves: int = 0
+    active_set_failures: int = 0
+    active_set_iterations: int = 0
+    active_set_max_iterations: int = 0
+    proxsuite_iterations: int = 0
+    proxsuite_max_iterations: int = 0
+    proxsuite_limit_hits: int = 0
 
     def _new(self, n: int, n_in: int, box: bool) -> Any:
         qp = proxqp.dense.QP(n, 0, n_in, box_constraints=box)
         qp.settings.eps_abs = self.eps_abs
         qp.settings.eps_rel = 0.0
+        # The hard bound of one call: at most max_iter * (max_iter_in + 1) inner iterations
+        # (proxsuite runs an inner loop of up to max_iter_in + 1 steps per outer iteration).
         qp.settings.max_iter = self.max_iter
+        qp.settings.max_iter_in = self.max_iter_in
         # Every QP built here is feasible (the current point meets every row: earlier levels'
         # answers do, and soft rows are relaxed first) and bounded (the wheel box bounds every
         # direction). proxsuite's default infeasibility tolerances declared such problems
@@ -487,10 +516,39 @@ class _Pool:
             if found is not None:
                 act, x = found
         if x is not None:
-            self.active[key] = act
-            while len(self.active) > 64:
-                self.active.pop(next(iter(self.active)))
+            self._remember(key, act)
         return x
+
+    def _remember(self, key: tuple[Any, ...], act: tuple[NDArray[Any], NDArray[Any]]) -> None:
+        """Keep ``act`` as the active set of ``key`` for the next tick (the 64 newest keys)."""
+        self.active.pop(key, None)
+        self.active[key] = act
+        while len(self.active) > 64:
+            self.active.pop(next(iter(self.active)))
+
+    def _exact_small(self, H: Array, g: Array, rows: _Rows) -> tuple[Array, Any] | None:
+        """The small solver's answer certified by :meth:`_kkt`, with its active set, or None."""
+        self.active_set_solves += 1
+        res = smallqp.solve(H, g, rows.C, rows.lo, rows.hi)
+        self.active_set_iterations += res.iterations
+        self.active_set_max_iterations = max(self.active_set_max_iterations, res.iterations)
+        if res.x is not None:
+            act = (res.rows, res.signs)
+            x = self._kkt(H, g, rows, act)
+            if x is not None:
+                return x, act
+        self.active_set_failures += 1
+        return None
+
+    def _run(self, qp: Any) -> None:
+        """One proxsuite solve, its iterations counted."""
+        qp.solve()
+        info = qp.results.info
+        it = int(info.iter)
+        self.proxsuite_iterations += it
+        self.proxsuite_max_iterations = max(self.proxsuite_max_iterations, it)
+        if info.status == _MAX_ITER:
+            self.proxsuite_limit_hits += 1
 
     def solve(
         self,
@@ -520,6 +578,12 @@ class _Pool:
             if x is not None:
                 return x
         self.solves += 1
+        if self.active_set and n <= smallqp.MAX_VARS:
+            found = self._exact_small(H, g, rows)
+            if found is not None:
+                x, act = found
+                self._remember(key, act)
+                return x
         self.proxsuite_solves += 1
         qp = self.qps.get(key)
         if qp is not None and self.warm_start:
@@ -528,7 +592,7 @@ class _Pool:
                 qp.update(H=H, g=g, C=C, l=lo, u=hi, l_box=lbox, u_box=ubox)
             else:
                 qp.update(H=H, g=g, C=C, l=lo, u=hi)
-            qp.solve()
+            self._run(qp)
             if qp.results.info.status == _SOLVED and np.isfinite(qp.results.x).all():
                 x = self._polish(key, H, g, rows, qp)
                 if x is not None:
@@ -548,7 +612,7 @@ class _Pool:
                 qp.init(H, g, None, None, C, lo, hi, lbox, ubox, precondition)
             else:
                 qp.init(H, g, None, None, C, lo, hi, precondition)
-            qp.solve()
+            self._run(qp)
             status = qp.results.info.status
             finite = bool(np.isfinite(qp.results.x).all())
             if status == _SOLVED and finite:
@@ -583,15 +647,32 @@ class HQPSolver:
 
     Args:
         eps_abs: proxsuite absolute tolerance [-].
-        max_iter: proxsuite iteration limit per solve.
+        max_iter: proxsuite's outer iteration limit per call.
         warm_start: reuse the previous tick's QP of the same role and size as a warm start
             (proxsuite warm start, and the previous active set as a KKT-checked guess).
+        max_iter_in: proxsuite's inner iteration limit per outer iteration; one call runs at
+            most ``max_iter * (max_iter_in + 1)`` inner iterations.
+        active_set: solve QPs of at most :data:`fleetd.control.smallqp.MAX_VARS` variables
+            with the exact active-set solver before proxsuite.
+
+    Raises:
+        ControlError: ``eps_abs`` not > 0, or an iteration limit that is not an integer >= 1.
     """
 
-    def __init__(self, eps_abs: float = 1e-9, max_iter: int = 1000, warm_start: bool = True):
+    def __init__(
+        self,
+        eps_abs: float = 1e-9,
+        max_iter: int = MAX_ITER,
+        warm_start: bool = True,
+        max_iter_in: int = MAX_ITER_IN,
+        active_set: bool = True,
+    ):
         if not eps_abs > 0:
             raise ControlError(f"eps_abs must be > 0, got {eps_abs}")
-        self._pool = _Pool(eps_abs, max_iter, warm_start)
+        for name, value in (("max_iter", max_iter), ("max_iter_in", max_iter_in)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ControlError(f"{name} must be an integer >= 1, got {value!r}")
+        self._pool = _Pool(eps_abs, max_iter, warm_start, max_iter_in, bool(active_set))
 
     @property
     def stats(self) -> dict[str, int]:
@@ -604,7 +685,14 @@ class HQPSolver:
         whose current point was proven optimal instead), ``degenerate`` (answers polished at a
         point where more rows than variables carry multipliers, by a subset of them),
         ``certified`` (answers of a proxsuite solve that ran out of iterations, kept because
-        their active set passed the KKT check).
+        their active set passed the KKT check), ``active_set_solves`` (QPs given to the exact
+        small solver), ``active_set_failures`` (of those, the ones it did not answer: iteration
+        bound, infeasible, not strictly convex, or an active set the KKT check refused; they
+        went on to proxsuite), ``active_set_iterations`` (its steps, summed) and
+        ``active_set_max_iterations`` (its most steps on one QP), ``proxsuite_iterations``
+        (proxsuite's inner iterations, summed over its calls), ``proxsuite_max_iterations``
+        (its most on one call, at most ``max_iter * (max_iter_in + 1)``) and
+        ``proxsuite_limit_hits`` (calls that stopped at that bound).
         """
         p = self._pool
         return {
@@ -617,6 +705,13 @@ class HQPSolver:
             "origin_certified": p.origin_certified,
             "degenerate": p.degenerate,
             "certified": p.certified,
+            "active_set_solves": p.active_set_solves,
+            "active_set_failures": p.active_set_failures,
+            "active_set_iterations": p.active_set_iterations,
+            "active_set_max_iterations": p.active_set_max_iterations,
+            "proxsuite_iterations": p.proxsuite_iterations,
+            "proxsuite_max_iterations": p.proxsuite_max_iterations,
+            "proxsuite_limit_hits": p.proxsuite_limit_hits,
         }
 
     def previous_active(self, key: tuple[Any, ...]) -> tuple[NDArray[Any], NDArray[Any]] | None:
@@ -807,8 +902,7 @@ class HQPSolver:
         if pool.has_active(key):
             # The previous tick's active set first: exact when its KKT conditions hold.
             rows = self._general_rows(fr, cz_new, dz_new, wm)
-            at = az.T
-            H, g = at.dot(az), -at.dot(bz)
+            H, g = _objective_qp(az, bz, null_z)
             guess = pool.guess(key, H, g, _Rows(*rows))
             if guess is not None:
                 w, v = fr.point(guess, wm)
@@ -818,8 +912,7 @@ class HQPSolver:
             return _Frame(w, v, nw, nv, C, d), slack
         if rows is None:
             rows = self._general_rows(fr, cz_new, dz_new, wm)
-            at = az.T
-            H, g = at.dot(az), -at.dot(bz)
+            H, g = _objective_qp(az, bz, null_z)
         z = pool.solve(k, "objective", H, g, *rows, try_kkt=False)
         w, v = self._check(k, "objective", fr, z, C, d, wm)
         return _Frame(w, v, nw, nv, C, d), slack
@@ -837,6 +930,9 @@ class HQPSolver:
         cz_prev, dz_prev = fr.rows_z(fr.C, fr.d, wm)
         H = np.zeros((q + ks, q + ks))
         H[q:, q:] = np.eye(ks)
+        # z is free in the objective: the tiny term of a full-space level makes the QP strictly
+        # convex (the least slack moves by about NULL_REG ||z||^2 / ||s||, see docs/control.md)
+        H[:q, :q] = NULL_REG * np.eye(q)
         g = np.zeros(q + ks)
         rows = [np.hstack([czi, -np.eye(ks)])]
         lo = [np.full(ks, -_INF)]
@@ -927,6 +1023,20 @@ def _empty(n: int) -> Array:
 
 def _no_rows(n: int) -> Array:
     return _constant("rows", n)
+
+
+def _objective_qp(az: Array, bz: Array, null: Array) -> tuple[Array, Array]:
+    """``H = az^T az``, ``g = -az^T bz`` of ``min ||az z - bz||^2``, strictly convex.
+
+    ``null``: an orthonormal basis of ``null(az)``. When it is not empty the level leaves those
+    directions free, and the tiny term of a full-space level (``NULL_REG`` relative, along the
+    null space) makes the optimum unique, so that its active set can be verified exactly.
+    """
+    at = az.T
+    H = at.dot(az)
+    if null.shape[1]:
+        H = H + (NULL_REG * max(float(H.diagonal().max()), 1e-12)) * null.dot(null.T)
+    return H, -at.dot(bz)
 
 
 def _least_squares(az: Array, bz: Array) -> tuple[Array, Array]:
