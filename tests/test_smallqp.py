@@ -211,8 +211,8 @@ def test_a_corner_of_the_box_is_often_a_degenerate_vertex() -> None:
         res = smallqp.solve(*qp)
         assert res.x is not None
         cx = qp.C @ res.x
-        tight = np.count_nonzero(np.abs(cx - qp.hi) < 1e-9) + np.count_nonzero(
-            np.abs(cx - qp.lo) < 1e-9)
+        tight = int(np.count_nonzero(np.abs(cx - qp.hi) < 1e-9)) + int(
+            np.count_nonzero(np.abs(cx - qp.lo) < 1e-9))
         many += tight > 3
     assert many >= 5
 
@@ -283,9 +283,10 @@ def test_no_rows_and_zero_rows() -> None:
     """No rows: the unconstrained optimum; a zero row within its bounds is ignored."""
     H, g = np.diag([2.0, 4.0]), np.array([-2.0, 4.0])
     res = smallqp.solve(H, g, np.zeros((0, 2)), np.zeros(0), np.zeros(0))
-    assert res.status == smallqp.OPTIMAL and res.iterations == 0
-    np.testing.assert_allclose(res.x, [1.0, -1.0], atol=1e-15)
+    assert res.status == smallqp.OPTIMAL and res.iterations == 0 and res.x is not None
+    np.testing.assert_allclose(res.x, np.array([1.0, -1.0]), atol=1e-15)
     res = smallqp.solve(H, g, np.zeros((1, 2)), np.array([-1.0]), np.array([1.0]))
-    np.testing.assert_allclose(res.x, [1.0, -1.0], atol=1e-15)
+    assert res.x is not None
+    np.testing.assert_allclose(res.x, np.array([1.0, -1.0]), atol=1e-15)
     res = smallqp.solve(H, g, np.zeros((1, 2)), np.array([1.0]), np.array([2.0]))
     assert res.status == smallqp.INFEASIBLE
