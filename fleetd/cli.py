@@ -123,6 +123,7 @@ def _live_sink(
 
     from fleetd.runtime import keys as K
     from fleetd.runtime.record import free_path
+    from fleetd.runtime.session import put_operator
     from fleetd.view.actions import attachment
     from fleetd.view.foxglove import FoxgloveOperator, FoxgloveSink
 
@@ -130,7 +131,7 @@ def _live_sink(
 
     def put(leaf: str, payload: bytes, att: bytes) -> str:
         key = f"{keys.prefix}/{leaf}"
-        session.put(key, payload, attachment=att)
+        put_operator(session, key, payload, att)
         return key
 
     def estop() -> str:

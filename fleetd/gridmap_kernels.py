@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
 import numpy as np
+
+from fleetd.jit import njit
 
 # Written out here rather than imported: numba freezes a global into the machine code it caches,
 # and its cache notices changes to this file only. tests/test_gridmap.py checks HALF_DIAGONAL
@@ -32,14 +33,7 @@ MERGE = 1e-3
 :data:`fleetd.geometry.SENSOR_MERGE`)."""
 
 
-def _jit(signature: str) -> Any:
-    def deco(fn: Any) -> Any:
-        try:
-            return numba.njit(signature, cache=True, nogil=True, error_model="numpy")(fn)
-        except RuntimeError:  # no writable cache locator: compile in memory
-            return numba.njit(signature, nogil=True, error_model="numpy")(fn)
-
-    return deco
+_jit = njit
 
 
 @_jit("void(int32[:, ::1], float64, float64, float64, float64, float64, int64, int64[::1])")

@@ -522,6 +522,7 @@ class StallingController:
     def __init__(self, cfg: FleetConfig) -> None:
         self.inner = Controller(cfg)
         self.stall = threading.Event()
+        self.stuck = threading.Event()
         self.release = threading.Event()
 
     @property
@@ -530,6 +531,7 @@ class StallingController:
 
     def step(self, *a: Any, **kw: Any) -> Any:
         if self.stall.is_set():
+            self.stuck.set()
             self.release.wait(10)
         return self.inner.step(*a, **kw)
 
@@ -563,6 +565,16 @@ def test_watchdog_stops_when_the_loop_stalls(
             except TimeoutError:
                 pass
 
+    def take_queued() -> None:
+        sock.setblocking(False)
+        try:
+            while True:
+                got.append((time.monotonic(), sock.recv(1000).decode()))
+        except BlockingIOError:
+            pass
+        finally:
+            sock.settimeout(0.05)
+
     try:
         ctrl = StallingController(config())
         h = harness(controller=ctrl, notifier=Notifier(str(path), watchdog_usec=200_000))
@@ -571,14 +583,17 @@ def test_watchdog_stops_when_the_loop_stalls(
         assert any(m.startswith("READY=1") for _, m in got)
         assert sum(m == "WATCHDOG=1" for _, m in got) >= 3
         ctrl.stall.set()
+        assert ctrl.stuck.wait(10)  # the loop is inside a step that does not return
+        take_queued()  # keep-alives sent before it blocked (unix datagrams arrive on send)
         t_stall = time.monotonic()
         drain(1.0)
-        during = [t for t, m in got if m == "WATCHDOG=1" and t > t_stall + 0.15]
+        during = [t for t, m in got if m == "WATCHDOG=1" and t > t_stall]
         assert during == []  # no keep-alive while stuck
+        t_release = time.monotonic()
         ctrl.release.set()
         ctrl.stall.clear()
-        drain(0.5)
-        after = [t for t, m in got if m == "WATCHDOG=1" and t > t_stall + 1.0]
+        drain(1.0)
+        after = [t for t, m in got if m == "WATCHDOG=1" and t > t_release]
         assert after
         h.close()
         drain(0.2)

@@ -184,3 +184,24 @@ def test_a_fleet_started_near_a_wall_takes_a_goal_away_from_it(
     st = h.status()
     assert st["last_rejected"] is None, st["last_rejected"]
     assert st["goal"]["x"] == -2.5
+
+
+def test_a_drivers_own_estop_latches_the_daemon_too(
+    harness: Callable[..., Harness], voices: list[DriverVoice],  # noqa: F811
+) -> None:
+    """A driver reports its e-stop latched (a put the daemon missed): STOPPED until a resume."""
+    h = moving_fleet(harness)
+    v = DriverVoice(h, "r2")
+    voices.append(v)
+    v.set(estopped=True)
+    line = h.wait_stage("STOPPED", 5.0)
+    wait_for(lambda: not h.fleet.moving(), 2.0, what="zero commands")
+    st = h.status()
+    assert st["estop"] is True and st["counters"]["estops"] == 1, st["counters"]
+    v.set(estopped=False)  # the driver alone released (its own resume): still latched here
+    time.sleep(0.5)
+    assert h.last()["stage"] == "STOPPED" and h.status()["counters"]["estops"] == 1
+    assert h.fleet.all_zero_since(line["tick"] + 1)
+    h.put(h.keys.resume, b"")
+    h.wait_stage(("S1", "S2"), 5.0)
+    wait_for(h.fleet.moving, 5.0, what="motion after the resume")

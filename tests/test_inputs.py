@@ -315,6 +315,29 @@ def test_a_robot_in_deadman_while_commanded_holds_after_the_grace() -> None:
     assert "r2" not in inp.snapshot().problems
 
 
+def test_a_drivers_estop_is_taken_once_on_its_rising_edge() -> None:
+    """A driver's state turning estopped is reported once; staying or clearing is not."""
+    inp, c = make()
+    healthy_fleet(inp, c)
+    assert inp.take_driver_estops() == []
+    assert inp.on_sample("state", "r2", state(c, estopped=False)) is None
+    assert inp.take_driver_estops() == []
+    c.t += 0.1
+    assert inp.on_sample("state", "r2", state(c, estopped=True)) is None
+    assert inp.on_sample("state", "r1", state(c, estopped=True)) is None  # its first state
+    assert inp.take_driver_estops() == ["r2", "r1"]
+    c.t += 0.1
+    assert inp.on_sample("state", "r2", state(c, estopped=True)) is None  # still latched
+    assert inp.take_driver_estops() == []
+    c.t += 0.1
+    assert inp.on_sample("state", "r2", state(c, estopped=False)) is None  # resumed
+    c.t += 0.1
+    assert inp.on_sample("state", "r2", state(c, estopped=True)) is None  # a new e-stop
+    assert inp.take_driver_estops() == ["r2"]
+    assert inp.on_sample("state", "r3", b"{not json") == "invalid"
+    assert inp.take_driver_estops() == []
+
+
 def test_integers_too_large_for_orjson_are_invalid_samples() -> None:
     """A 400-digit integer on any key: dropped as invalid (no OverflowError escapes)."""
     inp, _ = make()

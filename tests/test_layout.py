@@ -23,7 +23,7 @@ FLOORS: dict[str, tuple[str, ...]] = {
     "leaf": (
         "fleetd", "fleetd.errors", "fleetd.config", "fleetd.kinematics", "fleetd.geometry",
         "fleetd.graph", "fleetd.gridmap", "fleetd.gridmap_kernels", "fleetd.team",
-        "fleetd.encoding", "fleetd.args",
+        "fleetd.encoding", "fleetd.args", "fleetd.jit",
     ),
     # the pure core: no I/O, no clocks, no Zenoh
     "safety": ("fleetd.safety.*",),

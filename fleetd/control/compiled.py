@@ -36,10 +36,10 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
-import numba
 import numpy as np
 
 from fleetd.control.tasks.base import Array
+from fleetd.jit import njit
 
 OK = 0
 """Return code of :func:`s2_solve`: the answer is the HQP's optimum."""
@@ -74,26 +74,7 @@ TINY = 1e-9
 ROW_INF = 1e20
 """The lower bound of a one-sided row [m/s] (as the solver's)."""
 
-def _jit(signature: str | None = None) -> Any:
-    """``numba.njit`` with a cache on disk when a cache directory is writable, else without.
-
-    With a ``signature`` the function is compiled (or loaded from the cache) when this module
-    is imported, and a call with other argument types is an error rather than a compile in the
-    control loop. Without, it is compiled into its callers (the helpers), and on a first direct
-    call (the tests).
-    """
-
-    def deco(fn: Any) -> Any:
-        try:
-            if signature is None:
-                return numba.njit(cache=True, error_model="numpy", nogil=True)(fn)
-            return numba.njit(signature, cache=True, error_model="numpy", nogil=True)(fn)
-        except RuntimeError:  # no writable cache locator: compile in memory
-            if signature is None:
-                return numba.njit(error_model="numpy", nogil=True)(fn)
-            return numba.njit(signature, error_model="numpy", nogil=True)(fn)
-
-    return deco
+_jit = njit
 
 
 @_jit()

@@ -41,12 +41,12 @@ import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from fleetd.errors import PlanningError
 from fleetd.geometry import Circle, Obstacle, closest_many
+from fleetd.jit import njit
 
 if TYPE_CHECKING:
     from fleetd.control.planner import Plan
@@ -63,14 +63,7 @@ _MOVES = np.array(
 """The 16 moves ``(d_row, d_col)`` of the search."""
 
 
-def _jit(signature: str) -> Any:
-    def deco(fn: Any) -> Any:
-        try:
-            return numba.njit(signature, cache=True, nogil=True, error_model="numpy")(fn)
-        except RuntimeError:  # no writable cache locator: compile in memory
-            return numba.njit(signature, nogil=True, error_model="numpy")(fn)
-
-    return deco
+_jit = njit
 
 
 @_jit("int64(uint8[:, ::1], int64, int64, int64[:, ::1], int32[::1])")

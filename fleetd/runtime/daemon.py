@@ -220,14 +220,19 @@ class Daemon:
         )
 
     # ------------------------------------------------------------------ e-stop, resume
-    def _on_estop(self) -> None:
-        """A put on ``estop`` (its callback): STOPPED and zero commands, at once."""
+    def _on_estop(self, cause: str | None = None) -> None:
+        """A put on ``estop`` (its callback): STOPPED and zero commands, at once.
+
+        Args:
+            cause: what latched it (default: the put on the fleet's ``estop`` key).
+        """
         with self.outputs.lock:
-            first = self.latch.trip(ESTOP, f"put on {self.keys.estop}")
+            first = self.latch.trip(ESTOP, cause or f"put on {self.keys.estop}")
             self.counters["estops"] += 1
             self.outputs.zeros(self.tick_count)
         if first:
-            log.warning("E-STOP: every command is zero until a put on %s", self.keys.resume)
+            log.warning("E-STOP (%s): every command is zero until a put on %s",
+                        cause or f"put on {self.keys.estop}", self.keys.resume)
 
     def _on_resume(self) -> None:
         """A put on ``resume``: leave STOPPED or a restart's HOLD; release latched pose jumps."""
@@ -250,6 +255,8 @@ class Daemon:
     def tick(self) -> dict[str, Any]:
         """Run one tick now (the loop calls it at each deadline); returns the telemetry line."""
         snap = self.intake.snapshot(self.clock)  # 1. inputs
+        for rid in self.inputs.take_driver_estops():  # an e-stop a driver got, maybe not we
+            self._on_estop(f"robot {rid}: its driver latched an e-stop")
         self.goals.apply(self.events.take(), snap)
         wall_now = self.wall()  # the prediction's "now", on the clock of the pose stamps
         t_obs = self.prediction.observation_times(snap, wall_now)  # 2. measure

@@ -195,6 +195,8 @@ class FleetInputs:
         self._offsets = {r.id: config.robot_params(i).offset for i, r in enumerate(config.robots)}
         self.thinned = 0
         """Obstacle points dropped at receipt by :meth:`_thin`, in all."""
+        self._driver_estops: list[str] = []
+        """Robots whose driver's state turned ``estopped`` since :meth:`take_driver_estops`."""
         self.jumps = PoseJumps(
             self.order, self.wd.max_pose_jump, self.wd.pose_timeout_ms / 1e3, self._resume
         )
@@ -248,6 +250,10 @@ class FleetInputs:
             age = self._age_at_rx(float(msg.t), rx_wall)
             if points is not None:
                 points.setflags(write=False)  # shared with the snapshots that take it
+            if leaf == "state" and msg.estopped:
+                before = slot.latest.get("state")
+                if before is None or not before.msg.estopped:  # its e-stop latched just now
+                    self._driver_estops.append(robot_id)
             slot.latest[leaf] = _Latest(msg=msg, rx_mono=rx_mono, age_at_rx=age, points=points)
             slot.bad_in_row[leaf] = 0
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
@@ -314,6 +320,19 @@ class FleetInputs:
         now = self.clock() if now is None else now
         with self.lock:
             self.deadman.commanded(now)
+
+    def take_driver_estops(self) -> list[str]:
+        """The robots whose driver reported its e-stop latched since the last call, in order.
+
+        A driver's state turning ``estopped`` (from not, or as its first state) is an e-stop
+        the driver received: the daemon latches it too (:meth:`Daemon.tick
+        <fleetd.runtime.daemon.Daemon.tick>`), so that an e-stop put the daemon's own
+        subscription missed (a flooded link drops it; the daemon was restarting) still makes
+        the fleet STOPPED rather than a HOLD that ends when the robot is released.
+        """
+        with self.lock:
+            out, self._driver_estops = self._driver_estops, []
+        return out
 
     def resume(self) -> list[str]:
         """An operator's resume: release the latched pose jumps; return the robots released.

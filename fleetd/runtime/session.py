@@ -163,3 +163,33 @@ def endpoint_in_use(endpoint: str) -> bool:
         except OSError as exc:
             return exc.errno == errno.EADDRINUSE
     return False
+
+
+OPERATOR_PRIORITY = zenoh.Priority.INTERACTIVE_HIGH
+"""Zenoh priority of an operator's put from fleetd itself (goal, cancel, resume, confirm)."""
+ESTOP_PRIORITY = zenoh.Priority.REAL_TIME
+"""Zenoh priority of an e-stop put from fleetd itself: above every data sample."""
+
+
+def put_operator(
+    session: zenoh.Session, key: str, payload: bytes, attachment: bytes | None = None
+) -> None:
+    """An operator's put from fleetd (the page, the Foxglove services): never dropped.
+
+    Blocks rather than drops on congestion, express, and above the robots' data: a put on a
+    key ending in ``/estop`` at :data:`ESTOP_PRIORITY`, any other at
+    :data:`OPERATOR_PRIORITY`. Under a flood of data samples on the daemon's link (tested:
+    5000 messages/s, ``tests/faults/test_flood.py``) a put at the default priority and
+    ``DROP`` can be dropped on the way to the daemon; these are not. (``zenoh put`` of
+    zenoh-cli puts at the default priority: the drivers, which subscribe to ``estop``
+    themselves, and the daemon's latch of a driver's e-stop cover that case.)
+    """
+    priority = ESTOP_PRIORITY if key.endswith("/estop") else OPERATOR_PRIORITY
+    session.put(
+        key,
+        payload,
+        attachment=attachment,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=priority,
+        express=True,
+    )

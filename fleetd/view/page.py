@@ -40,6 +40,7 @@ from fleetd.config import FleetConfig
 from fleetd.errors import AccessError, ConfigError, MessageError
 from fleetd.geometry import Circle
 from fleetd.runtime import keys as K
+from fleetd.runtime.session import put_operator
 from fleetd.view.actions import ActionWatch, attachment
 from fleetd.view.mapview import MapRoutes
 from fleetd.view.operators import Session, Sessions
@@ -204,7 +205,7 @@ class FleetState:
         assert payload is not None
         with self._lock:
             action = self.watch.sent(kind, operator, goal, self.status)
-        self.session.put(key, K.encode(payload), attachment=attachment(VIA, operator))
+        put_operator(self.session, key, K.encode(payload), attachment(VIA, operator))
         self.actions += 1
         if kind == "estop":
             self.estops += 1

@@ -117,6 +117,19 @@ def subscribe(session: zenoh.Session, keys: list[str]) -> tuple[Inbox, list[Any]
     return box, [session.declare_subscriber(k, box.callback) for k in keys]
 
 
+def deliver(session: zenoh.Session, key: str, payload: bytes, box: Inbox, what: str) -> None:
+    """Put ``payload`` on ``key`` every 0.2 s until ``box`` has it (fail after :data:`TIMEOUT`)."""
+    end = time.monotonic() + TIMEOUT
+    while time.monotonic() < end:
+        session.put(key, payload, congestion_control=BLOCK)
+        again = time.monotonic() + 0.2
+        while time.monotonic() < again:
+            if box.got(key, payload):
+                return
+            time.sleep(0.01)
+    box.wait(key, payload, what)  # fails, naming what did not arrive
+
+
 def barrier(session: zenoh.Session, who: str, boxes: list[Inbox]) -> None:
     """Put an e-stop from ``session`` and wait until every inbox has it (see module docstring)."""
     m = marker(who)
@@ -744,15 +757,15 @@ def test_shipped_client_examples_work_behind_the_secure_router(pw_net: Net, secr
         s[file] = pw_net.open_data(data, {"transport/auth/usrpwd/password": passwords[who]})
     dbox, _d = subscribe(s["driver-r1"], [KEYS.cmd("r1"), KEYS.estop])
     gbox, _g = subscribe(s["daemon"], [KEYS.goal, KEYS.pose("r1"), KEYS.estop])
+    good_cmd, good_goal, good_pose = cmd_payload(0.35), goal_payload(10.0), pose_payload(2.0)
+    # The allowed puts first, each repeated until it arrives (the subscriptions take a moment to
+    # reach the router under load): then the refused ones below meet live routes, so what
+    # stops them is the access control, not a missing route.
+    deliver(s["daemon"], KEYS.cmd("r1"), good_cmd, dbox, "the daemon example's command")
+    deliver(s["operator"], KEYS.goal, good_goal, gbox, "the operator example's goal")
+    deliver(s["driver-r1"], KEYS.pose("r1"), good_pose, gbox, "the driver example's pose")
     s["operator"].put(KEYS.cmd("r1"), cmd_payload(), congestion_control=BLOCK)
     s["driver-r1"].put(KEYS.goal, goal_payload(), congestion_control=BLOCK)
-    good_cmd, good_goal, good_pose = cmd_payload(0.35), goal_payload(10.0), pose_payload(2.0)
-    s["daemon"].put(KEYS.cmd("r1"), good_cmd, congestion_control=BLOCK)
-    s["operator"].put(KEYS.goal, good_goal, congestion_control=BLOCK)
-    s["driver-r1"].put(KEYS.pose("r1"), good_pose, congestion_control=BLOCK)
-    dbox.wait(KEYS.cmd("r1"), good_cmd, "the daemon example's command")
-    gbox.wait(KEYS.goal, good_goal, "the operator example's goal")
-    gbox.wait(KEYS.pose("r1"), good_pose, "the driver example's pose")
     barrier(s["operator"], "operator", [dbox, gbox])
     barrier(s["driver-r1"], "driver-r1", [gbox])
     assert dbox.other_than({good_cmd}) == []
