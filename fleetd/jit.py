@@ -21,11 +21,10 @@ def njit(signature: str | None = None) -> Callable[[Any], Any]:
     import numba
 
     def deco(fn: Any) -> Any:
-        args = () if signature is None else (signature,)
         try:
-            return numba.njit(*args, cache=True, error_model="numpy", nogil=True)(fn)
+            return numba.njit(signature, cache=True, error_model="numpy", nogil=True)(fn)
         except RuntimeError:  # no writable cache locator: compile in memory
-            return numba.njit(*args, error_model="numpy", nogil=True)(fn)
+            return numba.njit(signature, error_model="numpy", nogil=True)(fn)
 
     return deco
 
