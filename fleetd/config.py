@@ -298,6 +298,13 @@ class FakeConfig(_Model):
     lidar_fail_after_s: NonNegative | None = None
     """Fault injection: the lidar goes silent this long after the backend's first step [s];
     None = never."""
+    drive_timeout_ms: NonNegative = 400.0
+    """The simulated drive's own command watchdog, as a real drive has (a CANopen drive's
+    heartbeat consumer, the Husky MCU's command timeout): with no wheel command from its
+    driver for this long the motors stop on their own, so a driver process that the OS does
+    not run for a while (a loaded machine) leaves its robot at most this much motion behind
+    [ms]; never less than three driver periods (``3 / driver.rate_hz``); 0 = none (the wheels
+    keep their last speed)."""
 
 
 class RobotSensing(_Model):

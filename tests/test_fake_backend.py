@@ -19,8 +19,13 @@ SQUARE4 = Path(__file__).resolve().parents[1] / "config" / "square4.yaml"
 
 
 def make_config(**top: Any) -> FleetConfig:
+    """square4.yaml with ``top`` over it; the drive's watchdog off unless ``fake`` sets it.
+
+    These tests give a command once and integrate for seconds.
+    """
     data = yaml.safe_load(SQUARE4.read_text())
-    data.update(top)
+    fake = {"drive_timeout_ms": 0.0, **(data.get("fake") or {}), **top.pop("fake", {})}
+    data.update(top, fake=fake)
     return parse_config(data)
 
 
@@ -205,7 +210,7 @@ def test_loss_rate(pct: float) -> None:
     lost = sum(b.lose_command() for _ in range(n))
     assert abs(lost / n - pct / 100.0) < 0.03
     st = b.status()
-    assert st.counters == {"commands": n, "commands_lost": lost}
+    assert st.counters == {"commands": n, "commands_lost": lost, "drive_timeouts": 0}
 
 
 def test_loss_is_reproducible_with_seed() -> None:
@@ -361,3 +366,36 @@ def test_lidar_fails_after_the_configured_time_option_over_config() -> None:
     advance(b, clock, 0.04)
     sc = b.read_scan()
     assert b.lidar_failed and sc is not None and sc.t < clock.now
+
+
+def test_the_drive_stops_on_its_own_without_commands() -> None:
+    """No command for drive_timeout_ms: the motors stop at that moment; a command moves again."""
+    cfg = make_config(fake={"drive_timeout_ms": 400.0})
+    b, clock = fake(cfg, 0)
+    x0, y0, _ = b.true_pose
+    w = 2.0
+    b.set_wheel_speeds(w, w)
+    clock.now += 1.5  # the driver process did not run for 1.5 s (a starved machine)
+    b.step(clock.now)
+    d = cfg.robot.wheel_radius * w * 0.4  # it moved for 0.4 s, then its drive stopped it
+    x, y, _ = b.true_pose
+    assert math.hypot(x - x0, y - y0) == pytest.approx(d, abs=1e-12)
+    assert b.applied_wheels == (0.0, 0.0)
+    assert b.status().counters["drive_timeouts"] == 1
+    b.set_wheel_speeds(w, w)  # the driver is back: it moves again
+    advance(b, clock, 0.2)
+    assert b.applied_wheels == (w, w)
+    x2, y2, _ = b.true_pose
+    assert math.hypot(x2 - x, y2 - y) == pytest.approx(cfg.robot.wheel_radius * w * 0.2, abs=1e-9)
+
+
+def test_commands_every_tick_never_trip_the_drive_watchdog() -> None:
+    """A driver that commands every tick drives on; the watchdog is never within 3 ticks."""
+    cfg = make_config(fake={"drive_timeout_ms": 1.0}, driver={"rate_hz": 50.0})
+    b, clock = fake(cfg, 0)
+    for _ in range(100):
+        b.set_wheel_speeds(1.0, 1.0)
+        clock.now += 0.02
+        b.step(clock.now)
+    assert b.applied_wheels == (1.0, 1.0)
+    assert b.status().counters["drive_timeouts"] == 0

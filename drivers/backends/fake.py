@@ -21,6 +21,9 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
   truly travelled this far, or this long after the first step: no new scan, the last one keeps
   its stamp (the driver then reports ``sensor_stale`` and publishes no points).
   :meth:`FakeBackend.fail_lidar` and :meth:`FakeBackend.restore_lidar` do it from Python.
+- ``drive_timeout_ms`` [ms] (config only): the simulated drive's own watchdog: no wheel command
+  for this long and the motors stop by themselves (at that moment of the integration), as a
+  real drive's does; a driver process starved of CPU does not leave its robot running.
 - ``clock``: the clock that stamps commands, ``time.monotonic`` by default; it must be the clock
   of the ``now`` passed to :meth:`~drivers.backends.base.MotorBackend.step`.
 
@@ -98,6 +101,14 @@ class FakeBackend(MotorBackend):
         self._first_step: float | None = None  # time of the first step [s]
         self._lidar_failed = False
         self._last_scan: Scan | None = None
+        # [s]; 0 = no drive watchdog; never within three driver ticks (the driver sets every tick)
+        self._drive_timeout_s = (
+            max(fake.drive_timeout_ms / 1e3, 3.0 / config.driver.rate_hz)
+            if fake.drive_timeout_ms > 0.0
+            else 0.0
+        )
+        self._last_cmd: float | None = None  # clock time of the last wheel command [s]
+        self._counters["drive_timeouts"] = 0
 
     # --- hooks --------------------------------------------------------------------------
     def _open_internal(self) -> None:
@@ -111,7 +122,8 @@ class FakeBackend(MotorBackend):
         with self._lock:
             if self._fault is not None:
                 left, right = 0.0, 0.0  # a faulted drive does not move
-            t = self.clock() + self.latency_s
+            self._last_cmd = self.clock()
+            t = self._last_cmd + self.latency_s
             if self._now is not None:
                 t = max(t, self._now)
             if self._pending:
@@ -146,6 +158,12 @@ class FakeBackend(MotorBackend):
                 t_eff, left, right = self._pending.popleft()
                 self._advance(t_eff)
                 self._wheels = (left, right)
+            if self._drive_timeout_s > 0.0 and self._last_cmd is not None and not self._pending:
+                stop_at = self._last_cmd + self._drive_timeout_s
+                if stop_at < now and self._wheels != (0.0, 0.0):  # the drive's own watchdog
+                    self._advance(stop_at)
+                    self._wheels = (0.0, 0.0)
+                    self._counters["drive_timeouts"] += 1
             self._advance(now)
 
     def _apply_due(self, now: float) -> None:
