@@ -135,16 +135,16 @@ def test_a_dead_or_hung_planner_process_is_refused_and_forked_again(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """Killed mid-plan, or over PLAN_TIMEOUT_S: the request fails with why; the next plans."""
-    monkeypatch.setattr(plan_worker, "PLAN_TIMEOUT_S", 0.5)
     w = ProcessPlanWorker(PLANNER)
     try:
-        w.submit(Sleepy(5.0), "killed")
+        w.submit(Sleepy(30.0), "killed")  # the default timeout (30 s): only the kill ends it
         time.sleep(0.2)
         assert w._pid is not None
         os.kill(w._pid, signal.SIGKILL)
         assert w.wait(10.0)
         out = w.poll()
         assert out is not None and "died" in str(out.error)
+        monkeypatch.setattr(plan_worker, "PLAN_TIMEOUT_S", 0.5)
         w.submit(Sleepy(60.0), "hung")
         assert w.wait(10.0)
         out = w.poll()

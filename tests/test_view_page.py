@@ -207,8 +207,21 @@ def _page(loopback: Loopback, **kw: Any) -> Iterator[Page]:
         page.puts.append((str(s.key_expr), s.payload.to_bytes(),
                           None if att is None else att.to_bytes()))
 
-    subs = [rec_session.declare_subscriber(f"fleet/demo/{leaf}", record)
-            for leaf in ("goal", "resume", "confirm", "estop")]
+    leaves = ("goal", "resume", "confirm", "estop")
+    subs = [rec_session.declare_subscriber(f"fleet/demo/{leaf}", record) for leaf in leaves]
+    # The subscriptions reach the page's session through the router a moment later (under load,
+    # later still): a probe on each key until it arrives, so no put of a test meets no route.
+    def routed(key: str, probe: bytes) -> bool:
+        state_session.put(key, probe)
+        return any(k == key and v == probe for k, v, _ in list(page.puts))
+
+    for key in [f"fleet/demo/{leaf}" for leaf in leaves]:
+        wait_for(lambda k=key: routed(k, b"probe"), 10.0, interval=0.1, what=f"the route of {key}")
+    # the probes still on their way arrive before this last one (one session, in order)
+    state_session.put("fleet/demo/estop", b"probe-end")
+    wait_for(lambda: any(v == b"probe-end" for _, v, _ in list(page.puts)), 10.0,
+             what="the last probe")
+    page.puts.clear()
     try:
         yield page
     finally:
