@@ -12,8 +12,14 @@ export MKL_NUM_THREADS := 1
 
 venv: $(STAMP)
 
+# uv (pinned) installs the pinned set in about 10 s on a cold cache here, where pip took 90 s of
+# the suite's 480 s budget (issue 24.4); pip does it when uv cannot be had.
+UV_VERSION := 0.13.8
+
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
+	( $(BIN)/python -m pip install -q --disable-pip-version-check uv==$(UV_VERSION) && \
+	  $(BIN)/uv pip install --python $(BIN)/python --constraint constraints.txt -e '.[dev]' ) || \
 	$(BIN)/python -m pip install --disable-pip-version-check --constraint constraints.txt -e '.[dev]'
 	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
 	touch $(STAMP)
