@@ -315,6 +315,9 @@ class Gains(_Model):
     heading: Positive = 0.5
     obstacle_individual: Positive = 1.0
     obstacle_team: Positive = 1.0
+    individual: Positive = 1.0
+    """A robot on its own in a job's ASSEMBLE and RETURN: its position and heading gain
+    (``docs/jobs.md``)."""
 
 
 class Safety(_Model):
@@ -404,6 +407,24 @@ class PlanningConfig(_Model):
     """Sides of the polygon circumscribing each inflated circle (and round corner) [-]."""
     point_radius: Positive = 0.1
     """At a replan after a stall, each sensed obstacle point is a circle of this radius [m]."""
+
+
+class JobsConfig(_Model):
+    """Transport jobs: the robots' own phases ASSEMBLE and RETURN (``docs/jobs.md``)."""
+
+    separation: Positive = 0.9
+    """Least distance between two robots' offset points while they drive on their own [m];
+    a robot's centre keeps 0.75 of it from the other robot's centre and offset point. Never
+    less than ``safety.individual`` (the larger is used); for a pair parked (or placed in
+    their slots) closer than this, 0.95 of their distance there."""
+    speed: Positive = 0.5
+    """Top speed of an offset point on its own [m/s]."""
+    route_margin: NonNegative = 0.2
+    """A robot's route keeps its offset point ``safety.individual`` plus this from the
+    obstacles and the payload's footprint [m]."""
+    approach: Positive = 1.0
+    """Length of each robot's last straight approach into its slot or parking spot, and of
+    its first way out of it [m]."""
 
 
 class CircleObstacle(_Model):
@@ -606,6 +627,8 @@ class FleetConfig(_Model):
     configured obstacles (inflated by ``safety.team`` + ``planning.margin``), as waypoints;
     ``none``: straight to the goal (the paper's method)."""
     planning: PlanningConfig = PlanningConfig()
+    jobs: JobsConfig = JobsConfig()
+    """Transport jobs (``docs/jobs.md``)."""
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetConfig:

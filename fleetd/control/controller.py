@@ -31,8 +31,10 @@ from fleetd.control.progress import ProgressMonitor
 from fleetd.control.tasks.base import Array, FleetState
 from fleetd.control.tasks.formation import FormationTask
 from fleetd.control.tasks.formation_frame import FrameFormationTask
+from fleetd.control.tasks.individual import IndividualMotion, MotionTargets
 from fleetd.control.tasks.navigation import NavigationTask, wrap
 from fleetd.control.tasks.obstacles import IndividualObstacles, TeamObstacles
+from fleetd.control.tasks.separation import KeepOut, RobotSeparation
 from fleetd.control.tasks.wheel_limits import WheelSpeedLimit
 from fleetd.errors import ControlError
 from fleetd.kinematics import wrap_angle
@@ -60,7 +62,8 @@ class StepResult:
         u: ``(n, 2)`` commands: ``v`` [m/s], ``omega`` [rad/s] per robot.
         wheels: ``(n, 2)`` wheel speeds ``(left, right)`` [rad/s] (eq. 21), within the limits.
         stage: ``"IDLE" | "S1" | "S2" | "ARRIVED" | "WAIT_CONFIRM"``; with ``step(stage=...)``
-            the stage that was solved.
+            the stage that was solved; from :meth:`Controller.step_individual` the name it was
+            given (``"ASSEMBLE"`` or ``"RETURN"``).
         formation_error: with ``formation.task`` ``distances``: ``(m,)`` ``d - d*`` per edge
             [m], in the edge order of :attr:`Controller.edges`; with ``frame``: ``(n,)``
             ``||e_i||`` per robot [m], how far each offset point is from its place in the team
@@ -224,14 +227,28 @@ class Controller:
         )
         self.team = TeamObstacles(safety.team, gains.obstacle_team, safety.sensing_range)
         self.limits = WheelSpeedLimit.from_config(config)
+        # A job's individual phases (docs/jobs.md): each robot its own target, apart from the
+        # others and out of the payload's footprint, under the obstacles and the wheel limits.
+        self.motion = IndividualMotion(self.offset, gains.individual, 2.0 * gains.individual)
+        self.separation = RobotSeparation(gains.obstacle_individual, safety.sensing_range)
+        self.keepout = KeepOut(safety.individual, gains.obstacle_individual, safety.sensing_range)
         self.hierarchies: dict[str, list[Level]] = {
             st.S1: [Level((self.formation,), (self.individual,), "formation")],
             st.S2: [
                 Level((self.formation,), (), "formation"),
                 Level((self.navigation,), (self.team,), "navigation"),
             ],
+            st.INDIVIDUAL: [
+                Level(
+                    (self.motion,),
+                    (self.individual, self.separation, self.keepout),
+                    "individual",
+                )
+            ],
         }
         self.solver = solver if solver is not None else HQPSolver()
+        self.individual_solver = HQPSolver()
+        """The solver of :meth:`step_individual` (its own warm starts and counters)."""
         self.machine = st.StageMachine(config.stages)
         sc = config.stages
         self.progress = ProgressMonitor(
@@ -484,6 +501,71 @@ class Controller:
             nav.speed_cap, nav.rate_cap = frac * self._top_speed, frac * self._top_rate
         else:
             nav.speed_cap = nav.rate_cap = math.inf
+
+    def step_individual(
+        self,
+        poses: Any,
+        targets: MotionTargets,
+        obstacles: Any = None,
+        stage: str = st.ASSEMBLE,
+    ) -> StepResult:
+        """One tick of a job's individual phase: every robot to its own target.
+
+        Solves :attr:`hierarchies` ``["INDIVIDUAL"]``: :class:`IndividualMotion` (each robot's
+        target, :class:`MotionTargets`) under the individual obstacles (each offset point at
+        ``safety.individual`` from every obstacle point), :class:`RobotSeparation` (set with
+        ``self.separation.set_separation``) and :class:`KeepOut` (the polygons set with
+        ``self.keepout.set_polygons``, for the robots of ``targets.keepout``), and the wheel
+        limits. The state machine is not touched (nor the S2 stall monitor).
+
+        Args:
+            poses: ``(n, 3)`` robot centre poses [m, m, rad], config order.
+            targets: what each robot does this tick.
+            obstacles: ``(k, 2)`` obstacle points in the world frame [m], or None / empty.
+            stage: the name the result carries (``"ASSEMBLE"`` or ``"RETURN"``).
+
+        Returns:
+            The :class:`StepResult`: ``stage`` as given, ``goal`` None, ``heading_error`` 0;
+            the formation fields are measured as in :meth:`step` (informative).
+
+        Raises:
+            ControlError: bad poses, obstacles or targets. Nothing is changed when it raises.
+        """
+        t0 = time.perf_counter()
+        p = self._check_poses(poses)
+        obs = self._check_obstacles(obstacles)
+        if not isinstance(targets, MotionTargets):
+            raise ControlError(f"targets must be MotionTargets, got {type(targets).__name__}")
+        self.motion.set_targets(targets)  # checks them
+        self.keepout.set_active(targets.keepout)
+        state = FleetState.from_poses(p, self.offset, obs)
+        ferr = self.formation.compute_error(state)
+        fnorm = math.sqrt(float(ferr.dot(ferr)))
+        heading = self.navigation.team_heading(state)
+        centroid = state.centroid
+        if self.formation_task == "frame":
+            ferr = np.hypot(ferr[0::2], ferr[1::2])
+        problem = build_problem(self.hierarchies[st.INDIVIDUAL], state, self.limits)
+        sol = self.individual_solver.solve(problem)
+        return StepResult(
+            u=_frozen(sol.u),
+            wheels=_frozen(sol.w.reshape(self.n, 2)),
+            stage=stage,
+            formation_error=_frozen(ferr),
+            formation_error_norm=fnorm,
+            centroid=_frozen(centroid),
+            heading=heading,
+            heading_error=0.0,
+            goal=None,
+            waypoint_index=0,
+            solved=sol.solved,
+            status=sol.status,
+            level_residuals=sol.level_residuals,
+            slack=sol.slack,
+            step_us=(time.perf_counter() - t0) * 1e6,
+            qp_solves=sol.qp_solves,
+            stalled_s=None,
+        )
 
     def team_heading(self, poses: Any) -> float:
         """Team heading [rad] of ``poses`` ``(n, 3)`` (eq. 13 minus the shape's offset)."""

@@ -39,6 +39,12 @@ WAIT_CONFIRM = "WAIT_CONFIRM"
 ARRIVED = "ARRIVED"
 STAGES = (IDLE, S1, WAIT_CONFIRM, S2, ARRIVED)
 """Every stage name :class:`StageMachine` can report."""
+ASSEMBLE = "ASSEMBLE"
+"""A job's robots drive on their own to their slots at the pickup (``docs/jobs.md``)."""
+RETURN = "RETURN"
+"""A job's robots drive on their own back to their parking spots, or back off the payload."""
+INDIVIDUAL = "INDIVIDUAL"
+"""The hierarchy of :meth:`~fleetd.control.Controller.step_individual` (ASSEMBLE, RETURN)."""
 
 Waypoint = tuple[float, float, float]
 """A goal pose ``(x [m], y [m], theta [rad])`` of the centroid and team heading."""
