@@ -67,6 +67,15 @@ class PlanningError(ControlError):
     """
 
 
+class JobError(ControlError):
+    """A transport job cannot be done, or not now (``fleetd/control/jobs.py``).
+
+    Examples: a drop outside the workspace, a slot inside an obstacle, no path from a robot to
+    any slot, no path for the payload from the pickup to the drop, another job still running.
+    The job is refused before anything moves; the reason names what and where.
+    """
+
+
 class MessageError(FleetError, ValueError):
     """A message on a Zenoh key cannot be used.
 
