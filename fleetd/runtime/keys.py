@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Annotated, Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, model_validator
 
@@ -81,6 +81,11 @@ class Keys:
     def goal(self) -> str:
         """Operator -> daemon: a goal, waypoints or cancel (:class:`GoalMsg`)."""
         return f"{self.prefix}/goal"
+
+    @property
+    def job(self) -> str:
+        """Operator -> daemon: a transport job or its cancel (:class:`JobMsg`)."""
+        return f"{self.prefix}/job"
 
     @property
     def confirm(self) -> str:
@@ -257,6 +262,49 @@ class GoalMsg(_Msg):
             return [(w.x, w.y, math.radians(w.theta_deg)) for w in self.waypoints]
         assert self.x is not None and self.y is not None
         return [(self.x, self.y, math.radians(self.theta_deg or 0.0))]
+
+
+JOB_ID_PATTERN = r"^[A-Za-z0-9_.:#/\-]{1,64}$"
+"""A job's ``id``: 1 to 64 letters, digits and ``_ . : # / -``."""
+
+
+class JobMsg(_Msg):
+    """A transport job, or a cancel (``docs/jobs.md``).
+
+    ``{"pickup": {"x": 2, "y": 0, "theta_deg": 0}, "drop": {"x": 12, "y": -4, "theta_deg":
+    90}, "park": "start", "id": "crate-7"}`` | ``{"cancel": true}``. ``pickup`` and ``drop`` are
+    :class:`GoalPose` s (the formation's centroid ``x, y`` [m] and heading ``theta_deg`` [deg]);
+    ``park``: ``start`` (default: back to where the robots stood) or ``stay`` (back off the
+    payload); ``id`` optional (:data:`JOB_ID_PATTERN`). Parsed as strictly as a goal.
+    """
+
+    MAX_BYTES: ClassVar[int] = 1024
+    MAX_BRACKETS: ClassVar[int] = 4
+
+    t: Finite | None = None
+    seq: Count | None = None
+    pickup: GoalPose | None = None
+    drop: GoalPose | None = None
+    park: Literal["start", "stay"] | None = None
+    id: Annotated[str, Field(pattern=JOB_ID_PATTERN, strict=True)] | None = None
+    cancel: StrictBool | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> JobMsg:
+        if self.cancel is not None:
+            if self.cancel is not True:
+                raise ValueError("cancel must be true")
+            if any(v is not None for v in (self.pickup, self.drop, self.park, self.id)):
+                raise ValueError("a job is either {pickup, drop, park, id} or {cancel: true}")
+            return self
+        if self.pickup is None or self.drop is None:
+            raise ValueError("a job needs both pickup and drop ({x, y, theta_deg} each)")
+        return self
+
+    @property
+    def parking(self) -> str:
+        """``park`` with its default: ``start`` or ``stay``."""
+        return self.park or "start"
 
 
 M = TypeVar("M", bound=BaseModel)
