@@ -89,6 +89,7 @@ PREDICTION_MODES: tuple[str, ...] = ("none", "step", "latency")
 
 EXIT_CODES: dict[str, int] = {
     "arrived": 0,
+    "done": 0,
     "failure": 1,
     "bad_input": 2,
     "timeout": 3,
@@ -97,7 +98,8 @@ EXIT_CODES: dict[str, int] = {
     "controller_fault": 6,
 }
 """Exit status of ``fleetd sim`` per outcome (``failure``: e.g. the record cannot be written;
-``bad_input``: invalid config, goal or arguments, like argparse's usage error)."""
+``bad_input``: invalid config, goal or arguments, like argparse's usage error; ``done``: a
+transport job (``--job``) ended DONE)."""
 
 WHEEL_TOLERANCE = 1e-6
 """A wheel speed beyond its limit by more than this share of the limit range is a violation."""
@@ -940,6 +942,377 @@ def _result(
 
 
 # --------------------------------------------------------------------------------------------
+# Transport jobs (issue 23): fleetd sim CONFIG --job ...
+# --------------------------------------------------------------------------------------------
+
+JOB_DURATION = 600.0
+"""Default simulated time limit of a job [s]."""
+JOB_STALL_S = 60.0
+"""A job that makes no progress this long ends the run (``timeout``, the detail says so) [s]."""
+
+
+@dataclass
+class JobSimResult:
+    """The outcome of one simulated transport job (:func:`simulate_job`).
+
+    Attributes:
+        reason: ``done | timeout | collision | wheel_limit | controller_fault``.
+        detail: how the run ended, in a sentence.
+        phase: the job's phase at the end (``DONE`` when done).
+        t_end: simulated time at the end [s].
+        phases: each phase's duration [s] (the last one up to the end).
+        assignment: robot id -> slot index.
+        travel: the assignment's travel as optimised [m] (route lengths around the obstacles,
+            or straight lines with ``planner: none``).
+        straight: the assignment's straight-line travel, offset points to slots [m].
+        straight_optimum: the least straight-line travel of any assignment [m].
+        closest: least distance between two robot centres while the robots drove on their own
+            (ASSEMBLE, RETURN) [m], with ``closest_pair`` (ids), ``closest_t`` [s] and
+            ``closest_phase``; ``closest_all``: over the whole run [m].
+        closest_points: the same between offset points (ASSEMBLE, RETURN) [m].
+        assemble_error: at the end of ASSEMBLE, the largest distance of an offset point to its
+            slot [m] (None: ASSEMBLE not finished), ``assemble_heading_error`` the largest
+            heading error [deg].
+        park_error: at the end, the largest distance of a robot centre to where it stood at
+            the start (``park: start``) or of an offset point to its back-off point
+            (``stay``) [m].
+        min_clearance: least distance of a robot's centre or offset point to an obstacle [m]
+            (inf without obstacles).
+        max_wheel_ratio: largest commanded wheel speed over its limit [-].
+        unsolved_ticks: ticks whose QP reported not solved.
+        ticks: control ticks run; ``wall_s``: wall time [s].
+        t, poses, phase_of_tick, stages: the time series: ``(T,)`` [s], ``(T, n, 3)`` [m, m,
+            rad], per tick the phase and the stage.
+    """
+
+    reason: str
+    detail: str
+    phase: str
+    t_end: float
+    phases: dict[str, float]
+    assignment: dict[str, int]
+    travel: float
+    straight: float
+    straight_optimum: float
+    closest: float
+    closest_pair: tuple[str, str] | None
+    closest_t: float | None
+    closest_phase: str | None
+    closest_all: float
+    closest_points: float
+    assemble_error: float | None
+    assemble_heading_error: float | None
+    park_error: float
+    min_clearance: float
+    max_wheel_ratio: float
+    unsolved_ticks: int
+    ticks: int
+    wall_s: float
+    t: Array = field(repr=False)
+    poses: Array = field(repr=False)
+    phase_of_tick: list[str] = field(repr=False)
+    stages: list[str] = field(repr=False)
+
+    @property
+    def exit_code(self) -> int:
+        """Exit status of ``fleetd sim --job`` for this outcome (:data:`EXIT_CODES`)."""
+        return EXIT_CODES.get(self.reason, 1)
+
+    def summary(self) -> dict[str, Any]:
+        """The scalar figures, JSON-ready (lengths [m], angles [deg], times [s])."""
+
+        def num(x: float | None) -> float | None:
+            return None if x is None or not math.isfinite(x) else float(f"{x:.6g}")
+
+        return {
+            "job": True,
+            "reason": self.reason,
+            "detail": self.detail,
+            "phase": self.phase,
+            "t_end_s": num(self.t_end),
+            "phases_s": {k: num(v) for k, v in self.phases.items()},
+            "assignment": self.assignment,
+            "travel_m": num(self.travel),
+            "straight_m": num(self.straight),
+            "straight_optimum_m": num(self.straight_optimum),
+            "straight_ratio": num(self.straight / self.straight_optimum)
+            if self.straight_optimum > 0 else None,
+            "closest_centres_m": num(self.closest),
+            "closest_pair": list(self.closest_pair) if self.closest_pair else None,
+            "closest_t_s": num(self.closest_t),
+            "closest_phase": self.closest_phase,
+            "closest_centres_all_m": num(self.closest_all),
+            "closest_offset_points_m": num(self.closest_points),
+            "assemble_slot_error_max_m": num(self.assemble_error),
+            "assemble_heading_error_max_deg": num(self.assemble_heading_error),
+            "park_error_max_m": num(self.park_error),
+            "min_clearance_m": num(self.min_clearance),
+            "max_wheel_ratio": num(self.max_wheel_ratio),
+            "unsolved_ticks": self.unsolved_ticks,
+            "ticks": self.ticks,
+            "wall_s": num(self.wall_s),
+        }
+
+
+def _pairwise_min(a: Array) -> tuple[float, int, int]:
+    """Least distance between two of the points ``(n, 2)`` and the pair's indices."""
+    d = np.hypot(*(a[:, None, :] - a[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    k = int(np.argmin(d))
+    i, j = divmod(k, len(a))
+    return float(d[i, j]), i, j
+
+
+def simulate_job(
+    config: FleetConfig,
+    job: Any,
+    *,
+    duration: float = JOB_DURATION,
+    rate: float | None = None,
+    start: Array | None = None,
+    record: str | Path | None = None,
+    sinks: Sequence[Any] = (),
+    stall_stop_s: float = JOB_STALL_S,
+) -> JobSimResult:
+    """Simulate one transport job (:class:`fleetd.control.jobs.JobRunner`) on exact unicycles.
+
+    The robots start at their configured start poses (or ``start``), which are their parking
+    spots; the simulated operator confirms at once when the job waits for a confirmation
+    (``stages.payload: confirm``). The obstacle points are the ideal lidar's of
+    :func:`simulate` (closest points to every offset point and to the centroid); the poses are
+    exact (no latency, no noise). The run ends at ``DONE`` (``done``), a collision with an
+    obstacle (a centre or offset point within ``safety.individual / 2``) or of two robots
+    (centres within ``safety.individual / 2``), a wheel speed beyond its limit, a non-finite
+    command, or ``duration`` / ``stall_stop_s`` without progress (``timeout``).
+
+    Args:
+        config: the fleet config.
+        job: the :class:`~fleetd.control.jobs.Job`.
+        duration: simulated time limit [s].
+        rate: control rate [Hz]; default ``config.rate_hz``.
+        start: start poses ``(n, 3)`` [m, m, rad] overriding the config's.
+        record: a record path (``.jsonl`` / ``.mcap``, the daemon's format, ``source: sim``;
+            every tick line adds ``phase``, ``job`` and ``targets``), or None.
+        sinks: more sinks given every tick line.
+        stall_stop_s: end the run after this long without progress [s].
+
+    Raises:
+        JobError: the job is refused (before anything runs).
+        ConfigError: no start poses, a bad argument.
+    """
+    from fleetd.control.jobs import DONE, JobRunner
+    from fleetd.runtime.record import Sinks, open_record
+
+    rate_hz = float(config.rate_hz if rate is None else rate)
+    for name, val in (("duration", duration), ("rate", rate_hz), ("stall_stop_s", stall_stop_s)):
+        if not (math.isfinite(val) and val > 0):
+            raise ConfigError(f"{name} must be a positive number, got {val!r}")
+    if rate is not None and rate_hz != config.rate_hz:
+        config = config.model_copy(update={"rate_hz": rate_hz})
+    geo = FleetGeometry(config)
+    poses0 = config.start_poses() if start is None else np.asarray(start, dtype=float)
+    if poses0.shape != (geo.n, 3) or not np.all(np.isfinite(poses0)):
+        raise ConfigError(f"start poses must be a finite ({geo.n}, 3) array, got {poses0.shape}")
+    runner = JobRunner(config)
+    plan = runner.start(job, poses0, 0.0)
+    ids = config.robot_ids()
+    obstacles = config.obstacle_shapes()
+    dt = 1.0 / rate_hz
+    half = config.safety.individual / 2.0
+    wheel_tol = WHEEL_TOLERANCE * (geo.wheel_max - geo.wheel_min)
+    plant = FleetPlant(poses0)
+    writer = Sinks(list(sinks))
+    if record is not None:
+        writer.sinks.insert(0, open_record(
+            record, config, source="sim", keep=False,
+            extra={"sim": {"job": job.as_dict(), "rate_hz": rate_hz, "duration": duration,
+                           "plan": plan.as_dict(ids)}},
+        ))
+    ts: list[float] = []
+    rec_poses: list[Array] = []
+    phases_of: list[str] = []
+    stages: list[str] = []
+    closest = closest_any = closest_pts = min_clear = math.inf
+    pair: tuple[str, str] | None = None
+    closest_t: float | None = None
+    closest_phase: str | None = None
+    asm_err: float | None = None
+    asm_head: float | None = None
+    ratio = 0.0
+    unsolved = 0
+    reason, detail = "timeout", f"the job was not DONE within {duration:g} s"
+    out = None
+    n_ticks = math.floor(duration * rate_hz + 1e-9) + 1
+    wall0 = time.perf_counter()
+    try:
+        for k in range(n_ticks):
+            t = k * dt
+            true = plant.poses
+            pts = geo.points(true)
+            obs: Array | None = None
+            if obstacles:
+                query = np.vstack([pts, geo.centroid(pts)[None, :], true[:, :2]])
+                cp, dist = closest_all(obstacles, query)
+                near = dist.min(axis=0)
+                worst = np.minimum(near[: geo.n], near[geo.n + 1:])
+                min_clear = min(min_clear, float(worst.min()))
+                obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1], config.safety.sensing_range)
+                if float(worst.min()) < half:
+                    i = int(np.argmin(worst))
+                    reason = "collision"
+                    detail = (f"t={t:.2f} s: robot {ids[i]} is {worst[i]:.3f} m from an obstacle "
+                              f"(limit safety.individual/2 = {half:.3f} m)")
+                    break
+            d_c, i, j = _pairwise_min(true[:, :2])
+            closest_any = min(closest_any, d_c)
+            if d_c < half:
+                reason = "collision"
+                detail = f"t={t:.2f} s: robots {ids[i]} and {ids[j]} are {d_c:.3f} m apart"
+                break
+            phase_before = runner.phase
+            out = runner.step(true, obs, t)
+            if phase_before == "ASSEMBLE" and out.phase != "ASSEMBLE":
+                m = runner.plan.assemble if runner.plan is not None else None
+                assert m is not None
+                spots = np.array([leg.spot for leg in m.legs])
+                asm_err = float(np.hypot(*(pts - spots[:, :2]).T).max())
+                herr = np.abs(kin.wrap_angle(true[:, 2] - spots[:, 2]))
+                asm_head = float(np.degrees(herr.max()))
+            if out.phase in ("DOCK", "RELEASE") and out.stage == "WAIT_CONFIRM":
+                runner.confirm()  # the simulated operator confirms at once
+            if out.phase in ("ASSEMBLE", "RETURN"):
+                if d_c < closest:
+                    closest, pair, closest_t, closest_phase = d_c, (ids[i], ids[j]), t, out.phase
+                closest_pts = min(closest_pts, _pairwise_min(pts)[0])
+            u = np.asarray(out.u, dtype=float)
+            wheels = np.asarray(out.wheels, dtype=float)
+            if not out.solved:
+                unsolved += 1
+            ts.append(t)
+            rec_poses.append(true.copy())
+            phases_of.append(out.phase)
+            stages.append(out.stage)
+            if writer:
+                res = out.result
+                line: dict[str, Any] = {
+                    "t": t, "tick": k, "stage": out.stage, "phase": out.phase, "poses": true,
+                    "u": u, "wheels": wheels,
+                    "formation_error": geo.formation_error(pts), "centroid": geo.centroid(pts),
+                    "heading": geo.heading(pts), "goal": None if res is None or res.goal is None
+                    else list(res.goal), "step_us": 0.0 if res is None else float(res.step_us),
+                    "late": False, "solved": bool(out.solved), "status": out.status,
+                    "job": runner.status(out), "targets": out.targets,
+                }
+                writer.tick(line, None, None, obs)
+            if not (np.all(np.isfinite(u)) and np.all(np.isfinite(wheels))):
+                reason, detail = "controller_fault", f"t={t:.2f} s: a non-finite command"
+                break
+            limit = np.where(wheels >= 0, geo.wheel_max[:, None], -geo.wheel_min[:, None])
+            ratio = max(ratio, float((np.abs(wheels) / np.maximum(limit, 1e-12)).max()))
+            over = (wheels > (geo.wheel_max + wheel_tol)[:, None]) | (
+                wheels < (geo.wheel_min - wheel_tol)[:, None]
+            )
+            if np.any(over):
+                i = int(np.argwhere(over)[0][0])
+                reason = "wheel_limit"
+                detail = f"t={t:.2f} s: robot {ids[i]}: a wheel speed beyond its limit"
+                break
+            if out.phase == DONE:
+                reason, detail = "done", f"DONE at t={t:.2f} s"
+                break
+            if out.stalled_s is not None and out.stalled_s >= stall_stop_s:
+                states = ", ".join(f"{r} {s}" for r, s in zip(ids, out.robot_states, strict=True))
+                detail = (f"t={t:.2f} s: no progress in {out.phase} for {out.stalled_s:.0f} s "
+                          f"(robots: {states})")
+                break
+            plant.command(u)
+            plant.advance(dt)
+    finally:
+        writer.close()
+    phases = runner.durations
+    if runner.phase is not None and runner.phase not in phases and ts:
+        phases[runner.phase] = ts[-1] - sum(phases.values())
+    final = plant.poses
+    if job.park == "start":
+        park_err = float(np.hypot(*(final[:, :2] - poses0[:, :2]).T).max())
+    else:
+        back = np.array([leg.spot[:2] for leg in plan.ret.legs])
+        park_err = float(np.hypot(*(geo.points(final) - back).T).max())
+    return JobSimResult(
+        reason=reason, detail=detail, phase=str(runner.phase), t_end=ts[-1] if ts else 0.0,
+        phases=phases,
+        assignment={r: int(j) for r, j in zip(ids, plan.assignment.slot_of, strict=True)},
+        travel=plan.travel, straight=plan.straight, straight_optimum=plan.straight_optimum,
+        closest=closest, closest_pair=pair, closest_t=closest_t, closest_phase=closest_phase,
+        closest_all=closest_any, closest_points=closest_pts, assemble_error=asm_err,
+        assemble_heading_error=asm_head, park_error=park_err, min_clearance=min_clear,
+        max_wheel_ratio=ratio, unsolved_ticks=unsolved, ticks=len(ts),
+        wall_s=time.perf_counter() - wall0, t=np.asarray(ts, dtype=float),
+        poses=np.asarray(rec_poses, dtype=float).reshape(-1, geo.n, 3),
+        phase_of_tick=phases_of, stages=stages,
+    )
+
+
+def add_job_arguments(p: argparse.ArgumentParser) -> None:
+    """``fleetd sim``'s transport-job options (``--job``, ``--park``)."""
+    p.add_argument(
+        "--job", nargs=6, type=float, default=None,
+        metavar=("PX", "PY", "PTH_DEG", "DX", "DY", "DTH_DEG"),
+        help="simulate a transport job instead of --goal: the robots come from their start "
+             "poses to the payload at the pickup (PX, PY [m], PTH_DEG [deg]), carry it to the "
+             "drop (DX, DY, DTH_DEG) and go back (docs/jobs.md)",
+    )
+    p.add_argument("--park", choices=("start", "stay"), default="start",
+                   help="with --job: after the release, back to the start poses (start, "
+                        "default) or back off the payload (stay)")
+
+
+def _print_job_summary(s: dict[str, Any]) -> None:
+    print(f"[job] {s['reason']}: {s['detail']}")
+    phases = ", ".join(f"{k} {v:.1f} s" for k, v in s["phases_s"].items() if v is not None)
+    print(f"  phases: {phases}")
+    print(f"  assignment {s['assignment']}; travel {s['travel_m']:.2f} m (optimised); "
+          f"straight-line {s['straight_m']:.2f} m, optimum {s['straight_optimum_m']:.2f} m "
+          f"(ratio {s['straight_ratio']})")
+    pair = " and ".join(s["closest_pair"]) if s["closest_pair"] else "n/a"
+    print(f"  closest approach (ASSEMBLE, RETURN): centres {s['closest_centres_m']} m "
+          f"({pair}, t={s['closest_t_s']} s, {s['closest_phase']}), offset points "
+          f"{s['closest_offset_points_m']} m")
+    print(f"  end of ASSEMBLE: slot error max {s['assemble_slot_error_max_m']} m, heading "
+          f"error max {s['assemble_heading_error_max_deg']} deg; at the end: parking error max "
+          f"{s['park_error_max_m']} m; min clearance {s['min_clearance_m']} m; "
+          f"{s['ticks']} ticks in {s['wall_s']} s wall")
+
+
+def run_job_cli(args: argparse.Namespace, config: FleetConfig) -> int:
+    """``fleetd sim CONFIG --job ...``: run one job, print the summary; returns the exit status.
+
+    Raises:
+        ConfigError, ControlError: bad input (the caller maps them to exit 2).
+    """
+    from fleetd.control.jobs import Job
+
+    px, py, pth, dx, dy, dth = args.job
+    job = Job((px, py, math.radians(pth)), (dx, dy, math.radians(dth)), park=args.park)
+    live: list[Any] = []
+    if getattr(args, "foxglove", None):
+        from fleetd.view.foxglove import FoxgloveSink, parse_hostport
+
+        live.append(FoxgloveSink(config, server=parse_hostport(args.foxglove), source="sim"))
+    result = simulate_job(
+        config, job,
+        duration=JOB_DURATION if args.duration is None else args.duration,
+        rate=args.rate, record=args.record, sinks=live,
+    )
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_job_summary(summary)
+    return result.exit_code
+
+
+# --------------------------------------------------------------------------------------------
 # Command line: fleetd sim
 # --------------------------------------------------------------------------------------------
 
@@ -962,9 +1335,10 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("config", metavar="CONFIG", help="fleet config (YAML)")
     p.add_argument(
-        "--goal", nargs=3, type=float, required=True, metavar=("X", "Y", "THETA_DEG"),
-        help="final goal: centroid x, y [m] and team heading [deg]",
+        "--goal", nargs=3, type=float, default=None, metavar=("X", "Y", "THETA_DEG"),
+        help="final goal: centroid x, y [m] and team heading [deg] (this or --job)",
     )
+    add_job_arguments(p)
     p.add_argument(
         "--waypoint", nargs=3, type=float, action="append", default=[],
         metavar=("X", "Y", "THETA_DEG"), help="intermediate waypoint before --goal (repeatable)",
@@ -974,8 +1348,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         metavar=("X", "Y", "THETA_DEG"),
         help="a further goal sent once the previous one is ARRIVED (repeatable; e.g. the way back)",
     )
-    p.add_argument("--duration", type=float, default=120.0, metavar="S",
-                   help="simulated time limit [s] (default 120)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated time limit [s] (default 120; 600 with --job)")
     p.add_argument("--rate", type=float, default=None, metavar="HZ",
                    help="control rate [Hz] (default: the config's rate_hz)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="noise seed (default 0)")
@@ -1056,9 +1430,13 @@ def run_cli(args: argparse.Namespace) -> int:
         config = load_config(args.config)
         if args.overrides:
             config = override_config(config, args.overrides)
+        if (args.goal is None) == (args.job is None):
+            raise ConfigError("give exactly one of --goal X Y THETA_DEG and --job PX PY ... ")
+        if args.job is not None:
+            return run_job_cli(args, config)
         goal = _pose_arg(args.goal)
         common: dict[str, Any] = {
-            "duration": args.duration,
+            "duration": 120.0 if args.duration is None else args.duration,
             "rate": args.rate,
             "seed": args.seed,
             "pose_noise": args.pose_noise,
