@@ -271,16 +271,19 @@ class _Site:
             if r >= MIN_ZONE:
                 keep.append(Circle(center=o.center, radius=r))
         polygons = [o for o in keep if not isinstance(o, Circle)]
-        why = ""
         for shapes in (keep, polygons):
             planner = TeamPlanner([*self.obstacles, *shapes], self.individual,
                                   self.route_margin, self.sides)
             try:
                 path = planner.path(start.tolist(), goal.tolist())
                 return np.asarray(path[1:], dtype=float)
-            except PlanningError as exc:
-                why = str(exc)
-        raise JobError(f"no route for robot {who} from {_xy(start)} to {_xy(goal)}: {why}")
+            except PlanningError:
+                continue
+        raise JobError(
+            f"no route for robot {who} from {_xy(start)} to {_xy(goal)} that keeps its offset "
+            f"point {grow:g} m (safety.individual + jobs.route_margin) from the obstacles and "
+            "the payload's footprint"
+        )
 
 
 def _check_place(site: _Site, name: str, pose: Pose) -> None:
@@ -489,6 +492,15 @@ def plan_job(config: FleetConfig, job: Job, poses: Any) -> JobPlan:
     _check_slots(site, "pickup", pick)
     _check_slots(site, "drop", drop)
 
+    carry_plan: Plan | None = None
+    carry: tuple[Pose, ...] = (job.drop,)
+    if site.planned:
+        try:
+            carry_plan = TeamPlanner.from_config(config).plan(job.pickup, [job.drop])
+        except PlanningError as exc:
+            raise JobError(f"no path for the payload from the pickup to the drop: {exc}") from None
+        carry = carry_plan.waypoints
+
     start_pts = site.points(starts)
     assignment = asg.assign(_costs(site, start_pts, pick), [f"robot {r}" for r in site.ids])
     straight = asg.straight_lengths(start_pts, pick)
@@ -519,14 +531,6 @@ def plan_job(config: FleetConfig, job: Job, poses: Any) -> JobPlan:
     assemble = _phase(site, parked, at_pick, True)
     ret = _phase(site, at_drop, parked, True) if job.park == "start" else _back_off(site, at_drop)
 
-    carry_plan: Plan | None = None
-    carry: tuple[Pose, ...] = (job.drop,)
-    if site.planned:
-        try:
-            carry_plan = TeamPlanner.from_config(config).plan(job.pickup, [job.drop])
-        except PlanningError as exc:
-            raise JobError(f"no path for the payload from the pickup to the drop: {exc}") from None
-        carry = carry_plan.waypoints
     assert at_pick.footprint is not None and at_drop.footprint is not None
     return JobPlan(
         job=job,

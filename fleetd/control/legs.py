@@ -345,9 +345,10 @@ class Legs:
         """Robot ``i``'s docking target: ``(mode, target, line, backwards)`` (module docstring).
 
         Along the run (``POSE``) until its centre is within :data:`END` of the target along
-        it; there it turns (``ALIGN``) if it is within :data:`LATERAL` of the run, else it goes
-        back :data:`BACK_OFF` along the run (``POSE`` backwards) and comes in again. A robot
-        pushed beyond twice those while turning runs again.
+        it; there it turns (``ALIGN``) if it is within :data:`LATERAL` of the run, else (or
+        when it is past the target) it goes back to :data:`BACK_OFF` before the target along
+        the run (``POSE`` backwards) and comes in again. A robot pushed beyond twice those
+        while turning runs again.
         """
         tol = self.position_tol
         u = np.array([math.cos(self._line[i]), math.sin(self._line[i])])
@@ -357,7 +358,7 @@ class Legs:
         if mode == TURN and (abs(y) > 2.0 * LATERAL * tol or x < -2.0 * END * tol):
             mode = RUN
         if mode == RUN and x > -END * tol:
-            mode = TURN if abs(y) <= LATERAL * tol else BACK
+            mode = TURN if x <= END * tol and abs(y) <= LATERAL * tol else BACK
         if mode == BACK and x < -BACK_OFF + END * tol:
             mode = RUN
         self.dock_mode[i] = mode
