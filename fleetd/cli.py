@@ -1,6 +1,6 @@
 """The ``fleetd`` command line: ``fleetd run | router | demo`` (and the subcommands of the table).
 
-Subcommands are registered from :data:`SUBCOMMANDS`: each entry names a function
+Subcommands are registered from :data:`fleetd.args.SUBCOMMANDS`: each entry names a function
 ``add_parser(sub)`` that adds its parser to the argparse subparsers ``sub`` and sets
 ``func=<handler(args) -> exit code>``. Adding a subcommand is one line in the table.
 
@@ -17,61 +17,18 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from fleetd.args import (
+    SUBCOMMANDS,
+    add_connect,
+    add_foxglove,
+    add_foxglove_operator,
+    add_zenoh_config,
+    parse_hostport,
+)
 from fleetd.errors import ConfigError, FleetError
 from fleetd.runtime.signals import ignore_signals, stop_on_signals
 
-SUBCOMMANDS: list[tuple[str, str]] = [
-    ("run", "fleetd.cli:add_run"),
-    ("router", "fleetd.cli:add_router"),
-    ("demo", "fleetd.runtime.demo:add_parser"),
-    ("sim", "fleetd.sim:add_parser"),
-    ("plot", "fleetd.plot:add_parser"),
-    ("view", "fleetd.view.page:add_parser"),
-]
-"""``(name, "module:add_parser")`` of every subcommand, in ``--help`` order."""
-
 log = logging.getLogger("fleetd")
-
-
-def add_foxglove(p: argparse.ArgumentParser) -> None:
-    """Add ``--foxglove [HOST:]PORT`` (the live Foxglove WebSocket server) to a parser.
-
-    Used by ``fleetd run``, ``fleetd sim`` and ``fleetd demo``.
-    """
-    p.add_argument(
-        "--foxglove",
-        metavar="[HOST:]PORT",
-        help="serve the live view to Foxglove / Lichtblick on ws://HOST:PORT (host 127.0.0.1 "
-        "unless given: the protocol has no authentication; docs/view.md)",
-    )
-
-
-def add_connect(p: argparse.ArgumentParser) -> None:
-    """Add a client's ``--connect ENDPOINT`` (repeatable; overrides ``zenoh.connect``).
-
-    Used by ``fleetd run``, ``fleetd view`` and ``fleet-driver`` (``fleetd router``'s
-    ``--connect`` is another router's, ``zenoh.router_connect``).
-    """
-    p.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        action="append",
-        help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable; "
-        "overrides zenoh.connect)",
-    )
-
-
-def add_zenoh_config(p: argparse.ArgumentParser) -> None:
-    """Add ``--zenoh-config FILE.json5`` (overrides ``zenoh.file``) to a parser.
-
-    Used by ``fleetd run``, ``fleetd router`` and ``fleet-driver``.
-    """
-    p.add_argument(
-        "--zenoh-config",
-        metavar="FILE.json5",
-        help="zenoh json5 config of this process (overrides zenoh.file; e.g. the secure "
-        "router's config or this process's client config)",
-    )
 
 
 # ---------------------------------------------------------------------------- fleetd run
@@ -90,6 +47,7 @@ def add_run(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "view's channels (an existing file is kept: a new name is chosen)",
     )
     add_foxglove(p)
+    add_foxglove_operator(p)
     add_connect(p)
     add_zenoh_config(p)
     p.add_argument(
@@ -110,8 +68,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     config = load_config(args.config)
     live = None
+    operator = bool(getattr(args, "foxglove_operator", False))
+    if operator and not args.foxglove:
+        raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
     if args.foxglove:
-        from fleetd.view.foxglove import parse_hostport, require_foxglove
+        from fleetd.view.foxglove import require_foxglove
 
         live = parse_hostport(args.foxglove)  # bad input: exit 2 before anything starts
         require_foxglove()  # not installed: a clear error before anything starts
@@ -125,12 +86,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         record, sinks = args.record, []
         if live is not None:
-            record, sinks = None, [_live_sink(config, session, live, args.record)]
+            record, sinks = None, [_live_sink(config, session, live, args.record, operator)]
             if args.record and not str(args.record).lower().endswith(".mcap"):
                 record = args.record
         daemon = Daemon(
             config, session, record=record, state_file=args.state_file, sinks=sinks
         )
+        log_actions = getattr(daemon.recorder, "log_actions", None)
+        if log_actions is not None:  # an MCAP record: the actions on /fleet/log
+            from fleetd.runtime import keys as K
+
+            log_actions(session, K.Keys(config.fleet))
         daemon.run(stop)
     finally:
         if stop.is_set():
@@ -139,28 +105,51 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _live_sink(config: Any, session: Any, server: tuple[str, int], record: str | None) -> Any:
+def _live_sink(
+    config: Any,
+    session: Any,
+    server: tuple[str, int],
+    record: str | None,
+    operator: bool = False,
+) -> Any:
     """The Foxglove server of ``fleetd run --foxglove`` (and the MCAP record, if ``.mcap``).
 
-    Its ``estop`` service puts on the fleet's estop key through the daemon's session, exactly
-    like ``zenoh put fleet/<fleet>/estop``.
+    Its services put on the fleet's keys through the daemon's session, exactly like ``zenoh
+    put``: ``estop`` always; with ``operator`` (``--foxglove-operator``) also goals from
+    ``/fleet/goal`` and ``cancel``, ``resume``, ``confirm``. Every put on those keys, from
+    anyone, goes to ``/fleet/log`` with who sent it.
     """
     import time
 
     from fleetd.runtime import keys as K
     from fleetd.runtime.record import free_path
-    from fleetd.view.foxglove import FoxgloveSink
+    from fleetd.view.actions import attachment
+    from fleetd.view.foxglove import FoxgloveOperator, FoxgloveSink
 
     keys = K.Keys(config.fleet)
 
+    def put(leaf: str, payload: bytes, att: bytes) -> str:
+        key = f"{keys.prefix}/{leaf}"
+        session.put(key, payload, attachment=att)
+        return key
+
     def estop() -> str:
-        session.put(keys.estop, K.encode({"t": time.time(), "source": "foxglove"}))
-        return keys.estop
+        payload = K.encode({"t": time.time(), "source": "foxglove"})
+        return put("estop", payload, attachment("foxglove"))
 
     mcap = None
     if record and str(record).lower().endswith(".mcap"):
         mcap = free_path(record)
-    return FoxgloveSink(config, mcap=mcap, server=server, estop=estop, source="daemon")
+    sink = FoxgloveSink(
+        config,
+        mcap=mcap,
+        server=server,
+        estop=estop,
+        operator=FoxgloveOperator(put) if operator else None,
+        source="daemon",
+    )
+    sink.log_actions(session, keys)
+    return sink
 
 
 # ---------------------------------------------------------------------------- fleetd router

@@ -19,9 +19,10 @@ Example (see ``config/square4.yaml``)::
 from __future__ import annotations
 
 import math
+import os
 import re
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -32,6 +33,7 @@ from pydantic import (
     Field,
     Tag,
     ValidationError,
+    ValidationInfo,
     field_validator,
     model_validator,
 )
@@ -39,6 +41,9 @@ from pydantic import (
 from fleetd.errors import ConfigError
 from fleetd.geometry import Circle, Obstacle, Polygon
 from fleetd.graph import is_degenerate, resolve_edges
+
+if TYPE_CHECKING:
+    from fleetd.gridmap import GridMap
 
 ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
 """Robot ids and fleet names appear in Zenoh keys: letters, digits, ``_`` and ``-`` only."""
@@ -132,20 +137,37 @@ class CanConfig(_Model):
     state_timeout_ms: Positive = 500.0
     """Each CiA 402 state transition (and the fault reset) must complete within this [ms]."""
     eds: str | None = None
-    """EDS/DCF file of the drives; None = the built-in CiA 402 dictionary
-    (``drivers/devices/cia402_od.py``)."""
+    """EDS/DCF file of the drives (path, relative to the working directory): it decides which
+    objects the backend writes, within its limits; None = ask each drive (read sub-index 0,
+    probe each object before writing it)."""
+    eds_left: str | None = None
+    """EDS/DCF of the left drive where the two sides differ (overrides ``eds`` for it)."""
+    eds_right: str | None = None
+    """EDS/DCF of the right drive where the two sides differ (overrides ``eds`` for it)."""
+    watchdog: Literal["auto", "heartbeat", "guarding", "none"] = "auto"
+    """The drives' watchdog of this host: ``heartbeat`` (consumer heartbeat 0x1016 of the host's
+    heartbeat), ``guarding`` (node guarding 0x100C / 0x100D: the host's guarding remote frames,
+    0x1017 = 0), ``auto`` (heartbeat where the drive has 0x1016, else guarding, else refuse to
+    start), ``none`` (no drive watchdog: a standing ``state.warnings`` entry)."""
+    feedback_timeout_ms: Positive = 200.0
+    """A drive whose feedback (TPDO1 statusword + velocity, TPDO2 position) is older than this
+    is faulted [ms]; more than twice the feedback period."""
     host_node_id: Annotated[int, Field(ge=1, le=127)] = 127
     """CANopen node id of this host: its heartbeat goes out on COB-ID ``0x700 + host_node_id``
     and each drive's consumer heartbeat 0x1016 watches it [-]."""
     host_heartbeat_ms: Annotated[int, Field(gt=0, le=65535)] = 100
-    """Period of the host's heartbeat (NMT state OPERATIONAL) [ms]; at most half of
-    ``host_timeout_ms``, so that one lost frame does not stop the drives."""
+    """Period of the host's heartbeat (NMT state OPERATIONAL) and of its node-guarding remote
+    frames (0x100C guard time) [ms]; at most half of ``host_timeout_ms``, so that one lost
+    frame does not stop the drives."""
     host_timeout_ms: Annotated[int, Field(gt=0, le=65535)] = 300
-    """Consumer heartbeat time written to each drive's 0x1016:01: a drive that hears no host
-    heartbeat for this long quick-stops by itself (0x6007 = 3) [ms]."""
+    """Consumer heartbeat time written to each drive's 0x1016:01, or node guarding's life time
+    (0x100C x 0x100D): a drive that hears nothing from the host for this long stops by itself
+    (0x6007 = 3) [ms]."""
     require_drive_watchdog: bool = True
-    """A drive that refuses 0x1016 / 0x6007 (or reads back another value) fails the start-up;
-    false = start anyway with a loud warning and a standing ``state.warnings`` entry."""
+    """A drive whose watchdog cannot be armed (no 0x1016 nor 0x100C / 0x100D for ``auto``, a
+    refusal, another value read back) fails the start-up; false = start anyway with a loud
+    warning and a standing ``state.warnings`` entry (``watchdog: none`` starts without one
+    either way)."""
 
 
 class SerialConfig(_Model):
@@ -270,6 +292,22 @@ class FakeConfig(_Model):
     lidar: bool = True
     """Simulate the ideal lidar against the configured obstacles; false = publish no obstacle
     points, like a backend without a sensor (CAN, serial): a stand-in for hardware in tests."""
+    lidar_fail_after_m: NonNegative | None = None
+    """Fault injection: the lidar goes silent (no new scan, the last one keeps its stamp) once
+    the robot has truly travelled this far [m]; None = never."""
+    lidar_fail_after_s: NonNegative | None = None
+    """Fault injection: the lidar goes silent this long after the backend's first step [s];
+    None = never."""
+
+
+class RobotSensing(_Model):
+    """A robot's own sensing requirement (``robots[i].sensing``)."""
+
+    required: bool = False
+    """The robot must sense: with a backend that has no sensor of its own (CAN, serial,
+    ``fake.lidar: false``) the driver watches ``robot/<id>/obstacles`` of a separate sensor
+    process and reports ``sensor_stale`` when its points are older than ``sensing.max_age_ms``
+    or never came. A ROS 2 ``scan_topic`` or the fake lidar make a robot sensing without it."""
 
 
 class RobotEntry(_Model):
@@ -288,6 +326,8 @@ class RobotEntry(_Model):
     localization: LocalizationConfig | None = None
     ros2: Ros2Config | None = None
     """This robot's ROS 2 settings; fields given here override the fleet's ``ros2:``."""
+    sensing: RobotSensing | None = None
+    """This robot's sensing requirement (``required``)."""
 
 
 class FormationConfig(_Model):
@@ -358,7 +398,21 @@ class SiteConfig(_Model):
     footprint_points: Annotated[int, Field(ge=1, le=64)] = 8
     """Points on that circle (plus its centre) per robot [-]."""
     max_age_ms: Positive = 500.0
-    """Another team's robot whose last pose is older than this is forgotten [ms]."""
+    """Another team's robot whose last pose is older than this is reported ``stale`` in the
+    status (it stays an obstacle, growing, see ``forget_s``) [ms]."""
+    forget_s: Positive | None = None
+    """Another team's robot whose last pose is older than this is forgotten; None = never (a
+    crashed neighbour is still physically there) [s]."""
+    top_speed: Positive | None = None
+    """How fast the other teams' robots can move [m/s]: their footprint grows by this times the
+    age of their last pose (capped, ``max_growth``); None = this team's own top speed (its
+    largest wheel speed times its wheel radius)."""
+    top_speeds: dict[Annotated[str, Field(pattern=ID_PATTERN)], Positive] = {}
+    """Per team name: its top speed [m/s], over ``top_speed``."""
+    max_growth: NonNegative = 1.0
+    """Cap of that growth [m]: a robot whose driver or link died is stopped by its own deadman
+    within a fraction of a second, well within a metre (only real hardware can confirm how far
+    one coasts)."""
 
 
 class Stages(_Model):
@@ -407,6 +461,10 @@ class PlanningConfig(_Model):
     """Sides of the polygon circumscribing each inflated circle (and round corner) [-]."""
     point_radius: Positive = 0.1
     """At a replan after a stall, each sensed obstacle point is a circle of this radius [m]."""
+    worker: Literal["process", "thread"] = "process"
+    """Where the daemon plans, off its control thread: ``process``, a planner process forked
+    from the daemon (a plan never holds the interpreter lock the loop needs; a thread where
+    ``os.fork`` is missing), or ``thread``, a thread of the daemon."""
 
 
 class JobsConfig(_Model):
@@ -480,6 +538,21 @@ ObstacleEntry = Annotated[
         ),
     ),
 ]
+
+
+class MapSource(_Model):
+    """The site's map: a nav2 ``map_server`` YAML and its image (``docs/maps.md``, issue 21).
+
+    ``map: site.yaml`` is short for ``map: {file: site.yaml}``.
+    """
+
+    file: Annotated[str, Field(min_length=1)]
+    """The map's YAML (nav2's ``map_server`` format); a relative path is relative to the fleet
+    config's folder (to the working directory for a config given as data); ``~/`` is the
+    home directory."""
+    unknown: Literal["obstacle", "free"] = "obstacle"
+    """What an unknown cell (-1: gray in a trinary map, a transparent pixel) is: ``obstacle``
+    (never planned through, sensed like a wall) or ``free``."""
 
 
 class Workspace(_Model):
@@ -629,6 +702,34 @@ class FleetConfig(_Model):
     planning: PlanningConfig = PlanningConfig()
     jobs: JobsConfig = JobsConfig()
     """Transport jobs (``docs/jobs.md``)."""
+    map: MapSource | None = None
+    """The site's occupancy grid (nav2 ``map_server`` YAML): its blocked cells are known
+    obstacles, sensed every tick and planned around, beside ``obstacles`` (``docs/maps.md``)."""
+
+    @field_validator("map", mode="before")
+    @classmethod
+    def _map_source(cls, v: Any, info: ValidationInfo) -> Any:
+        """``map: FILE`` is ``{file: FILE}``; a relative file is made absolute here."""
+        if isinstance(v, str):
+            v = {"file": v}
+        if isinstance(v, dict) and isinstance(v.get("file"), str) and v["file"]:
+            ctx = info.context if isinstance(info.context, dict) else {}
+            base = Path(ctx.get("config_dir") or ".")
+            f = Path(os.path.expanduser(v["file"]))
+            v = {**v, "file": str(f if f.is_absolute() else (base / f).absolute())}
+        return v
+
+    def grid_map(self) -> GridMap | None:
+        """The map (:class:`fleetd.gridmap.GridMap`, read once per process), None without one.
+
+        Raises:
+            ConfigError: the map's YAML or image is invalid (names the file and the field).
+        """
+        if self.map is None:
+            return None
+        from fleetd.gridmap import load
+
+        return load(self.map.file, self.map.unknown)
 
     @model_validator(mode="after")
     def _consistent(self) -> FleetConfig:
@@ -798,16 +899,25 @@ def _error_entry(e: Any) -> tuple[str, str]:
     return path, msg
 
 
-def parse_config(data: Any, source: str = "<config>") -> FleetConfig:
+def parse_config(
+    data: Any, source: str = "<config>", config_dir: str | Path | None = None
+) -> FleetConfig:
     """Validate a config given as a mapping.
+
+    Args:
+        data: the config.
+        source: named in errors.
+        config_dir: the folder relative paths are relative to (``map.file``); None = the
+            working directory.
 
     Raises:
         ConfigError: with every ``(field path, reason)`` pair found.
     """
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the config must be a mapping, got {type(data).__name__}")
+    context = {"config_dir": str(config_dir)} if config_dir is not None else None
     try:
-        return FleetConfig.model_validate(data)
+        return FleetConfig.model_validate(data, context=context)
     except ValidationError as exc:
         errors = [_error_entry(e) for e in exc.errors()]
         lines = "\n".join(f"  {path}: {msg}" for path, msg in errors)
@@ -823,9 +933,13 @@ def load_config(path: str | Path) -> FleetConfig:
     Returns:
         The validated, frozen config.
 
+    A ``map`` is checked too (its YAML's fields and its image's header, not decoded: that is
+    :meth:`FleetConfig.grid_map`'s, once per process).
+
     Raises:
         ConfigError: the file cannot be read or parsed, or a field is invalid; the message names
-            each field path and the reason.
+            each field path and the reason (for the map: ``map.file``, the map's YAML and its
+            field).
     """
     p = Path(path)
     try:
@@ -836,4 +950,13 @@ def load_config(path: str | Path) -> FleetConfig:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{p}: not valid YAML: {exc}") from None
-    return parse_config(data, str(p))
+    config = parse_config(data, str(p), p.parent)
+    if config.map is not None:  # the map's YAML and image header, now (issue 21)
+        from fleetd.gridmap import check
+
+        try:
+            check(config.map.file)
+        except ConfigError as exc:
+            raise ConfigError(f"{p}: invalid config\n  map.file: {exc}",
+                              [("map.file", str(exc))]) from None
+    return config

@@ -10,17 +10,24 @@ Checks (defaults from ``config.watchdog``):
   missing fields, wrong types) is dropped (``invalid``);
 * a message stamped more than ``future_tolerance_ms`` (100 ms) ahead of the daemon's clock is
   dropped (``future``; only with ``timing.clocks_synced``);
-* a message stamped before the last accepted one of the same key is dropped (``backwards``);
-* a pose farther than ``max_pose_jump`` (0.5 m) from the last accepted pose is dropped (``jump``);
+* a message stamped before the last accepted one of the same key is dropped (``backwards``),
+  unless the robot's pose is older than ``pose_timeout_ms`` or its token went away (its driver
+  may have restarted with another clock): the time order starts again after such a gap;
+* a pose farther than ``max_pose_jump`` (0.5 m) from the last accepted pose is dropped (``jump``),
+  **always**: the reference is never reset because earlier samples were refused, the robot went
+  stale or was unhealthy; jumps that persist latch a HOLD until a ``resume``
+  (:class:`~fleetd.safety.jumps.PoseJumps`);
 * a message for a robot id that is not in the fleet is dropped and counted (``unknown_robot``).
 
 A robot is *unhealthy* when its liveliness token ``alive/<id>`` is absent, its driver's latest
-``state`` reports a latched backend fault or e-stop (the robot cannot follow its commands), it has
-no pose yet, its pose is older than ``pose_timeout_ms`` (200 ms) or ``bad_samples_stale`` (10)
-samples of one key in a row were dropped. An unhealthy robot's next valid sample is taken as a
-new reference (no jump or time-order check against the old one), so a restarted or relocalized
-robot can come back; it must then stay healthy for ``recover_s`` (1 s) before the fleet moves
-again.
+``state`` reports a latched backend fault or e-stop (the robot cannot follow its commands), its
+pose jump is latched, its sensor is silent (:func:`~fleetd.safety.sensors.sensor_problem`), it
+stays in deadman while the daemon commands it (:class:`~fleetd.safety.deadman.DeadmanWatch`), it
+has no pose yet, its pose is older than ``pose_timeout_ms`` (200 ms) or ``bad_samples_stale``
+(10) samples of one key in a row were dropped. A robot that comes back (a restarted or
+reconnected driver) within ``max_pose_jump`` of its last accepted pose is accepted at once; it
+must then stay healthy for ``recover_s`` (1 s) before the fleet moves again. One that comes back
+elsewhere needs a ``resume``.
 
 The pose age is the time since receipt plus the pose's age at receipt: ``receipt wall time - t``
 with synchronized clocks (``timing.clocks_synced``), else ``timing.pose_latency_ms``.
@@ -42,6 +49,9 @@ from fleetd.config import FleetConfig
 from fleetd.errors import MessageError
 from fleetd.geometry import nearest_per_sector
 from fleetd.runtime import keys as K
+from fleetd.safety.deadman import DeadmanWatch
+from fleetd.safety.jumps import PoseJumps
+from fleetd.safety.sensors import sensor_problem
 
 LEAVES: dict[str, type[BaseModel]] = {
     "pose": K.PoseMsg,
@@ -57,7 +67,7 @@ MAX_UNKNOWN_IDS = 32
 """Distinct unknown robot ids counted by name; the rest only in the total."""
 
 
-@dataclass
+@dataclass(slots=True)
 class _Latest:
     msg: Any
     rx_mono: float
@@ -94,7 +104,6 @@ class RobotSlot:
     accepted: dict[str, int] = field(default_factory=dict)
     healthy_since: float | None = None
     last_problem: str | None = None
-    _reset_reference: bool = True
 
     def age(self, leaf: str, now: float) -> float | None:
         """Age of the latest accepted ``leaf`` sample at monotonic time ``now`` [s]."""
@@ -122,6 +131,8 @@ class Snapshot:
             than ``recover_s``.
         obstacles_old: obstacle points left out because their message was older than
             ``sensing.max_age_ms``.
+        pose_problems: robot id -> why it lacks a fresh pose (none yet, too old, or a latched
+            jump): a goal is planned from measured poses only.
 
     """
 
@@ -135,6 +146,7 @@ class Snapshot:
     problems: dict[str, str]
     recovering: dict[str, float]
     obstacles_old: int = 0
+    pose_problems: dict[str, str] = field(default_factory=dict)
 
     @property
     def healthy(self) -> bool:
@@ -162,9 +174,13 @@ class FleetInputs:
         self.wd = config.watchdog
         self.clock = clock
         self.wall = wall
+        self._synced = config.timing.clocks_synced
+        self._future_s = self.wd.future_tolerance_ms / 1e3  # [s]
+        self._latency_s = config.timing.pose_latency_ms / 1e3  # a pose's age at receipt [s]
         self.lock = threading.Lock()
         self.fresh = threading.Condition(self.lock)
-        """Notified whenever a pose is accepted (see :meth:`wait_fresh`)."""
+        """Notified when the pose :meth:`wait_fresh` waits for is accepted."""
+        self._waiting_since: float | None = None
         self.slots = {r.id: RobotSlot(id=r.id, index=i) for i, r in enumerate(config.robots)}
         self.order = config.robot_ids()
         self.unknown_total = 0
@@ -179,6 +195,12 @@ class FleetInputs:
         self._offsets = {r.id: config.robot_params(i).offset for i, r in enumerate(config.robots)}
         self.thinned = 0
         """Obstacle points dropped at receipt by :meth:`_thin`, in all."""
+        self.jumps = PoseJumps(
+            self.order, self.wd.max_pose_jump, self.wd.pose_timeout_ms / 1e3, self._resume
+        )
+        """The pose references and latched jumps (guarded by ``lock``)."""
+        self.deadman = DeadmanWatch(self.order, config.driver.cmd_timeout_ms / 1e3)
+        """Each robot's deadman while commanded (guarded by ``lock``)."""
 
     # ---------------------------------------------------------------- callbacks (any thread)
     def on_sample(self, leaf: str, robot_id: str, payload: bytes) -> str | None:
@@ -205,8 +227,12 @@ class FleetInputs:
         msg: Any = None
         points: np.ndarray | None = None
         try:
-            if leaf == "obstacles":  # dense scans: one array check, then thinned
-                msg, pts = K.parse_obstacles(payload)
+            if leaf == "pose":  # the messages of every tick: their values, checked once
+                msg = K.parse_pose(payload)
+            elif leaf == "wheels":
+                msg = K.parse_wheels(payload)
+            elif leaf == "obstacles":  # dense scans: one array check, then thinned
+                msg, pts = K.parse_scan(payload)
                 points = self._thin(robot_id, pts)
             else:
                 msg = K.parse(model, payload)
@@ -220,12 +246,19 @@ class FleetInputs:
             if reason is not None:
                 return self._drop(slot, leaf, reason)
             age = self._age_at_rx(float(msg.t), rx_wall)
+            if points is not None:
+                points.setflags(write=False)  # shared with the snapshots that take it
             slot.latest[leaf] = _Latest(msg=msg, rx_mono=rx_mono, age_at_rx=age, points=points)
             slot.bad_in_row[leaf] = 0
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
             if leaf == "pose":
-                slot._reset_reference = False
-                self.fresh.notify_all()
+                self.jumps.accept(robot_id, msg.x, msg.y)
+                since = self._waiting_since
+                if since is not None and self._all_fresh(since):
+                    self.fresh.notify_all()  # the loop waits for this one: wake it, once
+            elif leaf == "state":
+                excused = msg.estopped or msg.fault is not None or msg.hardware_estop is not None
+                self.deadman.state(robot_id, msg.deadman, excused, rx_mono)
             return None
 
     def wait_fresh(self, since: float, deadline: float) -> bool:
@@ -243,19 +276,26 @@ class FleetInputs:
             True when every live robot had a fresh pose, False on the deadline.
         """
         with self.fresh:
-            while True:
-                stale = [
-                    s
-                    for s in self.slots.values()
-                    if s.alive is not False
-                    and ("pose" not in s.latest or s.latest["pose"].rx_mono < since)
-                ]
-                if not stale:
-                    return True
-                left = deadline - self.clock()
-                if left <= 0.0:
+            self._waiting_since = since
+            try:
+                while True:
+                    if self._all_fresh(since):
+                        return True
+                    left = deadline - self.clock()
+                    if left <= 0.0:
+                        return False
+                    self.fresh.wait(left)
+            finally:
+                self._waiting_since = None
+
+    def _all_fresh(self, since: float) -> bool:
+        """Whether every live robot has a pose received at or after ``since`` (under the lock)."""
+        for s in self.slots.values():
+            if s.alive is not False:
+                p = s.latest.get("pose")
+                if p is None or p.rx_mono < since:
                     return False
-                self.fresh.wait(left)
+        return True
 
     def on_alive(self, robot_id: str, alive: bool) -> None:
         """Note that the token ``alive/<id>`` appeared (True) or disappeared (False)."""
@@ -265,7 +305,23 @@ class FleetInputs:
                 return
             slot.alive = alive
             if not alive:
-                slot._reset_reference = True
+                self.deadman.forget(robot_id)
+                if self._waiting_since is not None:
+                    self.fresh.notify_all()  # a robot gone is not waited for
+
+    def commanded(self, now: float | None = None) -> None:
+        """The daemon published a command to every robot (at monotonic time ``now`` [s])."""
+        now = self.clock() if now is None else now
+        with self.lock:
+            self.deadman.commanded(now)
+
+    def resume(self) -> list[str]:
+        """An operator's resume: release the latched pose jumps; return the robots released.
+
+        Each released robot's next valid pose becomes its new reference.
+        """
+        with self.lock:
+            return self.jumps.resume()
 
     def _thin(self, robot_id: str, points: np.ndarray) -> np.ndarray:
         """Thin a dense scan at receipt: the nearest point per fine sector around the robot.
@@ -294,41 +350,46 @@ class FleetInputs:
 
     # ---------------------------------------------------------------- checks
     def _age_at_rx(self, t: float, rx_wall: float) -> float:
-        if self.config.timing.clocks_synced:
+        if self._synced:
             return max(0.0, rx_wall - t)
-        return self.config.timing.pose_latency_ms / 1e3
+        return self._latency_s
 
     def _drop(self, slot: RobotSlot, leaf: str, reason: str) -> str:
         slot.dropped[reason] = slot.dropped.get(reason, 0) + 1
         slot.bad_in_row[leaf] = slot.bad_in_row.get(leaf, 0) + 1
-        if slot.bad_in_row[leaf] >= self.wd.bad_samples_stale:
-            slot._reset_reference = True
         return reason
 
     def _check(
         self, slot: RobotSlot, leaf: str, msg: Any, rx_mono: float, rx_wall: float
     ) -> str | None:
         t = float(msg.t)
-        if self.config.timing.clocks_synced and t > rx_wall + self.wd.future_tolerance_ms / 1e3:
+        if self._synced and t > rx_wall + self._future_s:
             return "future"
-        if self._reference_valid(slot, rx_mono):
-            prev = slot.latest.get(leaf)
-            if prev is not None and t < float(prev.msg.t):
-                return "backwards"
-            if leaf == "pose" and prev is not None:
-                jump = math.hypot(msg.x - prev.msg.x, msg.y - prev.msg.y)
-                if jump > self.wd.max_pose_jump:
-                    return "jump"
+        prev = slot.latest.get(leaf)
+        if prev is not None and t < float(prev.msg.t) and self._time_order_holds(slot, rx_mono):
+            return "backwards"
+        if leaf == "pose" and not self.jumps.judge(slot.id, msg.x, msg.y, rx_mono):
+            return "jump"  # against the last accepted pose, always (PoseJumps)
         return None
 
-    def _reference_valid(self, slot: RobotSlot, now: float) -> bool:
-        """Whether new samples are checked against the last accepted ones."""
-        if slot._reset_reference or slot.alive is False:
+    def _time_order_holds(self, slot: RobotSlot, now: float) -> bool:
+        """Whether stamps must follow the last accepted ones (not after a gap or a lost token).
+
+        Only the time order starts again after a gap (a restarted driver's clock may differ);
+        the position is always checked against the last accepted pose.
+        """
+        if slot.alive is False:
             return False
         age = slot.age("pose", now)
         return age is not None and age <= self.wd.pose_timeout_ms / 1e3
 
-    def _problem(self, slot: RobotSlot, now: float) -> str | None:
+    def _problem(
+        self, slot: RobotSlot, now: float, pose: tuple[str | None, str | None] | None = None
+    ) -> str | None:
+        """Why robot ``slot`` is unhealthy at ``now``, or None.
+
+        ``pose``: its latched jump's and its pose age's problems, when the caller has them.
+        """
         if slot.alive is None:
             return f"robot {slot.id}: no liveliness token (driver not seen)"
         if slot.alive is False:
@@ -344,9 +405,108 @@ class FleetInputs:
             )
         if state is not None and state.msg.estopped:
             return f"robot {slot.id}: its driver is e-stopped (put on {self._resume} to release)"
+        jump = self.jumps.problem(slot.id) if pose is None else pose[0]
+        if jump is not None:
+            return jump
+        if state is not None:
+            sensor = sensor_problem(
+                slot.id,
+                sensing=state.msg.sensing,
+                stale=state.msg.sensor_stale,
+                sensor=state.msg.sensor,
+                sensor_age_ms=state.msg.sensor_age_ms,
+                points_age_s=slot.age("obstacles", now),
+                max_age_s=self.max_points_age,
+            )
+            if sensor is not None:
+                return sensor
+        deadman = self.deadman.problem(slot.id, now)
+        if deadman is not None:
+            return deadman
         for leaf, n in slot.bad_in_row.items():
             if n >= self.wd.bad_samples_stale:
                 return f"robot {slot.id}: {n} bad {leaf} samples in a row"
+        return self._pose_age_problem(slot, now) if pose is None else pose[1]
+
+    # ---------------------------------------------------------------- the loop's side
+    def snapshot(self, now: float | None = None) -> Snapshot:
+        """Take the inputs for one tick at monotonic time ``now``; updates each robot's health."""
+        now = self.clock() if now is None else now
+        n = len(self.order)
+        nan = math.nan
+        # rows as lists, one array each at the end (NaN where missing): a numpy row store per
+        # robot and key costs more than the tick's other bookkeeping
+        poses_l: list[tuple[float, float, float]] = [(nan, nan, nan)] * n
+        pose_t_l: list[float] = [nan] * n
+        pose_age_l: list[float] = [nan] * n
+        wheels_l: list[tuple[float, float]] = [(nan, nan)] * n
+        seqs: list[int | None] = [None] * n
+        pts: list[np.ndarray] = []
+        old_points = 0
+        problems: dict[str, str] = {}
+        recovering: dict[str, float] = {}
+        pose_problems: dict[str, str] = {}
+        with self.lock:
+            self.jumps.update(now)
+            for i, rid in enumerate(self.order):
+                slot = self.slots[rid]
+                p = slot.latest.get("pose")
+                if p is not None:
+                    m = p.msg
+                    poses_l[i] = (float(m.x), float(m.y), float(m.theta))
+                    pose_t_l[i] = float(m.t)
+                    seqs[i] = int(m.seq)
+                    pose_age_l[i] = max(0.0, now - p.rx_mono + p.age_at_rx)  # slot.age("pose")
+                w = slot.latest.get("wheels")
+                if w is not None:
+                    wheels_l[i] = (float(w.msg.left), float(w.msg.right))
+                o = slot.latest.get("obstacles")
+                if o is not None and o.points is not None and len(o.points):
+                    o_age = slot.age("obstacles", now)
+                    if o_age is not None and o_age > self.max_points_age:
+                        old_points += len(o.points)
+                    else:
+                        pts.append(o.points)
+                jump = self.jumps.problem(rid)
+                age_problem = self._pose_age_problem(slot, now)
+                stale_pose = jump if jump is not None else age_problem  # as _pose_problem
+                if stale_pose is not None:
+                    pose_problems[rid] = stale_pose
+                problem = self._problem(slot, now, (jump, age_problem))
+                if problem is not None:
+                    problems[rid] = problem
+                    slot.last_problem = problem
+                    slot.healthy_since = None
+                    continue
+                if slot.healthy_since is None:
+                    slot.healthy_since = now
+                healthy_for = now - slot.healthy_since
+                if healthy_for < self.config.watchdog.recover_s:
+                    recovering[rid] = healthy_for
+        obstacles = np.concatenate(pts, axis=0) if pts else np.zeros((0, 2))
+        if len(pts) == 1:
+            obstacles = pts[0]  # read-only since its receipt: shared, not copied
+        return Snapshot(
+            now=now,
+            poses=np.array(poses_l, dtype=float).reshape(n, 3),
+            pose_t=np.array(pose_t_l, dtype=float),
+            pose_seq=seqs,
+            pose_age=np.array(pose_age_l, dtype=float),
+            wheels=np.array(wheels_l, dtype=float).reshape(n, 2),
+            obstacles=obstacles,
+            problems=problems,
+            recovering=recovering,
+            obstacles_old=old_points,
+            pose_problems=pose_problems,
+        )
+
+    def _pose_problem(self, slot: RobotSlot, now: float) -> str | None:
+        """Why robot ``slot`` lacks a fresh, accepted pose now, or None."""
+        jump = self.jumps.problem(slot.id)
+        return jump if jump is not None else self._pose_age_problem(slot, now)
+
+    def _pose_age_problem(self, slot: RobotSlot, now: float) -> str | None:
+        """Why robot ``slot``'s latest accepted pose is missing or too old, or None."""
         age = slot.age("pose", now)
         if age is None:
             return f"robot {slot.id}: no pose received yet"
@@ -357,70 +517,15 @@ class FleetInputs:
             )
         return None
 
-    # ---------------------------------------------------------------- the loop's side
-    def snapshot(self, now: float | None = None) -> Snapshot:
-        """Take the inputs for one tick at monotonic time ``now``; updates each robot's health."""
-        now = self.clock() if now is None else now
-        n = len(self.order)
-        poses = np.full((n, 3), np.nan)
-        pose_t = np.full(n, np.nan)
-        pose_age = np.full(n, np.nan)
-        wheels = np.full((n, 2), np.nan)
-        seqs: list[int | None] = [None] * n
-        pts: list[np.ndarray] = []
-        old_points = 0
-        problems: dict[str, str] = {}
-        recovering: dict[str, float] = {}
-        with self.lock:
-            for i, rid in enumerate(self.order):
-                slot = self.slots[rid]
-                p = slot.latest.get("pose")
-                if p is not None:
-                    poses[i] = (p.msg.x, p.msg.y, p.msg.theta)
-                    pose_t[i] = p.msg.t
-                    seqs[i] = int(p.msg.seq)
-                    pose_age[i] = slot.age("pose", now)
-                w = slot.latest.get("wheels")
-                if w is not None:
-                    wheels[i] = (w.msg.left, w.msg.right)
-                o = slot.latest.get("obstacles")
-                if o is not None and o.points is not None and len(o.points):
-                    o_age = slot.age("obstacles", now)
-                    if o_age is not None and o_age > self.max_points_age:
-                        old_points += len(o.points)
-                    else:
-                        pts.append(o.points)
-                problem = self._problem(slot, now)
-                if problem is not None:
-                    problems[rid] = problem
-                    slot.last_problem = problem
-                    slot.healthy_since = None
-                    slot._reset_reference = True
-                    continue
-                if slot.healthy_since is None:
-                    slot.healthy_since = now
-                healthy_for = now - slot.healthy_since
-                if healthy_for < self.config.watchdog.recover_s:
-                    recovering[rid] = healthy_for
-        obstacles = np.concatenate(pts, axis=0) if pts else np.zeros((0, 2))
-        return Snapshot(
-            now=now,
-            poses=poses,
-            pose_t=pose_t,
-            pose_seq=seqs,
-            pose_age=pose_age,
-            wheels=wheels,
-            obstacles=obstacles,
-            problems=problems,
-            recovering=recovering,
-            obstacles_old=old_points,
-        )
-
     def robots_status(self, now: float | None = None) -> dict[str, dict[str, Any]]:
         """Return the status of each robot.
 
         Per robot: ``alive``, ``pose_age_ms``, ``healthy``, ``problem``, ``pose``
-        ``[x [m], y [m], theta_deg [deg]]``, ``dropped`` per reason, ``accepted`` per key.
+        ``[x [m], y [m], theta_deg [deg]]``, ``dropped`` per reason, ``accepted`` per key,
+        ``pose_jump`` (the latched jump's reason, or null), ``deadman`` (its driver's flag, null
+        before its first state), ``sensor`` (null before its first state, else ``sensing``,
+        ``stale``, ``name``, ``age_ms`` as its driver says, and ``points_age_ms`` [ms], the age
+        of its latest obstacle points).
         """
         now = self.clock() if now is None else now
         out: dict[str, dict[str, Any]] = {}
@@ -429,6 +534,8 @@ class FleetInputs:
                 slot = self.slots[rid]
                 age = slot.age("pose", now)
                 p = slot.latest.get("pose")
+                state = slot.latest.get("state")
+                o_age = slot.age("obstacles", now)
                 problem = self._problem(slot, now)
                 out[rid] = {
                     "alive": bool(slot.alive),
@@ -438,6 +545,15 @@ class FleetInputs:
                     "pose": None if p is None else [p.msg.x, p.msg.y, math.degrees(p.msg.theta)],
                     "dropped": dict(slot.dropped),
                     "accepted": dict(slot.accepted),
+                    "pose_jump": self.jumps.problem(rid),
+                    "deadman": None if state is None else bool(state.msg.deadman),
+                    "sensor": None if state is None else {
+                        "sensing": state.msg.sensing,
+                        "stale": state.msg.sensor_stale,
+                        "name": state.msg.sensor,
+                        "age_ms": state.msg.sensor_age_ms,
+                        "points_age_ms": None if o_age is None else round(o_age * 1e3, 1),
+                    },
                 }
         return out
 

@@ -3,8 +3,9 @@
 It starts ``fleetd router`` (on a free port unless ``--port`` is given), ``fleetd run`` and one
 ``fleet-driver --backend fake`` per robot as subprocesses of the venv's interpreter, with a copy
 of the config pointing every process at that router (``<out>/fleet.yaml``). Once the daemon's
-status comes in it puts the goal on ``fleet/<fleet>/goal``, shows the progress on one live line
-(stage, distance to the goal, formation error; plain lines when stdout is not a terminal), waits
+status says IDLE (every robot fresh) it puts the goal on ``fleet/<fleet>/goal``, shows the
+progress on one live line (stage, distance to the goal, formation error; plain lines when
+stdout is not a terminal), waits
 for ARRIVED, stops every process with SIGINT (daemon first, router last) and exits 0.
 
 Exit codes: 0 arrived and everything stopped cleanly; 1 timeout, a crashed or unclean child, or a
@@ -77,9 +78,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="the daemon's record (default <out>/record.jsonl; .mcap: MCAP with the live view's "
         "channels)",
     )
-    from fleetd.cli import add_foxglove
+    from fleetd.args import add_foxglove, add_foxglove_operator
 
     add_foxglove(p)
+    add_foxglove_operator(p)
     p.set_defaults(func=cmd_demo)
     return p
 
@@ -130,7 +132,9 @@ def loopback_config(config_path: str | Path, port: int) -> dict[str, Any]:
     )
     data["zenoh"] = zen
     data.pop("state_file", None)
-    parse_config(data, str(path))
+    cfg = parse_config(data, str(path), path.parent)
+    if cfg.map is not None:  # issue 21: the copy lives elsewhere, so the map's path is absolute
+        data["map"] = cfg.map.model_dump(mode="json")
     return data
 
 
@@ -160,7 +164,7 @@ def python_cmd(module: str, *args: str) -> list[str]:
 def child_env() -> dict[str, str]:
     """Environment of the children: unbuffered output, one BLAS thread, this package importable."""
     env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[2])
+    root = str(Path(__file__).resolve().parents[1])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["PYTHONUNBUFFERED"] = "1"
     for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -234,6 +238,8 @@ class Demo:
         record: the daemon's record (None: ``<out>/record.jsonl``; ``.mcap``: MCAP, a free name).
         foxglove: ``[HOST:]PORT`` of the daemon's live Foxglove server (``fleetd run
             --foxglove``), or None.
+        foxglove_operator: the server takes goals and cancel/resume/confirm from its clients
+            (``fleetd run --foxglove-operator``).
 
     """
 
@@ -250,6 +256,7 @@ class Demo:
         drivers: str = "per-robot",
         record: str | Path | None = None,
         foxglove: str | None = None,
+        foxglove_operator: bool = False,
     ) -> None:
         if drivers not in DRIVER_MODES:
             raise ConfigError(f"--drivers must be one of {list(DRIVER_MODES)}, got {drivers!r}")
@@ -262,7 +269,7 @@ class Demo:
             raise ConfigError(f"--goal must be finite numbers, got {list(goal)}")
         if not timeout > 0:
             raise ConfigError(f"--timeout must be positive, got {timeout}")
-        from fleetd.runtime.daemon import GoalGate
+        from fleetd.runtime.goal_gate import GoalGate
 
         self.goal_payload = json.dumps(
             {"x": self.goal[0], "y": self.goal[1], "theta_deg": self.goal[2]}
@@ -284,8 +291,12 @@ class Demo:
             mcap = str(record).lower().endswith(".mcap")
             self.record_path = free_path(record) if mcap else Path(record)
         self.foxglove = foxglove
+        self.foxglove_operator = bool(foxglove_operator)
+        if self.foxglove_operator and foxglove is None:
+            raise ConfigError("--foxglove-operator needs --foxglove [HOST:]PORT")
         if foxglove is not None:
-            from fleetd.view.foxglove import parse_hostport, require_foxglove
+            from fleetd.args import parse_hostport
+            from fleetd.view.foxglove import require_foxglove
 
             parse_hostport(foxglove)  # bad input: exit 2 before anything starts
             require_foxglove()
@@ -404,6 +415,7 @@ class Demo:
                     ),
                 )
             live = ["--foxglove", self.foxglove] if self.foxglove else []
+            live += ["--foxglove-operator"] if self.foxglove_operator else []
             self._spawn(
                 "daemon",
                 python_cmd(
@@ -452,12 +464,18 @@ class Demo:
     def _drive(self, session: Any) -> int:
         keys = self._keys
         progress = Progress(stream=self.stream)
-        # 1. the daemon is up when its status arrives
-        deadline = time.monotonic() + 30.0
-        while self.status() is None:
+        # 1. the fleet is up when the daemon's status says IDLE: every robot fresh, so that the
+        # goal is planned from measured poses (a goal is refused while a robot lacks one)
+        deadline = time.monotonic() + 60.0
+        while (self.status() or {}).get("stage") != "IDLE":
             self._check_children()
             if time.monotonic() > deadline:
-                raise DemoError("no status from the daemon within 30 s")
+                st = self.status()
+                if st is None:
+                    raise DemoError("no status from the daemon within 60 s")
+                raise DemoError(
+                    f"the fleet did not come up within 60 s: {st.get('stage')}: {st.get('reason')}"
+                )
             time.sleep(0.05)
         # 2. the goal
         before = self.status() or {}
@@ -524,7 +542,7 @@ class Demo:
         )
 
     def _plot(self) -> None:
-        from fleetd.cli import SUBCOMMANDS
+        from fleetd.args import SUBCOMMANDS
 
         if "plot" not in {name for name, _ in SUBCOMMANDS}:
             return
@@ -555,5 +573,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
         drivers=args.drivers,
         record=args.record,
         foxglove=args.foxglove,
+        foxglove_operator=args.foxglove_operator,
     )
     return demo.run()
