@@ -222,7 +222,24 @@ class JobRunner:
                 f"a job is running (phase {self.phase}): cancel it first "
                 '(put {"cancel": true} on the job key)'
             )
-        plan = plan_job(self.config, job, poses)
+        return self.begin(plan_job(self.config, job, poses), now)
+
+    def begin(self, plan: JobPlan, now: float) -> JobPlan:
+        """Start a job already planned (:meth:`check`, e.g. on a planning worker) at ``now`` [s].
+
+        The robots' parking spots are ``plan.starts`` (where they stood when it was planned).
+
+        Raises:
+            JobError: a job is running, or ``plan`` is not a plan of this fleet. Nothing is
+                changed when it raises.
+        """
+        if self.active:
+            raise JobError(
+                f"a job is running (phase {self.phase}): cancel it first "
+                '(put {"cancel": true} on the job key)'
+            )
+        if np.shape(plan.starts) != (self.n, 3):
+            raise JobError(f"the plan is for {len(plan.starts)} robots, the fleet has {self.n}")
         carry = Controller(carry_config(self.config, plan.assignment.slot_of))
         carry.confirm_payload()  # the job's DOCK confirms; the carry must not wait again
         self.plan, self.carry, self.carry_goal = plan, carry, plan.carry

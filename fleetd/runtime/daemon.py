@@ -35,6 +35,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,7 @@ from fleetd.runtime.goal_gate import GoalGate
 from fleetd.runtime.goals import ControllerLike, GoalTracker
 from fleetd.runtime.inputs import FleetInputs, Snapshot
 from fleetd.runtime.intake import Handlers, Intake
+from fleetd.runtime.jobs import JobTracker
 from fleetd.runtime.measure import Measure
 from fleetd.runtime.notify import Notifier
 from fleetd.runtime.planning import GoalPlanning
@@ -74,6 +76,9 @@ COUNTERS = (
     "goals",
     "cancels",
     "rejected_goals",
+    "jobs",
+    "job_cancels",
+    "rejected_jobs",
     "confirms",
     "estops",
     "resumes",
@@ -158,12 +163,18 @@ class Daemon:
         self.planning = GoalPlanning(config, self.measure)  # issue 14: the team's path planner
         self.goals = GoalTracker(self.ctrl, self.planning, self.events, self.counters)
         self.control = ControlStage(self.ctrl, self.keys, self.n, self.planning, self.counters)
+        try:  # issue 23: transport jobs, planned on their own worker (forked before the loop)
+            self.jobs = JobTracker(config, self.keys, self.events, self.counters)
+        except Exception:
+            self.planning.close()
+            raise
         # outputs
         self.notifier = notifier if notifier is not None else Notifier()
         try:
             self.recorder, self.sinks = open_sinks(config, record, sinks)
         except FleetError:
             self.planning.close()  # its planner process
+            self.jobs.close()
             raise
         sf = state_file if state_file is not None else config.state_file
         self.store = GoalStore(sf)
@@ -186,6 +197,7 @@ class Daemon:
             self.outputs = Outputs(session, self.keys, self.ids, wall, self._sent)
             self.intake.declare(session, Handlers(
                 goal=self.events.on_goal,
+                job=self.events.on_job,
                 confirm=self.events.on_confirm,
                 estop=self._on_estop,
                 resume=self._on_resume,
@@ -193,6 +205,7 @@ class Daemon:
             ))
         except Exception as exc:
             self.planning.close()  # its planner process
+            self.jobs.close()
             self.sinks.close()
             raise FleetError(f"cannot declare the daemon's zenoh entities: {exc}") from None
         self.build_status()
@@ -250,11 +263,12 @@ class Daemon:
     def tick(self) -> dict[str, Any]:
         """Run one tick now (the loop calls it at each deadline); returns the telemetry line."""
         snap = self.intake.snapshot(self.clock)  # 1. inputs
-        self.goals.apply(self.events.take(), snap)
+        self._operator(snap)
         wall_now = self.wall()  # the prediction's "now", on the clock of the pose stamps
         t_obs = self.prediction.observation_times(snap, wall_now)  # 2. measure
         self.prediction.fuse(snap, t_obs)
-        has_goal = self.goals.goal is not None
+        job = self.jobs.owns  # issue 23: a job's runner steps the fleet instead of the goal
+        has_goal = self.goals.goal is not None or self.jobs.active
         hold = self.safety.decide(snap, has_goal)  # 3. safety
         res: Any = None
         pred: Any = None
@@ -262,13 +276,21 @@ class Daemon:
         if hold is not None:
             stage, reason = hold.stage, hold.reason
         else:  # 4. control
-            self.control.back(self.hold)
+            if job:
+                self.jobs.back(self.hold, self.clock())
+            else:
+                self.control.back(self.hold)
             try:
                 pred, filtered = self.prediction.predict(snap.poses, t_obs, wall_now)
                 points = self.safety.obstacles(pred.poses, snap, wall_now)
-                res, stage, reason = self.control.run(
-                    pred.poses, self.goals.for_controller(), points
-                )
+                if job:
+                    res, stage, reason = self.jobs.run(pred.poses, points, self.clock())
+                else:
+                    res, stage, reason = self.control.run(
+                        pred.poses, self.goals.for_controller(), points
+                    )
+                    if stage == "IDLE" and self.jobs.planning is not None:
+                        reason = "planning the job: the fleet starts once it is planned"
             except FleetError as exc:
                 res = None
                 stage, reason = "HOLD", f"control error: {exc}"
@@ -280,20 +302,52 @@ class Daemon:
         if cmd.stage != self.stage:
             log.info("stage %s -> %s: %s", self.stage, cmd.stage, cmd.reason)
         self.stage, self.reason = cmd.stage, cmd.reason
-        if res is not None:
+        step = res
+        if job:  # the job's step: its controller's result, if it solved this tick
+            res = None if res is None else res.result
+        elif res is not None:
             self.goals.track(res)
         line = self.lines.build(
             self.tick_count, snap, res, cmd.stage, cmd.reason, cmd.u, cmd.wheels, self.goals,
             self.safety.stats,
         )
-        # issue 14: replan once on a stall, from the fleet (on the worker; applied when done)
-        self.planning.on_tick(res, snap.obstacles, self.goals.index - self.goals.offset)
+        if job:
+            if step is not None:  # a solve-free job tick says so (None: no solve)
+                line["solved"], line["status"] = bool(step.solved), str(step.status)
+                line["stalled_s"] = step.stalled_s
+        else:  # issue 14: replan once on a stall, from the fleet (on the worker; when done)
+            self.planning.on_tick(res, snap.obstacles, self.goals.index - self.goals.offset)
         line["plan"] = self.planning.view()  # issue 14
+        line.update(self.jobs.fields())  # issue 23: job_phase, job_id
         line.update(self.prediction.fields(pred if res is not None else None, filtered))
         given = self.safety.points  # what the controller was given (the live view draws it)
         self._emit(line, snap.obstacles if given is None else given)
         self.tick_count += 1
         return line
+
+    def _operator(self, snap: Snapshot) -> None:
+        """The operator's events of this tick: to the job (issue 23) and to the goal."""
+        taken = self.events.take()
+        if taken.goal_sent:
+            if taken.goal is None and self.jobs.busy:  # a goal's cancel cancels the job too
+                self.jobs.cancel(f"put on {self.keys.goal}")
+                taken = replace(taken, goal_sent=False)
+            elif taken.goal is not None and self.jobs.busy:
+                self.events.reject(self.jobs.busy_reason())
+                taken = replace(taken, goal_sent=False)
+            elif taken.goal is not None:
+                self.jobs.release()  # a job that ended is no longer shown
+        goal_stage: str | None = None
+        if self.planning.planning:
+            goal_stage = "PLANNING"
+        elif self.goals.goal is not None:
+            goal_stage = str(self.ctrl.stage)
+        if self.jobs.apply(taken, snap, self.clock(), goal_stage) and self.goals.goal is not None:
+            self.goals.clear()  # the job replaces a goal that arrived (or never started)
+            log.info("the job replaces the goal")
+        if self.jobs.active:
+            taken = replace(taken, confirms=0)  # the job's confirms are not the goal's
+        self.goals.apply(taken, snap)
 
     def _publish(self, cmd: Command, snap: Snapshot) -> Command:
         """Publish the tick's commands; an e-stop received during the tick makes them zeros."""
@@ -357,6 +411,7 @@ class Daemon:
             prediction=dict(self.prediction.view) or None,
             counters=counters,
             last_rejected=last_rejected,
+            job=self.jobs.status(),
         )
 
     def build_status(self) -> dict[str, Any]:
@@ -460,6 +515,7 @@ class Daemon:
             pass
         self.status_builder.stopped()
         self.planning.close()
+        self.jobs.close()
         self.intake.undeclare()
         self.outputs.undeclare()
         self.sinks.close()

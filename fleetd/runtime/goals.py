@@ -88,10 +88,7 @@ class GoalTracker:
         """The operator's goal, cancel and confirms; the plan the worker finished (issue 20.7)."""
         if taken.goal_sent:
             if taken.goal is None:
-                self.planning.cancelled()  # issue 14; a plan on the worker is dropped
-                self.goal = None
-                self.offset = self.index = 0
-                self.ctrl.reset()
+                self.clear()
                 self.counters["cancels"] += 1
                 log.info("goal cancelled")
             else:
@@ -114,6 +111,13 @@ class GoalTracker:
             self.counters["confirms"] += taken.confirms
             self.ctrl.confirm_payload()
             log.info("payload confirmed")
+
+    def clear(self) -> None:
+        """No goal: a plan on the worker is dropped, the controller reset (IDLE)."""
+        self.planning.cancelled()  # issue 14; a plan on the worker is dropped
+        self.goal = None
+        self.offset = self.index = 0
+        self.ctrl.reset()
 
     def _set(self, goal: list[Pose]) -> None:
         self.goal = goal

@@ -17,8 +17,8 @@ status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
 * the other teams' poses (``site.avoid_teams``) wait in ring channels that the tick drains
   (:meth:`OtherTeams.drain <fleetd.runtime.site.OtherTeams.drain>`);
 * the drivers' liveliness tokens (``alive/<id>``) go to :meth:`FleetInputs.on_alive`;
-* the operator's keys (``goal``, ``confirm``, ``estop``, ``resume``) and the status queries go
-  to the handlers the daemon gives (:class:`Handlers`).
+* the operator's keys (``goal``, ``job``, ``confirm``, ``estop``, ``resume``) and the status
+  queries go to the handlers the daemon gives (:class:`Handlers`).
 
 A callback never raises into Zenoh: an exception is logged and counted
 (``counters.callback_errors``).
@@ -63,6 +63,7 @@ class Handlers:
         estop: a put on ``estop``.
         resume: a put on ``resume``.
         query: a ``get`` on ``status`` (the query).
+        job: a put on ``job`` (the payload), or None (not subscribed).
     """
 
     goal: Callable[[bytes], None]
@@ -70,6 +71,7 @@ class Handlers:
     estop: Callable[[], None]
     resume: Callable[[], None]
     query: Callable[[Any], None]
+    job: Callable[[bytes], None] | None = None
 
 
 class Intake:
@@ -123,6 +125,10 @@ class Intake:
             s.declare_subscriber(k.estop, self._guard(_put(lambda _smp: on.estop()))),
             s.declare_subscriber(k.resume, self._guard(_put(lambda _smp: on.resume()))),
         ]
+        job = on.job
+        if job is not None:  # issue 23: transport jobs
+            self._subs.append(s.declare_subscriber(k.job, self._guard(_put(lambda smp: job(
+                smp.payload.to_bytes())))))
         # site.avoid_teams: the other teams' poses wait in a ring channel for the next tick
         # (no callback thread woken per sample: half of a site daemon's samples)
         self._other_subs = [

@@ -50,7 +50,9 @@ class Facts:
         obstacle_stats: the tick's obstacle point counts, or None.
         prediction: the prediction's view, or None.
         counters: a copy of the daemon's counters.
-        last_rejected: a copy of the last rejected goal, or None.
+        last_rejected: a copy of the last rejected goal or job, or None.
+        job: the job's status (:meth:`JobTracker.status
+            <fleetd.runtime.jobs.JobTracker.status>`), or None without a job.
     """
 
     stage: str
@@ -62,6 +64,7 @@ class Facts:
     prediction: dict[str, Any] | None
     counters: dict[str, int]
     last_rejected: dict[str, Any] | None
+    job: dict[str, Any] | None = None
 
 
 class StatusBuilder:
@@ -143,6 +146,7 @@ class StatusBuilder:
                 "robots": p.inputs.robots_status(),
                 "dropped_unknown_robot": p.inputs.unknown_status(),
                 "last_rejected": facts.last_rejected,
+                "job": facts.job,
                 "counters": facts.counters,
                 "solved": v.get("solved"),
                 "solver_status": v.get("status"),
