@@ -8,6 +8,7 @@ checks it from the fake drivers' own records.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Callable
@@ -15,13 +16,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
+import yaml
+import zenoh
 
 from fleetd.config import FleetConfig, parse_config
 from fleetd.control.assign import slots as slot_points
-from tests.conftest import Procs, read_lines, wait_for
+from fleetd.runtime import keys as K
+from fleetd.runtime.record import read_record
+from tests.conftest import Procs, query_status, read_lines, wait_for
 from tests.test_daemon import Harness, harness  # noqa: F401  (the fixture)
-from tests.zenoh_util import free_port
+from tests.zenoh_util import client_conf, free_port
 
 IDS = ("r1", "r2", "r3")
 ROW: dict[str, Any] = {
@@ -72,8 +76,10 @@ def poses(h: Harness) -> np.ndarray:
 def test_bad_and_impossible_jobs_are_refused_and_nothing_moves(
     harness: Callable[..., Harness],  # noqa: F811
 ) -> None:
-    """A malformed job, a drop outside the workspace and a pickup in an obstacle are refused
-    with the reason in last_rejected; no job, no motion, counters.rejected_jobs counts them."""
+    """Malformed, outside the workspace, in an obstacle: refused, reason shown, nothing moves.
+
+    The reasons in last_rejected (key job), counters.rejected_jobs counts them, no job.
+    """
     h = harness(row(obstacles=[{"circle": {"center": [8.0, 5.0], "radius": 0.5}}]))
     h.wait_stage("IDLE")
     before = poses(h)
@@ -98,8 +104,7 @@ def test_bad_and_impossible_jobs_are_refused_and_nothing_moves(
 def test_cancel_in_assemble_stops_every_robot_where_it_is(
     harness: Callable[..., Harness],  # noqa: F811
 ) -> None:
-    """{"cancel": true} on the job key in ASSEMBLE: CANCELLED, every command zero from the next
-    tick on, every robot stays where it stopped; the status says so."""
+    """A cancel in ASSEMBLE: CANCELLED, zero commands from the next tick, every robot stays put."""
     h = harness(row())
     h.wait_stage("IDLE")
     h.put(h.keys.job, json.dumps(JOB))
@@ -126,8 +131,10 @@ def test_cancel_in_assemble_stops_every_robot_where_it_is(
 def test_estop_and_resume_in_assemble_go_on_in_the_same_phase(
     harness: Callable[..., Harness],  # noqa: F811
 ) -> None:
-    """An e-stop in ASSEMBLE latches STOPPED with zero commands and the job still in ASSEMBLE;
-    a resume goes on in ASSEMBLE (the robots drive again); a goal meanwhile is refused."""
+    """An e-stop in ASSEMBLE stops the fleet in ASSEMBLE; a resume goes on in ASSEMBLE.
+
+    Zero commands while STOPPED, the job's phase kept; a goal meanwhile is refused.
+    """
     h = harness(row())
     h.wait_stage("IDLE")
     h.put(h.keys.job, json.dumps(JOB))
@@ -158,8 +165,10 @@ def test_estop_and_resume_in_assemble_go_on_in_the_same_phase(
 def test_stale_robot_holds_the_job_then_it_goes_on(
     harness: Callable[..., Harness],  # noqa: F811
 ) -> None:
-    """A robot whose pose stops in ASSEMBLE holds the whole fleet (HOLD naming it, zero
-    commands); once it is back the job goes on in ASSEMBLE; a second job is refused."""
+    """A stale robot in ASSEMBLE holds the whole fleet; back, the job goes on in ASSEMBLE.
+
+    HOLD names it, every command is zero; a second job meanwhile is refused.
+    """
     h = harness(row())
     h.wait_stage("IDLE")
     h.put(h.keys.job, json.dumps(JOB))
@@ -185,35 +194,129 @@ def test_stale_robot_holds_the_job_then_it_goes_on(
 
 
 def _track(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """A fake driver's record: its wall times [s] and true poses ``(k, 3)``."""
-    lines = [ln for ln in read_lines(path) if "true_pose" in ln]
-    t = np.array([float(ln["t"]) for ln in lines])
-    p = np.array([ln["true_pose"] for ln in lines], dtype=float)
-    return t, p
+    """A fake driver's record: its ticks' wall times [s] and true poses ``(k, 3)``."""
+    ticks = [ln for ln in read_lines(path) if ln.get("event") == "tick" and ln.get("pose")]
+    ticks.sort(key=lambda ln: ln["t"])
+    t = np.array([float(ln["t"]) for ln in ticks])
+    return t, np.array([ln["pose"] for ln in ticks], dtype=float).reshape(-1, 3)
 
 
-def _at(t: np.ndarray, p: np.ndarray, when: float) -> np.ndarray:
-    """The pose of the last record at or before ``when``."""
-    k = int(np.searchsorted(t, when, side="right")) - 1
-    return p[max(k, 0)]
+def _at(track: tuple[np.ndarray, np.ndarray], when: float) -> np.ndarray:
+    """The pose of the last record at or before ``when`` [s]."""
+    t, p = track
+    return p[max(int(np.searchsorted(t, when, side="right")) - 1, 0)]
+
+
+def _points(poses: np.ndarray, offset: float) -> np.ndarray:
+    """The offset points ``(n, 2)`` of poses ``(n, 3)`` [m]."""
+    return poses[:, :2] + offset * np.column_stack([np.cos(poses[:, 2]), np.sin(poses[:, 2])])
+
+
+def _first(lines: list[dict[str, Any]], phase: str, after: float = -math.inf) -> float:
+    """The wall time of the first daemon tick in ``phase`` after ``after`` [s]."""
+    return next(float(ln["wall"]) for ln in lines
+                if ln.get("job_phase") == phase and float(ln["wall"]) > after)
+
+
+def _end(lines: list[dict[str, Any]], phase: str, after: float) -> float:
+    """The wall time of the first daemon tick after ``after`` [s] no longer in ``phase``.
+
+    With ``stages.payload: auto`` DOCK and RELEASE last no tick: ASSEMBLE ends in CARRY, CARRY
+    in RETURN.
+    """
+    return next(float(ln["wall"]) for ln in lines
+                if float(ln["wall"]) > after and ln.get("job_phase") not in (phase, None))
 
 
 def test_job_end_to_end_with_processes(procs: Procs, tmp_path: Path) -> None:
-    """One put on job, robots parked in a row, real processes; from the fake drivers' records:
-    every offset point within 0.10 m of a distinct slot at the end of ASSEMBLE, no two centres
-    closer than 0.6 m on the way, the carry reaches the drop, DONE with every robot within
-    0.25 m of its parking spot."""
+    """One put on job, real processes: the issue's acceptance, from the drivers' own records.
+
+    Robots parked in a row: every offset point within 0.10 m of a distinct slot at the end of
+    ASSEMBLE, the straight-line travel within 1.05x of the optimal assignment's, no two centres
+    closer than 0.6 m on the way, the carry at the drop, DONE with every robot within 0.25 m of
+    its parking spot.
+    """
     port = free_port()
-    data = {**ROW, "zenoh": {"connect": [f"tcp/127.0.0.1:{port}"]}}
+    ep = f"tcp/127.0.0.1:{port}"
+    data = {**ROW, "zenoh": {"mode": "client", "connect": [ep], "router_listen": [ep],
+                             "multicast_scouting": False}}
     cfg_path = tmp_path / "row3.yaml"
-    cfg_path.write_text(json.dumps(data))
+    cfg_path.write_text(yaml.safe_dump(data, sort_keys=False))
     cfg = parse_config(data)
+    keys = K.Keys(cfg.fleet)
     procs.router(port)
     recs = {rid: tmp_path / f"driver-{rid}.jsonl" for rid in IDS}
     for rid in IDS:
         procs.driver(cfg_path, rid, "--record", str(recs[rid]))
     record = tmp_path / "record.jsonl"
-    daemon = procs.daemon(cfg_path, "--record", str(record))
-    del daemon
-    pytest.skip("WIP")
-    del cfg, math, slot_points
+    procs.daemon(cfg_path, "--record", str(record))
+    s = zenoh.open(client_conf(port))
+    try:
+        wait_for(lambda: (st := query_status(s, keys.status)) and st["stage"] == "IDLE", 60.0,
+                 interval=0.3, what="the daemon IDLE with every robot fresh")
+        s.put(keys.job, json.dumps(JOB))
+        last: dict[str, Any] = {}
+
+        def over() -> dict[str, Any] | None:
+            st = query_status(s, keys.status)
+            if st:
+                last.update(st)
+            ended = st and (st["last_rejected"] or (st["job"] and st["job"]["phase"] in (
+                "DONE", "CANCELLED")))
+            return st if ended else None
+
+        done = wait_for(over, 240.0, interval=0.5, what=f"the job DONE (last: {last})")
+    finally:
+        s.close()
+    procs.stop_all()
+    assert done["last_rejected"] is None, done["last_rejected"]
+    assert done["job"]["phase"] == "DONE" and done["stage"] == "DONE", done["reason"]
+    assert done["counters"]["jobs"] == 1 and done["last_rejected"] is None
+    lines = read_record(record).ticks
+    tracks = {rid: _track(recs[rid]) for rid in IDS}
+    offset = cfg.robot.offset
+    start = cfg.start_poses()
+
+    # ASSEMBLE: at its end every offset point within 0.10 m of its own slot (a distinct one)
+    slot_of = [int(done["job"]["assignment"][rid]) for rid in IDS]
+    assert sorted(slot_of) == list(range(len(IDS)))
+    pickup = (PICKUP["x"], PICKUP["y"], math.radians(PICKUP["theta_deg"]))
+    slots = slot_points(np.array(cfg.formation.shape), pickup)
+    t_asm = _first(lines, "ASSEMBLE")
+    t_docked = _end(lines, "ASSEMBLE", t_asm)
+    assert _first(lines, "CARRY", t_asm) == t_docked
+    at_dock = np.array([_at(tracks[rid], t_docked) for rid in IDS])
+    slot_err = np.hypot(*(_points(at_dock, offset) - slots[slot_of]).T)
+    assert slot_err.max() <= 0.10, slot_err
+    # the assignment's straight-line travel against every assignment's (brute force)
+    cost = np.hypot(*(_points(start, offset)[:, None, :] - slots[None, :, :]).transpose(2, 0, 1))
+    travel = float(cost[range(len(IDS)), slot_of].sum())
+    best = min(float(cost[range(len(IDS)), list(p)].sum())
+               for p in itertools.permutations(range(len(IDS))))
+    assert travel <= 1.05 * best + 1e-9, (travel, best)
+
+    # CARRY: the offset points' centroid at the drop when it ends (RELEASE, then RETURN: auto)
+    t_release = _end(lines, "CARRY", t_docked)
+    at_drop = np.array([_at(tracks[rid], t_release) for rid in IDS])
+    centroid = _points(at_drop, offset).mean(axis=0)
+    drop_err = float(np.hypot(centroid[0] - DROP["x"], centroid[1] - DROP["y"]))
+    assert drop_err <= 0.10, drop_err
+    assert {"S1", "S2"} & {ln["stage"] for ln in lines if ln.get("job_phase") == "CARRY"}
+
+    # on the way: no two centres closer than 0.6 m (every driver tick of r1, the others then)
+    t_done = _first(lines, "DONE", t_release)
+    t1 = tracks[IDS[0]][0]
+    closest = math.inf
+    for when in t1[(t1 >= t_asm) & (t1 <= t_done)]:
+        c = np.array([_at(tracks[rid], when)[:2] for rid in IDS])
+        d = np.hypot(*(c[:, None, :] - c[None, :, :]).transpose(2, 0, 1))
+        closest = min(closest, float(d[np.triu_indices(len(IDS), 1)].min()))
+    assert closest >= 0.6, closest
+
+    # DONE: every robot within 0.25 m of its parking spot
+    final = np.array([tracks[rid][1][-1] for rid in IDS])
+    park_err = np.hypot(*(final[:, :2] - start[:, :2]).T)
+    assert park_err.max() <= 0.25, park_err
+    print(f"[e2e job] slot errors {np.round(slot_err, 4).tolist()} m, travel {travel:.3f} m "
+          f"(optimum {best:.3f} m), drop error {drop_err:.4f} m, closest centres {closest:.3f} m, "
+          f"parking errors {np.round(park_err, 4).tolist()} m, phases {done['job']['durations']}")

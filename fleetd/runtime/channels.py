@@ -115,7 +115,11 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
         "tick": {"type": "integer", "description": "tick number from 0"},
         "seq": {"type": "integer", "description": "tick number from 0"},
         "stage": {"type": "string", "description": "IDLE, S1, S2, WAIT_CONFIRM, ARRIVED, "
-                  "HOLD, STOPPED or FAULT"},
+                  "HOLD, STOPPED or FAULT; a job's ASSEMBLE, RETURN, DONE (docs/jobs.md)"},
+        "job_phase": {"type": ["string", "null"], "description": "the daemon's job phase: "
+                      "ASSEMBLE, DOCK, CARRY, RELEASE, RETURN, DONE, CANCELLED; null without "
+                      "a job (docs/jobs.md)"},
+        "job_id": {"type": ["string", "null"], "description": "the job's id, or null"},
         "reason": {"type": ["string", "null"], "description": "why the fleet is (not) moving"},
         "poses": _arr("[[x [m], y [m], theta [rad]], ...] per robot, formation order"),
         "u": _arr("[[v [m/s], omega [rad/s]], ...] the commands sent"),
@@ -177,7 +181,11 @@ STATUS_SCHEMA: dict[str, Any] = {
         "estop": {"type": "boolean", "description": "e-stop latched"},
         "robots": {"type": "object", "description": "per id: alive, pose_age_ms [ms], "
                    "healthy, problem, pose [x [m], y [m], theta_deg [deg]]"},
-        "last_rejected": {"type": ["object", "null"], "description": "{t [s], reason}"},
+        "last_rejected": {"type": ["object", "null"], "description": "{t [s], reason, key: "
+                          "goal | job}"},
+        "job": {"type": ["object", "null"], "description": "the transport job: {id, phase, "
+                "assignment {robot_id: slot_index}, slot_errors {robot_id: [m]}, phase_s [s], "
+                "...} or null (docs/jobs.md)"},
         "counters": {"type": "object", "description": "event counters"},
         "loop": {"type": "object", "description": "loop timing figures"},
     },
