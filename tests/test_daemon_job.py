@@ -188,6 +188,37 @@ def test_stale_robot_holds_the_job_then_it_goes_on(
     assert h.status()["job"]["id"] == "crate-1"
 
 
+def test_dock_waits_for_confirm_then_carries(
+    harness: Callable[..., Harness],  # noqa: F811
+) -> None:
+    """With stages.payload: confirm, DOCK waits in WAIT_CONFIRM (zero commands) until a confirm.
+
+    The confirm reaches the job (counters.confirms), the carry starts (S1 / S2); a goal's
+    cancel then cancels the job in CARRY and every robot stops.
+    """
+    h = harness(row(stages={**ROW["stages"], "payload": "confirm"}))
+    h.wait_stage("IDLE")
+    h.put(h.keys.job, json.dumps(JOB))
+    line = job_phase(h, "DOCK", PLAN_S + 60.0)
+    assert line["stage"] == "WAIT_CONFIRM" and "put on" in line["reason"]
+    tick = int(line["tick"]) + 1
+    wait_for(lambda: h.fleet.all_zero_since(tick), 5.0, what="zero commands while docked")
+    docked = poses(h)
+    wait_for(lambda: h.last()["tick"] > tick + 25, 5.0, what="half a second more")
+    assert h.last()["job_phase"] == "DOCK" and np.allclose(poses(h), docked, atol=1e-9)
+    st = h.status()
+    assert max(st["job"]["slot_errors"].values()) <= ROW["stages"]["arrive_position"] + 0.02
+    h.put(h.keys.confirm, b"mounted")
+    line = job_phase(h, "CARRY", 10.0)
+    h.wait_stage(("S1", "S2"), 10.0)
+    wait_for(h.fleet.moving, 10.0, what="the carry moving")
+    assert h.status()["counters"]["confirms"] == 1
+    h.put(h.keys.goal, json.dumps({"cancel": True}))
+    line = job_phase(h, "CANCELLED", 10.0)
+    tick = int(line["tick"]) + 1
+    wait_for(lambda: h.fleet.all_zero_since(tick), 5.0, what="zero commands to every robot")
+
+
 # --------------------------------------------------------------------------------------------
 # One whole job with real processes
 # --------------------------------------------------------------------------------------------
