@@ -88,6 +88,32 @@ def test_scene_builder_draws_what_it_is_given() -> None:
     assert (red.r, red.g) == (1.0, 0.0) and (green.r, green.g) == (0.0, 1.0)
 
 
+def test_scene_draws_the_job_targets_and_the_assignment() -> None:
+    """A line with job_targets: one disc per robot at its target, one line from its offset point.
+
+    Without job_targets (or with a robot's pose missing) there is no job entity.
+    """
+    pytest.importorskip("foxglove", reason="the view extra (foxglove-sdk) is not installed")
+    from fleetd.team import FleetGeometry
+    from fleetd.view.scene import SceneBuilder
+
+    b = SceneBuilder(CONFIG)
+    poses = CONFIG.start_poses()
+    targets = (poses[:, :2] + np.array([[1.0, 2.0]])).tolist()
+    line = {"t": 0.0, "stage": "ASSEMBLE", "poses": poses.tolist(), "job_targets": targets}
+    (job,) = [e for e in decode(b.scene(line, 0.0)).entities if e.id == "job"]
+    assert [(c.pose.position.x, c.pose.position.y) for c in job.cylinders] == [
+        (x, y) for x, y in targets
+    ]
+    pts = FleetGeometry(CONFIG).points(poses)
+    ends = [(p.x, p.y) for p in job.lines[0].points]
+    want = [v for i, t in enumerate(targets) for v in ((pts[i][0], pts[i][1]), tuple(t))]
+    np.testing.assert_allclose(ends, want, atol=1e-9)
+    for other in ({**line, "job_targets": None},
+                  {**line, "poses": [[None, None, None], *poses.tolist()[1:]]}):
+        assert "job" not in [e.id for e in decode(b.scene(other, 0.0)).entities]
+
+
 def decode(msg: Any) -> Any:
     """Decode a foxglove message with its own protobuf schema (mcap-protobuf-support)."""
     from mcap.records import Schema

@@ -120,6 +120,8 @@ TELEMETRY_SCHEMA: dict[str, Any] = {
                       "ASSEMBLE, DOCK, CARRY, RELEASE, RETURN, DONE, CANCELLED; null without "
                       "a job (docs/jobs.md)"},
         "job_id": {"type": ["string", "null"], "description": "the job's id, or null"},
+        "job_targets": _arr("[[x [m], y [m]], ...] each robot's target of the job's phase "
+                            "(its slot, parking spot or back-off point), config order"),
         "reason": {"type": ["string", "null"], "description": "why the fleet is (not) moving"},
         "poses": _arr("[[x [m], y [m], theta [rad]], ...] per robot, formation order"),
         "u": _arr("[[v [m/s], omega [rad/s]], ...] the commands sent"),

@@ -318,10 +318,20 @@ class JobTracker:
         return out
 
     def fields(self) -> dict[str, Any]:
-        """The telemetry line's job fields: ``job_phase``, ``job_id`` (null without a job)."""
+        """The telemetry line's job fields (null without a job).
+
+        ``job_phase``, ``job_id``, and ``job_targets``: ``[[x, y], ...]`` [m] each robot's target
+        of the phase (its slot, its parking spot's offset point, its back-off point), config
+        order: the assignment the views draw.
+        """
         if not self.shown or self.runner.plan is None:
-            return {"job_phase": None, "job_id": None}
-        return {"job_phase": self.runner.phase, "job_id": self.runner.plan.job.id}
+            return {"job_phase": None, "job_id": None, "job_targets": None}
+        last = self.last
+        return {
+            "job_phase": self.runner.phase,
+            "job_id": self.runner.plan.job.id,
+            "job_targets": None if last is None else last.targets.tolist(),
+        }
 
     @property
     def phase(self) -> str | None:

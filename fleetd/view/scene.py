@@ -12,7 +12,10 @@ Everything is in the ``map`` frame (the fleet config's world frame, z up) [m]:
 * ``sensed``: the obstacle points the controller was given (the daemon: what the drivers sent);
 * ``goal``: the final goal's formation outline and heading arrow, the current target and the
   waypoints;
-* ``trail``: the centroid's path (the last :data:`TRAIL_POINTS` samples, every 0.2 s).
+* ``trail``: the centroid's path (the last :data:`TRAIL_POINTS` samples, every 0.2 s);
+* ``job``: during a transport job (the line's ``job_targets``, ``docs/jobs.md``), each robot's
+  target of the phase (its slot, its parking spot) as a flat disc in the robot's colour, and the
+  assignment as a line from its offset point to that target.
 
 The site's map (``map:``, issue 21) is not an entity of the scene: :func:`map_grid` makes it one
 ``foxglove.Grid`` for the ``/fleet/map`` channel (sent once, :mod:`fleetd.view.foxglove`).
@@ -341,6 +344,32 @@ class SceneBuilder:
         return SceneEntity(timestamp=ts, frame_id=MAP_FRAME, id=entity_id("goal"), lines=lines,
                            arrows=arrows, spheres=spheres)
 
+    def _job(self, line: dict[str, Any], ts: Timestamp) -> SceneEntity | None:
+        """The job's targets and assignment (None without a job or a robot without a pose)."""
+        targets = line.get("job_targets")
+        poses = line.get("poses")
+        n = len(self.ids)
+        if not (isinstance(targets, list) and len(targets) == n and isinstance(poses, list)
+                and len(poses) >= n and all(_is_pose(p) for p in poses[:n])
+                and all(isinstance(q, list) and len(q) == 2 and all(_finite(v) for v in q)
+                        for q in targets)):
+            return None
+        pts = self.geo.points(np.asarray(poses[:n], dtype=float))
+        discs = []
+        seg: list[Point3] = []
+        cols: list[Color] = []
+        for i, (tx, ty) in enumerate(targets):
+            c = _color(PALETTE[i % len(PALETTE)], 0.6)
+            discs.append(CylinderPrimitive(pose=_pose(float(tx), float(ty), 0.01),
+                                           size=Vector3(x=0.3, y=0.3, z=0.02), bottom_scale=1.0,
+                                           top_scale=1.0, color=c))
+            seg += [_p3(pts[i][0], pts[i][1], 0.06), _p3(float(tx), float(ty), 0.06)]
+            cols += [c, c]
+        line_prim = LinePrimitive(type=LinePrimitiveLineType.LineList, pose=_pose(0.0, 0.0),
+                                  thickness=0.02, points=seg, colors=cols)
+        return SceneEntity(timestamp=ts, frame_id=MAP_FRAME, id=entity_id("job"),
+                           cylinders=discs, lines=[line_prim])
+
     def follow(self, line: dict[str, Any], t: float) -> None:
         """Add the line's centroid to the trail (one sample every :data:`TRAIL_EVERY_S`)."""
         cen = line.get("centroid")
@@ -405,6 +434,9 @@ class SceneBuilder:
         goal = self._goal(line, ts)
         if goal is not None:
             entities.append(goal)
+        job = self._job(line, ts)
+        if job is not None:
+            entities.append(job)
         if sensed is not None and len(sensed):
             pts_s = np.asarray(sensed, dtype=float).reshape(-1, 2)
             magenta = [Color(r=0.9, g=0.1, b=0.6, a=1.0)]
