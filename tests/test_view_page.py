@@ -667,3 +667,70 @@ def test_fleetd_view_serves_https_with_a_secure_cookie(loopback: Loopback, tmp_p
         urllib.request.urlopen(f"http://127.0.0.1:{http_port}/api/state", timeout=10).read()
     assert view.stop() == 0, view.output()[-2000:]
     assert "beyond loopback" not in view.output()
+
+
+def test_page_draws_a_jobs_targets_and_assignment(loopback: Loopback) -> None:
+    """In headless Chromium: status.job.targets as one .job-target per robot, and the assignment.
+
+    Each .job-link runs from the robot's offset point (its telemetry pose) to its target.
+    """
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is absent (apt-get install chromium; .ci/run installs it)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+    cfg = load_config(SQUARE4)
+    poses = cfg.start_poses()
+    targets = [[float(p[0]) + 1.0, float(p[1]) + 2.0] for p in poses]
+    off = [cfg.robot_params(i).offset for i in range(len(IDS))]
+    points = [[p[0] + o * math.cos(p[2]), p[1] + o * math.sin(p[2])] for p, o in zip(
+        poses.tolist(), off, strict=True)]
+    job = {"id": "crate-1", "phase": "ASSEMBLE", "phase_s": 3.0, "targets": targets,
+           "assignment": {r: k for k, r in enumerate(IDS)}}
+    session, pub = loopback.client(), loopback.client()
+    fleet = FleetState(cfg, session)
+    server = make_server(fleet, "127.0.0.1", 0)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/"
+    stop = threading.Event()
+
+    def feed() -> None:  # what the daemon publishes during a job
+        while not stop.wait(0.1):
+            pub.put("fleet/demo/status", json.dumps({"stage": "ASSEMBLE", "reason": "job",
+                                                     "job": job, "t": time.time()}))
+            pub.put("fleet/demo/telemetry", json.dumps({"t": 0.0, "stage": "ASSEMBLE",
+                                                        "poses": poses.tolist()}))
+
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+            try:
+                page = browser.new_page(viewport={"width": 1000, "height": 700})
+                page.goto(url)
+                page.wait_for_function(
+                    "document.querySelectorAll('#job .job-target').length === 4"
+                    " && document.querySelectorAll('#job .job-link').length === 4",
+                    timeout=20_000)
+                drawn = page.eval_on_selector_all("#job .job-target", """els => els.map(e => [
+                    e.dataset.id, +e.getAttribute('cx'), -e.getAttribute('cy')])""")
+                links = page.eval_on_selector_all("#job .job-link", """els => els.map(e => [
+                    e.dataset.id, +e.getAttribute('x1'), -e.getAttribute('y1'),
+                    +e.getAttribute('x2'), -e.getAttribute('y2')])""")
+                figures = page.text_content("#figures") or ""
+            finally:
+                browser.close()
+    finally:
+        stop.set()
+        feeder.join(2)
+        server.shutdown()
+        server.server_close()
+        fleet.close()
+        session.close()
+        pub.close()
+    assert [d[0] for d in drawn] == IDS and [d[0] for d in links] == IDS
+    for k in range(len(IDS)):
+        assert drawn[k][1:] == pytest.approx(targets[k], abs=1e-6)
+        assert links[k][1:3] == pytest.approx(points[k], abs=1e-6)
+        assert links[k][3:] == pytest.approx(targets[k], abs=1e-6)
+    assert "job crate-1 ASSEMBLE" in figures
