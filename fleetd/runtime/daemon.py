@@ -7,13 +7,18 @@ deadlines, :mod:`fleetd.runtime.rate`):
    :class:`~fleetd.runtime.inputs.Snapshot` of the latest valid samples of every robot; the
    operator's events since the last tick (:mod:`~fleetd.runtime.events`) applied to the goal
    (:mod:`~fleetd.runtime.goals`: a goal goes to the planning worker with the snapshot's measured
-   poses, :mod:`~fleetd.runtime.planning`; a plan the worker finished is applied);
+   poses, :mod:`~fleetd.runtime.planning`; a plan the worker finished is applied) and to the
+   transport job (:mod:`~fleetd.runtime.jobs`: a job is checked and planned on its own worker
+   from the snapshot's measured poses, or refused);
 2. **measure** (:mod:`~fleetd.runtime.prediction`): the poses' times, the localization filter;
 3. **safety** (:mod:`~fleetd.runtime.safety_stage`): STOPPED (e-stop latched), HOLD (restart,
    stale or lost robot, a latched pose jump, a silent sensor, a deadman, recovery), or move;
 4. **control** (:mod:`~fleetd.runtime.control_stage`), when moving: the poses predicted for when
    the command acts, the obstacle points seen from them, one
-   :meth:`Controller.step <fleetd.control.Controller.step>` (IDLE, S1, S2, WAIT_CONFIRM, ARRIVED);
+   :meth:`Controller.step <fleetd.control.Controller.step>` (IDLE, S1, S2, WAIT_CONFIRM, ARRIVED),
+   or, while a job is the daemon's, one step of its runner instead
+   (:meth:`JobTracker.run <fleetd.runtime.jobs.JobTracker.run>`: ASSEMBLE, DOCK, CARRY,
+   RELEASE, RETURN, DONE);
 5. **outputs** (:mod:`~fleetd.runtime.publish`): ``robot/<id>/cmd`` for every robot (zero
    unless the controller ran), then ``telemetry`` (the record line,
    :mod:`~fleetd.runtime.telemetry`) handed to the record writer's queue as well
