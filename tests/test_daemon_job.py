@@ -23,6 +23,7 @@ from fleetd.config import FleetConfig, parse_config
 from fleetd.control.assign import slots as slot_points
 from fleetd.runtime import keys as K
 from fleetd.runtime.record import read_record
+from tests import maps
 from tests.conftest import Procs, query_status, read_lines, wait_for
 from tests.test_daemon import Harness, harness  # noqa: F401  (the fixture)
 from tests.zenoh_util import client_conf, free_port
@@ -99,6 +100,27 @@ def test_bad_and_impossible_jobs_are_refused_and_nothing_moves(
     assert st["counters"]["jobs"] == 0
     assert not h.fleet.moving()
     assert np.allclose(poses(h), before, atol=1e-9)
+
+
+def test_a_job_the_map_refuses_is_refused_before_planning(
+    harness: Callable[..., Harness],  # noqa: F811
+    tmp_path: Path,
+) -> None:
+    """A pickup in a blocked cell of the site's map, or a drop there: refused as a goal would be."""
+    path = maps.rooms(3.0, 3.0).save(tmp_path)
+    h = harness(parse_config(maps.fleet(path, (4.0, 4.0, 0.0))))
+    h.wait_stage("IDLE")
+    free = {"x": 4.0, "y": 4.0, "theta_deg": 0.0}
+    wall = {"x": 12.0, "y": 7.0, "theta_deg": 0.0}
+    h.put(h.keys.job, json.dumps({"pickup": wall, "drop": free}))
+    st = wait_for(lambda: (s := h.status())["last_rejected"] and s, 10.0, what="a rejection")
+    reason = st["last_rejected"]["reason"]
+    assert reason.startswith("job pickup (12, 7) lies in a blocked cell of the map"), reason
+    h.put(h.keys.job, json.dumps({"pickup": free, "drop": wall}))
+    st = wait_for(lambda: (s := h.status())["counters"]["rejected_jobs"] == 2 and s, 10.0,
+                  what="the second rejection")
+    assert st["last_rejected"]["reason"].startswith("job drop (12, 7)"), st["last_rejected"]
+    assert st["job"] is None and not h.fleet.moving()
 
 
 def test_cancel_in_assemble_stops_every_robot_where_it_is(

@@ -335,8 +335,7 @@ class Daemon:
         taken = self.events.take()
         if taken.goal_sent:
             if taken.goal is None and self.jobs.busy:  # a goal's cancel cancels the job too
-                self.jobs.cancel(f"put on {self.keys.goal}")
-                taken = replace(taken, goal_sent=False)
+                self.jobs.cancel(f"put on {self.keys.goal}")  # (and a goal left, as ever)
             elif taken.goal is not None and self.jobs.busy:
                 self.events.reject(self.jobs.busy_reason())
                 taken = replace(taken, goal_sent=False)

@@ -7,12 +7,13 @@ A put on ``fleet/<fleet>/job`` is parsed by the ``job`` callback as strictly as 
 
 * a job is refused (the reason in ``last_rejected``, ``counters.rejected_jobs``; nothing
   changes) while a job runs or is being planned, while the fleet is on its way to a goal
-  (controller stage ``S1``, ``S2``, ``WAIT_CONFIRM``, or a goal being planned), or while a robot
-  lacks a fresh pose; otherwise it is validated and planned from this tick's measured poses by
-  the runner's :meth:`~fleetd.control.jobs.JobRunner.check` on a planning worker (the planner
-  process of ``planning.worker``: a job's plan takes a second or more, many ticks), and refused
-  with the reason when it is bad or impossible. A goal that has ARRIVED (or none) is replaced
-  by the job once it is planned;
+  (controller stage ``S1``, ``S2``, ``WAIT_CONFIRM``, or a goal being planned), when the site's
+  map refuses its pickup or drop (as a goal's), or while a robot lacks a fresh pose; otherwise it
+  is validated and planned from this tick's measured poses by the runner's
+  :meth:`~fleetd.control.jobs.JobRunner.check` on a planning worker (the planner process of
+  ``planning.worker``: a job's plan takes a second or more, many ticks), and refused with the
+  reason when it is bad or impossible. A goal that has ARRIVED (or none) is replaced by the job
+  once it is planned;
 * ``{"cancel": true}`` drops a job being planned and ends a running one with every robot
   stopped where it is (``CANCELLED``); a cancel on the ``goal`` key does the same
   (:meth:`JobTracker.cancel`);
@@ -43,6 +44,7 @@ from fleetd.control.jobs import (
     JobRunner,
     JobStep,
 )
+from fleetd.control.planner import GoalCheck
 from fleetd.errors import JobError
 from fleetd.runtime import keys as K
 from fleetd.runtime.events import OperatorEvents, Taken
@@ -120,6 +122,7 @@ class JobTracker:
         self.keys = keys
         self.events = events
         self.counters = counters
+        self.on_map = GoalCheck.from_config(config)  # the site's map (issue 21), as for a goal
         self.runner = JobRunner(config)
         self.worker = worker if worker is not None else make_worker(
             JobPlanner(config), config.planning.worker
@@ -199,6 +202,10 @@ class JobTracker:
             self.events.reject("a goal is being planned: cancel it first "
                                f'(put {{"cancel": true}} on {self.keys.goal})', "job")
             return
+        why = self._off_map(job)
+        if why is not None:
+            self.events.reject(why, "job")
+            return
         if snap.pose_problems:
             rid, why = next(iter(snap.pose_problems.items()))
             self.events.reject(f"robot {rid} has no fresh pose ({why}): a job is planned from "
@@ -208,6 +215,19 @@ class JobTracker:
         self.planning = job
         log.info("job%s: planning (pickup %s, drop %s, park %s)", _named(job),
                  job.as_dict()["pickup"], job.as_dict()["drop"], job.park)
+
+    def _off_map(self, job: Job) -> str | None:
+        """Why the site's map refuses the pickup or the drop (as it would a goal), or None.
+
+        The formation must fit there (every slot ``safety.individual`` from a blocked cell, the
+        centroid ``safety.team``): the job's own plan reads the configured obstacles only.
+        """
+        for name, pose in (("pickup", job.pickup), ("drop", job.drop)):
+            try:
+                self.on_map.check([pose], JobError)
+            except JobError as exc:
+                return f"job {name} {str(exc).removeprefix('goal ')}"
+        return None
 
     def _poll(self, now: float) -> bool:
         if self.planning is None:
