@@ -184,9 +184,12 @@ class JobTracker:
         started = self._poll(now)
         if taken.confirms and self.active:
             self.counters["confirms"] += taken.confirms
+            phase = self.runner.phase
             if self.runner.confirm():
-                log.info("job: payload %s confirmed",
-                         "mounted" if self.runner.phase == DOCK else "released")
+                log.info("job: payload %s confirmed", "mounted" if phase == DOCK else "released")
+            else:  # never ahead of time: a confirm counts in DOCK and RELEASE only
+                log.warning("confirm ignored: the job is in %s (it counts in DOCK and RELEASE)",
+                            phase)
         return started
 
     def _request(self, job: Job, snap: Snapshot, goal_stage: str | None) -> None:
