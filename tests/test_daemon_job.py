@@ -42,11 +42,12 @@ ROW: dict[str, Any] = {
                   "heading_weights": [1.0, 0.0, 0.0]},
     "safety": {"individual": 0.4, "team": 2.5, "sensing_range": 4.0},
     "stages": {"arrive_position": 0.05, "arrive_heading_deg": 2.0, "payload": "auto"},
-    "jobs": {"speed": 0.8, "approach": 0.6},
+    "gains": {"individual": 2.0},
+    "jobs": {"speed": 1.0, "approach": 0.5},
     "workspace": {"x": [-10, 15], "y": [-10, 10]},
     "watchdog": {"recover_s": 0.4},
 }
-"""Three robots parked in a row in front of the pickup: a job of about a minute."""
+"""Three robots parked in a row in front of the pickup: a job of about 40 s."""
 PICKUP = {"x": 1.2, "y": 0.3, "theta_deg": 0.0}
 DROP = {"x": 4.5, "y": 0.3, "theta_deg": 0.0}
 JOB = {"pickup": PICKUP, "drop": DROP, "park": "start", "id": "crate-1"}
