@@ -90,6 +90,16 @@ def test_a_rejected_goal_reports_the_daemons_reason() -> None:
     assert w.view()["reason"] == "goal (5, -2) is 0.3 m from"
 
 
+def test_a_jobs_refusal_is_not_taken_for_the_pending_goals() -> None:
+    """A last_rejected with key job (a refused transport job) leaves the page's goal pending."""
+    w = ActionWatch(Clock())
+    w.sent("goal", "bob", GOAL, status(rejected=1, last={"t": 1.0, "reason": "old"}))
+    w.on_status(status(rejected=1, last={"t": 2.0, "reason": "a job is running", "key": "job"}))
+    assert w.view()["result"] == "pending"
+    w.on_status(status(rejected=1, last={"t": 3.0, "reason": "goal refused", "key": "goal"}))
+    assert w.view()["result"] == "rejected" and w.view()["reason"] == "goal refused"
+
+
 def test_other_actions_are_taken_when_their_counter_moves_and_silence_times_out() -> None:
     """Cancel, resume, confirm, estop follow their counters; no answer after the time-out."""
     clock = Clock()

@@ -192,7 +192,8 @@ class ActionWatch:
                 return
             rej = status.get("last_rejected")
             if _counter(status, "rejected_goals") > b["rejected"] or (
-                rej is not None and rej != b["last_rejected"]
+                isinstance(rej, dict) and rej != b["last_rejected"]
+                and rej.get("key", "goal") == "goal"  # a job's refusal is not this goal's
             ):
                 a["result"] = "rejected"
                 a["reason"] = rej.get("reason") if isinstance(rej, dict) else None

@@ -508,7 +508,8 @@ class FoxgloveSink:
         rej = status.get("last_rejected")
         if isinstance(rej, dict) and rej.get("t") != prev.get("rejected"):
             prev["rejected"] = rej.get("t")
-            self._log(LogLevel.Warning, f"goal rejected: {rej.get('reason')}", t, ns)
+            what = rej.get("key") or "goal"  # goal or job (issue 23)
+            self._log(LogLevel.Warning, f"{what} rejected: {rej.get('reason')}", t, ns)
         if bool(status.get("estop")) and not prev.get("estop"):
             self._log(LogLevel.Error, "E-STOP latched", t, ns)
         prev["estop"] = bool(status.get("estop"))
