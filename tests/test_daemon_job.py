@@ -21,7 +21,10 @@ import zenoh
 
 from fleetd.config import FleetConfig, parse_config
 from fleetd.control.assign import slots as slot_points
+from fleetd.control.jobs import Job
 from fleetd.runtime import keys as K
+from fleetd.runtime.jobs import JobPlanner, JobRequest
+from fleetd.runtime.plan_worker import ThreadPlanWorker
 from fleetd.runtime.record import read_record
 from tests import maps
 from tests.conftest import Procs, query_status, read_lines, wait_for
@@ -73,6 +76,27 @@ def poses(h: Harness) -> np.ndarray:
     """The in-process robots' true poses now."""
     with h.fleet.lock:
         return h.fleet.poses.copy()
+
+
+def test_a_job_is_planned_on_a_thread_worker_too() -> None:
+    """planning.worker: thread: the worker answers (plan, None), or (None, the refusal)."""
+    cfg = row()
+    worker = ThreadPlanWorker(JobPlanner(cfg))
+    try:
+        job = Job((1.2, 0.3, 0.0), (4.5, 0.3, 0.0))
+        for request in (JobRequest(job, cfg.start_poses()),
+                        JobRequest(Job((1.2, 0.3, 0.0), (40.0, 0.0, 0.0)), cfg.start_poses())):
+            worker.submit(request, ("job", request.job))
+            assert worker.wait(PLAN_S)
+            done = worker.poll()
+            assert done is not None and done.error is None
+            plan, why = done.value
+            if request.job.drop[0] < 10.0:
+                assert why is None and sorted(plan.assignment.slot_of) == [0, 1, 2]
+            else:
+                assert plan is None and "workspace" in why
+    finally:
+        worker.close()
 
 
 def test_bad_and_impossible_jobs_are_refused_and_nothing_moves(
