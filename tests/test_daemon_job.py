@@ -240,10 +240,12 @@ def test_dock_waits_for_confirm_then_carries(
 ) -> None:
     """With stages.payload: confirm, DOCK waits in WAIT_CONFIRM (zero commands) until a confirm.
 
-    The confirm reaches the job (counters.confirms), the carry starts (S1 / S2); a goal's
-    cancel then cancels the job in CARRY and every robot stops.
+    The confirm reaches the job (counters.confirms), the carry starts (S1 / S2) with its plan in
+    status.plan; held back (the wheels turn, the robots do not move) the carry stalls and is
+    replanned once, as a goal; a goal's cancel then cancels the job in CARRY, every robot stops
+    and no goal comes of the replan.
     """
-    h = harness(row(stages={**ROW["stages"], "payload": "confirm"}))
+    h = harness(row(stages={**ROW["stages"], "payload": "confirm", "stall_s": 1.0}))
     h.wait_stage("IDLE")
     h.put(h.keys.job, json.dumps(JOB))
     line = job_phase(h, "DOCK", PLAN_S + 60.0)
@@ -259,11 +261,24 @@ def test_dock_waits_for_confirm_then_carries(
     line = job_phase(h, "CARRY", 10.0)
     h.wait_stage(("S1", "S2"), 10.0)
     wait_for(h.fleet.moving, 10.0, what="the carry moving")
-    assert h.status()["counters"]["confirms"] == 1
+    st = h.status()
+    assert st["counters"]["confirms"] == 1
+    assert st["plan"]["status"] in ("direct", "planned") and st["plan"]["replans"] == 0
+    assert st["goal"] is None
+    h.wait_stage("S2", 20.0)  # a stall is a lack of progress in S2
+    h.fleet.frozen = True  # against a wall the sensors do not see
+    st = wait_for(lambda: (s := h.status())["plan"]["replans"] == 1 and s["stalled_s"] and s,
+                  20.0, what="the stalled carry replanned")
+    assert st["job"]["phase"] == "CARRY" and "no progress" in st["reason"]
+    assert st["counters"]["stalls"] == 1
+    wait_for(lambda: h.status()["plan"]["status"] != "planning", 20.0, what="the replan done")
     h.put(h.keys.goal, json.dumps({"cancel": True}))
     line = job_phase(h, "CANCELLED", 10.0)
     tick = int(line["tick"]) + 1
     wait_for(lambda: h.fleet.all_zero_since(tick), 5.0, what="zero commands to every robot")
+    wait_for(lambda: h.last()["tick"] > tick + 25, 5.0, what="half a second more")
+    st = h.status()
+    assert st["goal"] is None and st["plan"]["status"] == "no goal" and st["stage"] == "IDLE"
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,7 +15,7 @@ import pytest
 
 from fleetd.config import FleetConfig, parse_config
 from fleetd.control.jobs import Job, JobRunner, JobStep
-from fleetd.errors import JobError
+from fleetd.errors import ControlError, JobError
 from fleetd.kinematics import integrate_unicycle
 from fleetd.sim import simulate_job
 from tests.test_daemon_job import ROW
@@ -92,6 +92,13 @@ def test_phases_in_order_with_confirms_and_holds_keep_the_phase() -> None:
     assert run.tick().phase == "CARRY"
     out = run.ticks(2.0)
     assert out.stage in ("S1", "S2")
+    drop = r.carry_goal[-1]
+    r.replan_carry([(3.0, 1.0, 0.0), drop])  # a replan after a stall: its waypoints are tracked
+    out = run.tick()
+    assert out.result is not None and tuple(out.result.goal) == pytest.approx((3.0, 1.0, 0.0))
+    with pytest.raises(ControlError):
+        r.replan_carry([])
+    r.replan_carry([drop])
     r.reform(run.t)  # the carry re-forms (S1, on to S2 once formed), in CARRY
     out = run.tick()
     assert out.phase == "CARRY" and out.stage in ("S1", "S2")

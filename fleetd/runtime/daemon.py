@@ -169,7 +169,7 @@ class Daemon:
         self.goals = GoalTracker(self.ctrl, self.planning, self.events, self.counters)
         self.control = ControlStage(self.ctrl, self.keys, self.n, self.planning, self.counters)
         try:  # issue 23: transport jobs, planned on their own worker (forked before the loop)
-            self.jobs = JobTracker(config, self.keys, self.events, self.counters)
+            self.jobs = JobTracker(config, self.keys, self.events, self.planning, self.counters)
         except Exception:
             self.planning.close()
             raise
@@ -289,7 +289,8 @@ class Daemon:
                 pred, filtered = self.prediction.predict(snap.poses, t_obs, wall_now)
                 points = self.safety.obstacles(pred.poses, snap, wall_now)
                 if job:
-                    res, stage, reason = self.jobs.run(pred.poses, points, self.clock())
+                    res, stage, reason = self.jobs.run(pred.poses, points, self.clock(),
+                                                       snap.obstacles)
                 else:
                     res, stage, reason = self.control.run(
                         pred.poses, self.goals.for_controller(), points
@@ -349,8 +350,9 @@ class Daemon:
         if self.jobs.apply(taken, snap, self.clock(), goal_stage) and self.goals.goal is not None:
             self.goals.clear()  # the job replaces a goal that arrived (or never started)
             log.info("the job replaces the goal")
-        if self.jobs.active:
-            taken = replace(taken, confirms=0)  # the job's confirms are not the goal's
+        if self.jobs.active:  # no goal meanwhile; the goal planning holds the carry's plan
+            self.jobs.replanned(self.planning.poll())
+            return
         self.goals.apply(taken, snap)
 
     def _publish(self, cmd: Command, snap: Snapshot) -> Command:

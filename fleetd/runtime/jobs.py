@@ -25,7 +25,10 @@ While a job runs the tick's control stage calls :meth:`JobTracker.run` (the runn
 stage's calls: :meth:`JobTracker.back` when a HOLD ends (the runner goes on with the same phase,
 :meth:`~fleetd.control.jobs.JobRunner.reform`), :meth:`JobTracker.run` for the step, then
 :meth:`ControlStage.command <fleetd.runtime.control_stage.ControlStage.command>` for the
-commands. Every hold of a goal holds a job the same way (the safety stage runs first).
+commands. Every hold of a goal holds a job the same way (the safety stage runs first). In CARRY
+the carry's plan is the goal planning's (:meth:`GoalPlanning.adopt
+<fleetd.runtime.planning.GoalPlanning.adopt>`): shown as ``status.plan`` and replanned once on a
+stall from the fleet, as a goal's (:meth:`JobTracker.replanned`).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from typing import Any
 from fleetd.config import FleetConfig
 from fleetd.control.jobs import (
     CANCELLED,
+    CARRY,
     DOCK,
     DONE,
     Job,
@@ -50,6 +54,7 @@ from fleetd.runtime import keys as K
 from fleetd.runtime.events import OperatorEvents, Taken
 from fleetd.runtime.inputs import Snapshot
 from fleetd.runtime.plan_worker import PlanWorker, make_worker
+from fleetd.runtime.planning import GoalPlanning, Planned
 from fleetd.safety import HoldPolicy
 
 log = logging.getLogger("fleetd.daemon")
@@ -105,6 +110,7 @@ class JobTracker:
         config: the fleet config.
         keys: the fleet's keys (named in the reasons).
         events: the operator's events (refusals go to ``last_rejected``).
+        planning: the goal planning (the carry's plan is shown and replanned there).
         counters: the daemon's counters (``jobs``, ``rejected_jobs``, ``job_cancels``,
             ``confirms``, ``stalls``).
         worker: the planning worker (default: :func:`~fleetd.runtime.plan_worker.make_worker`
@@ -116,11 +122,13 @@ class JobTracker:
         config: FleetConfig,
         keys: K.Keys,
         events: OperatorEvents,
+        planning: GoalPlanning,
         counters: dict[str, int],
         worker: PlanWorker | None = None,
     ) -> None:
         self.keys = keys
         self.events = events
+        self.goal_planning = planning
         self.counters = counters
         self.on_map = GoalCheck.from_config(config)  # the site's map (issue 21), as for a goal
         self.runner = JobRunner(config)
@@ -135,6 +143,7 @@ class JobTracker:
         """The runner's job (running or ended) is the daemon's: status.job shows it, the
         control stage steps it; a goal taken afterwards clears it."""
         self._stalled = False
+        self._carry: JobPlan | None = None  # the job whose carry the goal planning holds
 
     # ------------------------------------------------------------------ state
     @property
@@ -270,6 +279,7 @@ class JobTracker:
         if self.active and self.runner.cancel():
             had = True
             log.info("job cancelled in %s (%s): every robot stopped where it is", phase, why)
+        self._carry_over()
         if had:
             self.counters["job_cancels"] += 1
         return had
@@ -286,15 +296,46 @@ class JobTracker:
             self.runner.reform(now)
             log.info("fleet back: the job goes on in %s", self.runner.phase)
 
-    def run(self, poses: Any, points: Any, now: float) -> tuple[JobStep, str, str]:
+    def run(
+        self, poses: Any, points: Any, now: float, sensed: Any = None
+    ) -> tuple[JobStep, str, str]:
         """One step of the job at ``poses`` around ``points``: ``(step, stage, reason)``.
+
+        ``sensed``: the drivers' obstacle points of the tick ``(k, 2)`` [m] (a stalled carry's
+        replan goes round them), or None.
 
         Raises:
             FleetError: the runner refused the inputs (the tick holds).
         """
         out = self.runner.step(poses, points, now)
         self.last = out
+        plan = self.runner.plan
+        if out.phase == CARRY and plan is not None:
+            if self._carry is not plan:  # the carry began: its plan is the goal planning's
+                self.goal_planning.adopt([plan.job.drop], plan.carry_plan)
+                self._carry = plan
+            res = out.result
+            if res is not None and sensed is not None:  # issue 14: one replan on a stall
+                index = int(getattr(res, "waypoint_index", 0) or 0)
+                self.goal_planning.on_tick(res, sensed, index)
+        else:
+            self._carry_over()
         return out, out.stage, self.reason(out)
+
+    def replanned(self, done: Planned | None) -> None:
+        """A stalled carry's replan the worker finished: its waypoints become the carry's."""
+        if done is None or done.kind != "replan" or not done.waypoints:
+            return
+        if self.runner.phase == CARRY and self._carry is not None:
+            self.runner.replan_carry(done.waypoints)
+            log.warning("job: the carry replanned after a stall (%d waypoints)",
+                        len(done.waypoints))
+
+    def _carry_over(self) -> None:
+        """The carry ended (or never began): the goal planning forgets its plan."""
+        if self._carry is not None:
+            self._carry = None
+            self.goal_planning.cancelled()
 
     def reason(self, out: JobStep) -> str:
         """The status's reason for a job step (a stall is counted once, and said)."""

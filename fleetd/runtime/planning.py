@@ -166,6 +166,25 @@ class GoalPlanning:
         self.replans = self.sensed = 0
         self._update()
 
+    def adopt(self, goal: list[Pose], plan: Plan | None) -> None:
+        """Take a plan made elsewhere as the goal's: a job's carry (issue 23, ``docs/jobs.md``).
+
+        Shown as the goal's (``status.plan``) and replanned once on a stall (:meth:`on_tick`)
+        like a goal's; :meth:`cancelled` ends it. A plan on the worker is dropped.
+
+        Args:
+            goal: the carry's goal ``[(x [m], y [m], theta [rad])]`` (the drop).
+            plan: its plan, or None (``planner: none``: nothing is shown or replanned).
+        """
+        if self.worker is not None:
+            self.worker.cancel()
+        self._before = None
+        self.request = list(goal) if self.planner is not None else None
+        self.plan = plan if self.planner is not None else None
+        self.status = "off" if self.plan is None else ("direct" if self.plan.direct else "planned")
+        self.replans = self.sensed = 0
+        self._update()
+
     # ------------------------------------------------------------------ results
     def poll(self) -> Planned | None:
         """The plan the worker finished since the last call (the latest request's), or None."""
