@@ -318,7 +318,7 @@ class Daemon:
             self.safety.stats,
         )
         if job:
-            if step is not None:  # a solve-free job tick says so (None: no solve)
+            if step is not None:  # the job's own report, on its ticks without a solve too
                 line["solved"], line["status"] = bool(step.solved), str(step.status)
                 line["stalled_s"] = step.stalled_s
         else:  # issue 14: replan once on a stall, from the fleet (on the worker; when done)
