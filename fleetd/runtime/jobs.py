@@ -282,6 +282,8 @@ class JobTracker:
         self._carry_over()
         if had:
             self.counters["job_cancels"] += 1
+        elif why.endswith(self.keys.job):
+            log.info("job cancel (%s): no job to cancel", why)
         return had
 
     def release(self) -> None:
