@@ -271,6 +271,7 @@ class GridPlanner:
         points: Array | None = None,
         point_radius: float = 0.0,
         _base: GridPlanner | None = None,
+        _extra: Sequence[Obstacle] = (),
     ) -> None:
         for name, v in (("clearance", team), ("margin", margin), ("individual", individual),
                         ("point radius", point_radius)):
@@ -297,6 +298,10 @@ class GridPlanner:
             static.flags.writeable = False
         else:
             static = _base.static
+            if _extra:  # more shapes (with_shapes): burned into a copy of the base's
+                static = static.copy()
+                self._burn(static, list(_extra), None, 0.0)
+                static.flags.writeable = False
         self.static: NDArray[np.float32] = static  # the map and the shapes, no sensed points
         low = static
         if len(self.points):
@@ -512,6 +517,20 @@ class GridPlanner:
         merged = np.vstack([self.points, pts]) if len(self.points) else pts
         return GridPlanner(self.grid, self.obstacles, self.team, self.margin, self.individual,
                            self.shape, merged, radius, _base=self)
+
+    def with_shapes(self, shapes: Sequence[Obstacle]) -> GridPlanner:
+        """This planner plus the obstacles ``shapes`` (world frame, e.g. a job's footprint).
+
+        The map's part of the clearance is this planner's (not computed again): only the
+        cells near the new shapes are lowered, in a copy. Sensed points are kept.
+        """
+        extra = list(shapes)
+        if not extra:
+            return self
+        return GridPlanner(self.grid, [*self.obstacles, *extra], self.team, self.margin,
+                           self.individual, self.shape,
+                           self.points if len(self.points) else None, self.point_radius,
+                           _base=self, _extra=extra)
 
     def plan(self, start: Sequence[float], goals: Sequence[Sequence[float]]) -> Plan:
         """Plan from ``start`` ``(x, y, theta)`` through every goal in turn (as TeamPlanner).

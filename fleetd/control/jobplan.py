@@ -6,23 +6,30 @@ the pickup goes to the drop), the config and every robot's pose, and either retu
 :class:`~fleetd.errors.JobError` with the reason:
 
 1. the pickup and the drop lie in the workspace and at least ``safety.team`` from every
-   obstacle (as a goal must); every slot there (the formation's offset points,
-   :func:`fleetd.control.assign.slots`) lies outside the obstacles, at least
-   ``safety.individual`` from them;
+   obstacle, and the site's map (``map:``) does not refuse them (as a goal must); every slot
+   there (the formation's offset points, :func:`fleetd.control.assign.slots`) lies outside the
+   obstacles and the map's blocked cells, at least ``safety.individual`` from them; no robot
+   stands (centre or offset point) in a blocked cell of the map;
 2. the assignment (:func:`fleetd.control.assign.assign`) over each robot's path lengths to
-   each slot, around the obstacles with the individual clearance (straight lines with
-   ``planner: none``): a robot with no path to any slot, or no assignment that gives every robot
-   a reachable slot, refuses the job; the robots in their slots must stand at least
-   ``safety.individual`` apart (centres and offset points);
+   each slot, around the obstacles with the individual clearance plus ``jobs.route_margin``
+   (with a map: the grid planner's, :class:`~fleetd.control.gridplan.GridPlanner`, on the map
+   with the obstacles burned in, built once per plan; straight lines with ``planner: none``):
+   a robot with no path to any slot, or no assignment that gives every robot a reachable slot,
+   refuses the job; the robots in their slots must stand at least ``safety.individual`` apart
+   (centres and offset points);
 3. the payload's footprint at the pickup and at the drop (the hull of the robots' bodies in
    their slots grown by ``jobs.separation - safety.individual``, so that a robot keeping
    ``safety.individual`` out of it keeps the separation from the docked robots,
    :func:`fleetd.control.docking.footprint`); a robot parked inside one refuses the job;
 4. every spot's approach and the docking order (:func:`fleetd.control.docking.approaches`):
-   the slots at the pickup and at the drop and the parking spots (where the robots stand);
+   the slots at the pickup and at the drop and the parking spots (where the robots stand),
+   each corridor ``safety.individual`` from the obstacles and the map's blocked cells;
 5. every robot's route (the planner with the individual clearance ``safety.individual``
    plus ``jobs.route_margin``) from its way out of its spot to its target's approach point,
-   around the obstacles, the footprint and the other robots' spots and waiting points;
+   around the obstacles, the map (the grid planner with the footprint and the circles burned
+   into a copy of the plan's map), the footprint and the other robots' spots and waiting
+   points; with ``park: stay`` every back-off point ``safety.individual`` from the obstacles
+   and the map's blocked cells;
 6. the carry: the team planner's path from the pickup to the drop (``planner: visibility``).
 """
 
@@ -36,8 +43,9 @@ import numpy as np
 
 from fleetd.control import assign as asg
 from fleetd.control import docking as dk
+from fleetd.control.gridplan import GridPlanner
 from fleetd.control.legs import Leg
-from fleetd.control.planner import Plan, TeamPlanner
+from fleetd.control.planner import Plan, TeamPlanner, goal_refusal
 from fleetd.control.tasks.base import Array
 from fleetd.control.tasks.separation import CENTRE_SHARE, signed_distance
 from fleetd.errors import ControlError, JobError, PlanningError
@@ -45,6 +53,7 @@ from fleetd.geometry import Circle, Obstacle, Polygon, closest_all
 
 if TYPE_CHECKING:
     from fleetd.config import FleetConfig
+    from fleetd.gridmap import GridMap
 
 Pose = tuple[float, float, float]
 """``(x [m], y [m], theta [rad])``."""
@@ -160,7 +169,8 @@ class JobPlan:
         drop_slots: ``(n, 2)`` the slots at the drop, shape order [m].
         assignment: robot ``i`` takes slot ``assignment.slot_of[i]``.
         travel: the assignment's travel as optimised [m]: path lengths around the obstacles
-            (``planner: visibility``) or straight lines (``planner: none``); the optimum.
+            (``planner: visibility``; on the site's map with ``map:``) or straight lines
+            (``planner: none``); the optimum.
         straight: the assignment's straight-line travel, offset points to slots [m].
         straight_optimum: the least straight-line travel of any assignment [m].
         carry: the carry's waypoints ``(x, y, theta)`` [m, m, rad] (the drop last).
@@ -168,6 +178,8 @@ class JobPlan:
         assemble: the ASSEMBLE phase.
         ret: the RETURN phase.
         footprints: the payload's footprint at the pickup and at the drop ``(k, 2)`` [m].
+        costs: ``(n, n)`` the cost matrix the assignment minimised: robot ``i``'s offset
+            point to slot ``j`` [m] (on the map with ``map:``, inf without a path).
     """
 
     job: Job
@@ -183,6 +195,7 @@ class JobPlan:
     assemble: PhasePlan
     ret: PhasePlan
     footprints: tuple[Array, Array]
+    costs: Array
 
     def as_dict(self, ids: list[str]) -> dict[str, Any]:
         """The plan's figures, JSON-ready (``ids``: the robot ids, config order)."""
@@ -219,11 +232,35 @@ class _Site:
         self.approach = float(config.jobs.approach)
         self.planned = config.planner == "visibility"
         self.sides = int(config.planning.circle_sides)
-        self.map_planner = (
-            TeamPlanner(self.obstacles, self.individual, self.route_margin, self.sides)
-            if self.planned
-            else None
-        )
+        self.grow = self.individual + self.route_margin
+        self.grid: GridMap | None = config.grid_map()
+        self.grid_planner: GridPlanner | None = None
+        self.map_planner: TeamPlanner | None = None
+        if self.planned and self.grid is not None:
+            # The map and the configured obstacles, built once per plan: a point (no shape)
+            # whose cells keep grow from both; the ends are refused only in a blocked cell or
+            # outside the map (the distances are this module's checks, with their reasons).
+            self.grid_planner = GridPlanner(self.grid, self.obstacles, 0.0, 0.0, self.grow,
+                                            np.zeros((1, 2)))
+        elif self.planned:
+            self.map_planner = TeamPlanner(self.obstacles, self.individual, self.route_margin,
+                                           self.sides)
+
+    def on_map(self) -> str:
+        """``the map FILE`` (for the reasons); empty without a map."""
+        return "" if self.grid is None else f"the map {self.grid.path}"
+
+    def path(self, start: Array, goal: Array, extra: list[Obstacle]) -> Array:
+        """The planner's path ``(k, 2)`` [m] around the map, the obstacles and ``extra``.
+
+        Raises:
+            PlanningError: no path.
+        """
+        if self.grid_planner is not None:
+            return self.grid_planner.with_shapes(extra).path(start.tolist(), goal.tolist())
+        planner = TeamPlanner([*self.obstacles, *extra], self.individual, self.route_margin,
+                              self.sides)
+        return np.asarray(planner.path(start.tolist(), goal.tolist()), dtype=float)
 
     def points(self, poses: Array) -> Array:
         """Offset points ``(n, 2)`` of poses ``(n, 3)`` [m]."""
@@ -231,11 +268,17 @@ class _Site:
         return np.asarray(poses[:, :2] + self.offset[:, None] * h)
 
     def clearance(self, pts: Array) -> Array:
-        """Distance of each point ``(k, 2)`` to the nearest obstacle [m] (inf: none)."""
-        if not self.obstacles:
-            return np.full(len(pts), math.inf)
-        _, dist = closest_all(self.obstacles, pts)
-        return np.asarray(dist.min(axis=0))
+        """Distance of each point ``(k, 2)`` to the nearest obstacle or blocked cell of the map
+        [m], from below (inf: none)."""
+        pts = np.asarray(pts, dtype=float).reshape(-1, 2)
+        out = np.full(len(pts), math.inf)
+        if self.obstacles:
+            _, dist = closest_all(self.obstacles, pts)
+            out = np.asarray(dist.min(axis=0))
+        if self.grid is not None:
+            out = np.minimum(out, self.grid.clearance(pts))
+            out[self.grid.blocked_at(pts)] = 0.0
+        return out
 
     def approaches(
         self, spots: Array, offset: Array, keepout: tuple[Array, ...], what: str
@@ -243,7 +286,8 @@ class _Site:
         """The approaches of ``spots`` (:func:`fleetd.control.docking.approaches`)."""
         return dk.approaches(
             spots, offset, length=self.approach, clear=self.clear, safety=self.individual,
-            clearance=self.clearance if self.obstacles else None, keepout=keepout, what=what,
+            clearance=self.clearance if self.obstacles or self.grid is not None else None,
+            keepout=keepout, what=what,
         )
 
     def route(
@@ -255,12 +299,17 @@ class _Site:
         below :data:`MIN_ZONE`). Without a path around everything the other robots' circles
         are left out (the separation rows keep the robots apart on the way).
 
+        With a map (``map:``) the route is the grid planner's
+        (:class:`~fleetd.control.gridplan.GridPlanner`: A* on the map with the obstacles and
+        ``extra`` burned in, every cell it crosses ``grow`` from all of them), else the
+        visibility planner's around the obstacles and ``extra``.
+
         Raises:
-            JobError: no path around the obstacles and the footprint.
+            JobError: no path around the obstacles, the map and the footprint.
         """
         if not self.planned:
             return np.asarray(goal, dtype=float)[None, :]
-        grow = self.individual + self.route_margin
+        grow = self.grow
         keep: list[Obstacle] = []
         for o in extra:
             if not isinstance(o, Circle):
@@ -272,17 +321,16 @@ class _Site:
                 keep.append(Circle(center=o.center, radius=r))
         polygons = [o for o in keep if not isinstance(o, Circle)]
         for shapes in (keep, polygons):
-            planner = TeamPlanner([*self.obstacles, *shapes], self.individual,
-                                  self.route_margin, self.sides)
             try:
-                path = planner.path(start.tolist(), goal.tolist())
+                path = self.path(start, goal, shapes)
                 return np.asarray(path[1:], dtype=float)
             except PlanningError:
                 continue
+        where = "" if self.grid is None else f"the blocked cells of {self.on_map()}, "
         raise JobError(
             f"no route for robot {who} from {_xy(start)} to {_xy(goal)} that keeps its offset "
-            f"point {grow:g} m (safety.individual + jobs.route_margin) from the obstacles and "
-            "the payload's footprint"
+            f"point {grow:g} m (safety.individual + jobs.route_margin) from {where}the "
+            "obstacles and the payload's footprint"
         )
 
 
@@ -302,6 +350,28 @@ def _check_place(site: _Site, name: str, pose: Pose) -> None:
                 f"the {name} ({x:g}, {y:g}) is {d:.3f} m from obstacle {k}, closer than "
                 f"safety.team = {cfg.safety.team} m"
             )
+    if site.grid is not None:  # as the map refuses a goal (the daemon checks it first, too)
+        shape = site.shape - site.shape.mean(axis=0)
+        why = goal_refusal(site.grid, pose, cfg.safety.team, site.individual, shape)
+        if why is not None:
+            raise JobError(f"the {name} {why}")
+
+
+def _map_refusal(site: _Site, what: str, p: Array, least: float, why: str) -> None:
+    """Refuse a point ``p`` [m] in a blocked cell of the map or closer than ``least`` [m]."""
+    if site.grid is None:
+        return
+    q = np.asarray(p, dtype=float).reshape(1, 2)
+    if not bool(site.grid.inside(q)[0]):
+        raise JobError(f"{what} {_xy(p)} lies outside {site.on_map()}")
+    if bool(site.grid.blocked_at(q)[0]):
+        raise JobError(f"{what} {_xy(p)} lies in a blocked cell of {site.on_map()}")
+    d = float(site.grid.clearance(q)[0])
+    if d < least:
+        raise JobError(
+            f"{what} {_xy(p)} is {d:.3f} m from a blocked cell of {site.on_map()}, closer "
+            f"than {why} = {least:g} m"
+        )
 
 
 def _check_slots(site: _Site, name: str, slot_pts: Array) -> None:
@@ -315,6 +385,31 @@ def _check_slots(site: _Site, name: str, slot_pts: Array) -> None:
                     f"slot {j} at the {name} {_xy(p)} is {d:.3f} m from obstacle {k}, closer "
                     f"than safety.individual = {site.individual} m"
                 )
+        _map_refusal(site, f"slot {j} at the {name}", p, site.individual, "safety.individual")
+
+
+def _check_parked(site: _Site, start_pts: Array, starts: Array) -> None:
+    """A robot whose centre or offset point stands in a blocked cell of the map: refused."""
+    for i in range(site.n):
+        for part, p in (("offset point", start_pts[i]), ("centre", starts[i, :2])):
+            _map_refusal(site, f"robot {site.ids[i]}'s {part} at its parking spot", p, 0.0, "")
+
+
+def _check_back_off(site: _Site, ret: PhasePlan) -> None:
+    """``park: stay``: a back-off point within ``safety.individual`` of an obstacle or a
+    blocked cell of the map is refused (the robot could not get there)."""
+    pts = np.array([leg.spot[:2] for leg in ret.legs])
+    cl = site.clearance(pts)
+    for i in range(site.n):
+        if site.grid is not None:
+            _map_refusal(site, f"robot {site.ids[i]}'s back-off point at the drop", pts[i],
+                         site.individual, "safety.individual")
+        if cl[i] < site.individual:
+            raise JobError(
+                f"robot {site.ids[i]}'s back-off point at the drop {_xy(pts[i])} is "
+                f"{cl[i]:.3f} m from an obstacle, closer than safety.individual = "
+                f"{site.individual} m"
+            )
 
 
 def _check_bodies(site: _Site, name: str, body: Array) -> None:
@@ -330,6 +425,25 @@ def _check_bodies(site: _Site, name: str, body: Array) -> None:
 
 
 def _costs(site: _Site, start_pts: Array, slot_pts: Array) -> Array:
+    """``(n, n)`` each robot's path length to each slot (offset points) [m]; inf: no path.
+
+    On the map (grid planner), around the obstacles (visibility planner), or straight lines
+    (``planner: none``).
+
+    Raises:
+        JobError: a robot has no path to any slot.
+    """
+    if site.grid_planner is not None:
+        cost, reasons = asg.path_lengths(site.grid_planner.path, start_pts, slot_pts)
+        for i, why in enumerate(reasons):
+            if why:
+                raise JobError(
+                    f"robot {site.ids[i]} has no path to any slot on {site.on_map()} that "
+                    f"keeps its offset point {site.grow:g} m (safety.individual + "
+                    f"jobs.route_margin) from the map's blocked cells and the obstacles "
+                    f"(the planner: {why})"
+                )
+        return cost
     if site.map_planner is None:
         return asg.straight_lengths(start_pts, slot_pts)
     cost, reasons = asg.path_lengths(site.map_planner.path, start_pts, slot_pts)
@@ -502,7 +616,9 @@ def plan_job(config: FleetConfig, job: Job, poses: Any) -> JobPlan:
         carry = carry_plan.waypoints
 
     start_pts = site.points(starts)
-    assignment = asg.assign(_costs(site, start_pts, pick), [f"robot {r}" for r in site.ids])
+    _check_parked(site, start_pts, starts)
+    costs = _costs(site, start_pts, pick)
+    assignment = asg.assign(costs, [f"robot {r}" for r in site.ids])
     straight = asg.straight_lengths(start_pts, pick)
     robot_of = assignment.robot_of
 
@@ -529,7 +645,11 @@ def plan_job(config: FleetConfig, job: Job, poses: Any) -> JobPlan:
         None,
     )
     assemble = _phase(site, parked, at_pick, True)
-    ret = _phase(site, at_drop, parked, True) if job.park == "start" else _back_off(site, at_drop)
+    if job.park == "start":
+        ret = _phase(site, at_drop, parked, True)
+    else:
+        ret = _back_off(site, at_drop)
+        _check_back_off(site, ret)
 
     assert at_pick.footprint is not None and at_drop.footprint is not None
     return JobPlan(
@@ -546,6 +666,7 @@ def plan_job(config: FleetConfig, job: Job, poses: Any) -> JobPlan:
         assemble=assemble,
         ret=ret,
         footprints=(at_pick.footprint, at_drop.footprint),
+        costs=costs,
     )
 
 
