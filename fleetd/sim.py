@@ -1104,11 +1104,12 @@ def simulate_job(
     The robots start at their configured start poses (or ``start``), which are their parking
     spots; the simulated operator confirms at once when the job waits for a confirmation
     (``stages.payload: confirm``). The obstacle points are the ideal lidar's of
-    :func:`simulate` (closest points to every offset point and to the centroid); the poses are
-    exact (no latency, no noise). The run ends at ``DONE`` (``done``), a collision with an
-    obstacle (a centre or offset point within ``safety.individual / 2``) or of two robots
-    (centres within ``safety.individual / 2``), a wheel speed beyond its limit, a non-finite
-    command, or ``duration`` / ``stall_stop_s`` without progress (``timeout``).
+    :func:`simulate` (closest points to every offset point and to the centroid; with a ``map``
+    its blocked cells as the daemon senses them); the poses are exact (no latency, no noise).
+    The run ends at ``DONE`` (``done``), a collision with an obstacle or a blocked cell of the
+    map (a centre or offset point within ``safety.individual / 2``) or of two robots (centres
+    within ``safety.individual / 2``), a wheel speed beyond its limit, a non-finite command, or
+    ``duration`` / ``stall_stop_s`` without progress (``timeout``).
 
     Args:
         config: the fleet config.
@@ -1142,6 +1143,8 @@ def simulate_job(
     plan = runner.start(job, poses0, 0.0)
     ids = config.robot_ids()
     obstacles = config.obstacle_shapes()
+    grid = config.grid_map()  # the site's map: sensed and judged as in simulate()
+    sectors = config.sensing.sectors or 16
     dt = 1.0 / rate_hz
     half = config.safety.individual / 2.0
     wheel_tol = WHEEL_TOLERANCE * (geo.wheel_max - geo.wheel_min)
@@ -1175,14 +1178,21 @@ def simulate_job(
             true = plant.poses
             pts = geo.points(true)
             obs: Array | None = None
-            if obstacles:
+            if obstacles or grid is not None:
                 query = np.vstack([pts, geo.centroid(pts)[None, :], true[:, :2]])
-                cp, dist = closest_all(obstacles, query)
-                near = dist.min(axis=0)
+                near = np.full(len(query), math.inf)
+                if obstacles:
+                    cp, dist = closest_all(obstacles, query)
+                    near = dist.min(axis=0)
+                    obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1],
+                                 config.safety.sensing_range)
+                if grid is not None:  # the map's cells, as the daemon senses them
+                    near = np.minimum(near, grid.clearance(query))
+                    cells = grid.sense(query[: geo.n + 1], config.safety.sensing_range, sectors)
+                    obs = cells if obs is None else np.vstack([obs, cells])
                 worst = np.minimum(near[: geo.n], near[geo.n + 1:])
                 min_clear = min(min_clear, float(worst.min()))
-                obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1], config.safety.sensing_range)
-                if float(worst.min()) < half:
+                if float(worst.min()) < half or float(worst.min()) <= 0.0:
                     i = int(np.argmin(worst))
                     reason = "collision"
                     detail = (f"t={t:.2f} s: robot {ids[i]} is {worst[i]:.3f} m from an obstacle "

@@ -351,8 +351,8 @@ def _check_place(site: _Site, name: str, pose: Pose) -> None:
                 f"safety.team = {cfg.safety.team} m"
             )
     if site.grid is not None:  # as the map refuses a goal (the daemon checks it first, too)
-        shape = site.shape - site.shape.mean(axis=0)
-        why = goal_refusal(site.grid, pose, cfg.safety.team, site.individual, shape)
+        # the formation's fit there is the slots' check (each slot named)
+        why = goal_refusal(site.grid, pose, cfg.safety.team, site.individual, np.zeros((0, 2)))
         if why is not None:
             raise JobError(f"the {name} {why}")
 
