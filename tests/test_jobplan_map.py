@@ -51,7 +51,7 @@ def row(xs: tuple[float, ...] = ROW_X) -> np.ndarray:
 
 
 def fleet(path: Path, starts: np.ndarray, **over: Any) -> Any:
-    """``tests.maps.fleet``'s robots (offset 0.2 m, safety.individual 0.3 m) parked at ``starts``."""
+    """``tests.maps.fleet`` (offset 0.2 m, safety.individual 0.3 m) parked at ``starts``."""
     data = maps.fleet(path, (PICK[0], PICK[1], 0.0), **over)
     data["robots"] = [{"id": f"r{i + 1}", "start": {"x": float(p[0]), "y": float(p[1]),
                                                     "theta_deg": math.degrees(float(p[2]))}}
@@ -80,8 +80,11 @@ def routes(plan: JobPlan) -> list[np.ndarray]:
 
 
 def door_bound(a: np.ndarray, b: np.ndarray, grow: float) -> float:
-    """A lower bound of the length from ``a`` (below the wall) to ``b`` (above) by a path that
-    keeps ``grow`` [m] from the wall: through the door narrowed by ``grow`` on each side [m]."""
+    """A lower bound of the length of a path from ``a`` (below the wall) to ``b`` (above) [m].
+
+    A path that keeps ``grow`` [m] from the wall crosses it in the door narrowed by ``grow``
+    on each side.
+    """
     xs = np.linspace(DOOR_X[0] + grow, DOOR_X[1] - grow, 401)
     lo = np.column_stack([xs, np.full_like(xs, WALL_Y[0])])
     hi = np.column_stack([xs, np.full_like(xs, WALL_Y[1])])
@@ -89,8 +92,10 @@ def door_bound(a: np.ndarray, b: np.ndarray, grow: float) -> float:
 
 
 def test_every_route_goes_through_the_door_and_keeps_its_clearance(tmp_path):
-    """ASSEMBLE and RETURN routes on the map: through the door, clear of the walls by
-    safety.individual + jobs.route_margin at every sampled point."""
+    """ASSEMBLE and RETURN routes on the map: through the door, clear of the walls.
+
+    By safety.individual + jobs.route_margin at every sampled point (exact distances).
+    """
     path = site(tmp_path)
     starts = row()
     cfg = fleet(path, starts)
@@ -115,8 +120,11 @@ def test_every_route_goes_through_the_door_and_keeps_its_clearance(tmp_path):
 
 
 def test_the_assignment_minimises_the_map_path_lengths(tmp_path):
-    """The cost matrix is the map's path lengths: through the door (at least the shortest line
-    through it narrowed by the clearance, at most 6 % more: the grid), and the assignment is the brute-force optimum over it."""
+    """The cost matrix is the map's path lengths; the assignment the optimum over it.
+
+    Each length goes through the door: at least the shortest line through it narrowed by the
+    clearance, at most 6 % more (the grid); the travel is the brute-force optimum.
+    """
     path = site(tmp_path)
     starts = row()
     cfg = fleet(path, starts)
@@ -160,8 +168,10 @@ def test_a_pickup_behind_a_wall_without_a_door_is_refused(tmp_path):
     ],
 )
 def test_a_slot_in_or_near_a_wall_is_refused(tmp_path, pick, reason):
-    """A slot in a blocked cell or within safety.individual of one: refused naming the slot
-    (safety.team 0.5 m lets the pickup itself come that near the wall)."""
+    """A slot in a blocked cell or within safety.individual of one: refused naming the slot.
+
+    safety.team 0.5 m lets the pickup itself come that near the wall.
+    """
     path = site(tmp_path)
     starts = row()
     cfg = fleet(path, starts, safety={"individual": 0.3, "team": 0.5, "sensing_range": 2.5})
@@ -180,8 +190,11 @@ def test_a_robot_parked_in_a_wall_is_refused(tmp_path):
 
 
 def test_a_simulated_job_on_the_map_goes_through_the_door(tmp_path):
-    """``simulate_job`` on the map (its walls sensed): DONE, and no robot centre or offset point
-    ever closer than safety.individual / 2 to a blocked square (exact, from the image)."""
+    """``simulate_job`` on the map (its walls sensed) goes through the door to DONE.
+
+    No robot centre or offset point ever closer than safety.individual / 2 to a blocked
+    square (exact, from the image).
+    """
     path = site(tmp_path)
     starts = row(ROW_X[:3])
     cfg = fleet(path, starts, jobs={"speed": 1.0, "approach": 0.5}, gains={"individual": 2.0},
@@ -202,10 +215,12 @@ def test_a_simulated_job_on_the_map_goes_through_the_door(tmp_path):
 
 
 def test_a_job_on_nav2s_warehouse_map_keeps_off_its_walls():
-    """``config/warehouse.yaml`` (nav2's warehouse map): robots parked in the cross aisle at
-    the racks' foot, the pickup in one aisle and the drop in the next: every route keeps
-    safety.individual + jobs.route_margin from the map's blocked cells (the map's own distance,
-    a lower bound), where the straight lines cut through the racks."""
+    """``config/warehouse.yaml`` (nav2's warehouse map): every route keeps off the racks.
+
+    Robots parked in the cross aisle at the racks' foot, the pickup in one aisle and the drop
+    in the next: every route keeps safety.individual + jobs.route_margin from the map's blocked
+    cells (the map's own distance, a lower bound) where the straight lines cut the racks.
+    """
     cfg = load_config(ROOT / "config" / "warehouse.yaml")
     grid = cfg.grid_map()
     assert grid is not None
@@ -226,9 +241,10 @@ def test_a_job_on_nav2s_warehouse_map_keeps_off_its_walls():
 
 
 def test_without_a_map_routes_stay_the_visibility_planners(tmp_path):
-    """The same site as configured polygons instead of a map: the routes and costs come from
-    the visibility planner (exact, no grid error): the costs are the line through the door's
-    corners grown by the clearance, within 3 % of the door bound."""
+    """The same walls as configured polygons, no map: the visibility planner's costs.
+
+    Exact (no grid): within 3 % of the door bound (the corners' circles are polygons).
+    """
     starts = row()
     walls = [{"polygon": [[-50.0, 4.9], [12.0, 4.9], [12.0, 5.1], [-50.0, 5.1]]},
              {"polygon": [[14.0, 4.9], [50.0, 4.9], [50.0, 5.1], [14.0, 5.1]]}]

@@ -36,6 +36,7 @@ the pickup goes to the drop), the config and every robot's pose, and either retu
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -250,7 +251,7 @@ class _Site:
         """``the map FILE`` (for the reasons); empty without a map."""
         return "" if self.grid is None else f"the map {self.grid.path}"
 
-    def path(self, start: Array, goal: Array, extra: list[Obstacle]) -> Array:
+    def path(self, start: Array, goal: Array, extra: Sequence[Obstacle]) -> Array:
         """The planner's path ``(k, 2)`` [m] around the map, the obstacles and ``extra``.
 
         Raises:
@@ -268,8 +269,10 @@ class _Site:
         return np.asarray(poses[:, :2] + self.offset[:, None] * h)
 
     def clearance(self, pts: Array) -> Array:
-        """Distance of each point ``(k, 2)`` to the nearest obstacle or blocked cell of the map
-        [m], from below (inf: none)."""
+        """Distance of each point ``(k, 2)`` to the obstacles and the map [m] (inf: none).
+
+        The map's part is its clearance (from below), 0 in a blocked cell.
+        """
         pts = np.asarray(pts, dtype=float).reshape(-1, 2)
         out = np.full(len(pts), math.inf)
         if self.obstacles:
@@ -396,8 +399,11 @@ def _check_parked(site: _Site, start_pts: Array, starts: Array) -> None:
 
 
 def _check_back_off(site: _Site, ret: PhasePlan) -> None:
-    """``park: stay``: a back-off point within ``safety.individual`` of an obstacle or a
-    blocked cell of the map is refused (the robot could not get there)."""
+    """``park: stay``: refuse a back-off point too near an obstacle or the map.
+
+    Within ``safety.individual`` of an obstacle or a blocked cell the robot could not get
+    there (its avoidance rows keep it that far).
+    """
     pts = np.array([leg.spot[:2] for leg in ret.legs])
     cl = site.clearance(pts)
     for i in range(site.n):
