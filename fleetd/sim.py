@@ -1001,8 +1001,8 @@ class JobSimResult:
         park_error: at the end, the largest distance of a robot centre to where it stood at
             the start (``park: start``) or of an offset point to its back-off point
             (``stay``) [m].
-        min_clearance: least distance of a robot's centre or offset point to an obstacle [m]
-            (inf without obstacles).
+        min_clearance: least distance of a robot's centre or offset point to an obstacle or a
+            blocked cell of the map [m] (inf without either).
         max_wheel_ratio: largest commanded wheel speed over its limit [-].
         unsolved_ticks: ticks whose QP reported not solved.
         ticks: control ticks run; ``wall_s``: wall time [s].

@@ -19,8 +19,11 @@ import numpy as np
 import pytest
 
 from fleetd.config import load_config, parse_config
+from fleetd.control.gridplan import GridPlanner
 from fleetd.control.jobplan import Job, JobPlan, plan_job
-from fleetd.errors import JobError
+from fleetd.errors import JobError, PlanningError
+from fleetd.geometry import Circle, Polygon
+from fleetd.gridmap import load
 from fleetd.sim import simulate_job
 from tests import maps
 from tests.conftest import ROOT
@@ -261,3 +264,26 @@ def test_without_a_map_routes_stay_the_visibility_planners(tmp_path):
     for i, j in itertools.product(range(4), range(4)):
         lb = door_bound(pts[i], plan.pickup_slots[j], grow)
         assert lb - 1e-6 <= plan.costs[i, j] <= 1.03 * lb
+
+
+def test_with_shapes_is_the_planner_built_with_them_and_leaves_its_base(tmp_path):
+    """``GridPlanner.with_shapes``: the grid of a planner built with the shapes from the start.
+
+    The base planner is unchanged; a disc in the door closes it.
+    """
+    grid = load(site(tmp_path))
+    post = Circle(center=(13.0, 5.0), radius=0.3)
+    box = Polygon(vertices=((2.0, 7.0), (3.0, 7.0), (3.0, 8.0), (2.0, 8.0)))
+    base = GridPlanner(grid, [], 0.0, 0.0, 0.5, np.zeros((1, 2)))
+    before = base.static.copy()
+    more = base.with_shapes([post, box])
+    fresh = GridPlanner(grid, [post, box], 0.0, 0.0, 0.5, np.zeros((1, 2)))
+    assert np.array_equal(more.static, fresh.static)
+    assert np.array_equal(more.free, fresh.free)
+    assert np.array_equal(base.static, before)
+    assert not np.array_equal(more.static, before)
+    a, b = np.array([5.0, 2.0]), np.array([5.0, 8.5])
+    assert len(base.path(a.tolist(), b.tolist())) >= 3  # round by the door
+    with pytest.raises(PlanningError, match="no path"):
+        more.path(a.tolist(), b.tolist())
+    assert base.with_shapes([]) is base
