@@ -35,7 +35,7 @@ lint: $(STAMP)
 TEST_WORKERS ?= 2
 test: lint
 	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
-	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) --dist worksteal --durations=15
+	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) --dist worksteal --durations=30
 	$(BIN)/pytest -q -m "serial and not slow and not hardware"
 
 # Everything but the hardware checks, slow ones included, with hypothesis drawing new examples.
