@@ -21,7 +21,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from fleetd.control.tasks.base import Array
 from fleetd.errors import JobError, PlanningError
@@ -139,6 +138,8 @@ def assign(cost: Array, names: list[str] | None = None) -> Assignment:
         if not np.isfinite(c[:, j]).any():
             raise JobError(f"no robot has a path to slot {j}")
     try:
+        from scipy.optimize import linear_sum_assignment  # 1 s to import: when a job comes
+
         rows, cols = linear_sum_assignment(c)
     except ValueError:
         raise JobError(

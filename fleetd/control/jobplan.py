@@ -44,7 +44,6 @@ import numpy as np
 
 from fleetd.control import assign as asg
 from fleetd.control import docking as dk
-from fleetd.control.gridplan import GridPlanner
 from fleetd.control.legs import Leg
 from fleetd.control.planner import Plan, TeamPlanner, goal_refusal
 from fleetd.control.tasks.base import Array
@@ -54,6 +53,7 @@ from fleetd.geometry import Circle, Obstacle, Polygon, closest_all
 
 if TYPE_CHECKING:
     from fleetd.config import FleetConfig
+    from fleetd.control.gridplan import GridPlanner
     from fleetd.gridmap import GridMap
 
 Pose = tuple[float, float, float]
@@ -241,6 +241,8 @@ class _Site:
             # The map and the configured obstacles, built once per plan: a point (no shape)
             # whose cells keep grow from both; the ends are refused only in a blocked cell or
             # outside the map (the distances are this module's checks, with their reasons).
+            from fleetd.control.gridplan import GridPlanner  # numba: only with a map
+
             self.grid_planner = GridPlanner(self.grid, self.obstacles, 0.0, 0.0, self.grow,
                                             np.zeros((1, 2)))
         elif self.planned:
