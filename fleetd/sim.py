@@ -516,6 +516,31 @@ def make_controller(
     raise ConfigError(f"unknown controller {controller!r}; use 'hqp' or 'leader-follower'")
 
 
+def _sense_world(
+    obstacles: list[Any], grid: Any, query: Array, k: int, sensing_range: float, sectors: int
+) -> tuple[Array, Array | None]:
+    """Each query point's true clearance [m] and what the first ``k`` of them sense.
+
+    The configured ``obstacles`` (closest points within ``sensing_range`` [m]) and the map's
+    cells (``grid``, as the daemon senses them, one beam per of ``sectors``), beside each other.
+
+    Returns:
+        ``(near, sensed)``: ``near`` ``(len(query),)`` the distance to the nearest obstacle or
+        blocked cell [m] (inf: none); ``sensed`` ``(m, 2)`` the points seen [m], or None.
+    """
+    near = np.full(len(query), math.inf)
+    obs: Array | None = None
+    if obstacles:
+        cp, dist = closest_all(obstacles, query)
+        near = dist.min(axis=0)
+        obs = sensed(cp[:, :k], dist[:, :k], sensing_range)
+    if grid is not None:
+        near = np.minimum(near, grid.clearance(query))
+        cells = grid.sense(query[:k], sensing_range, sectors)
+        obs = cells if obs is None else np.vstack([obs, cells])
+    return near, obs
+
+
 def simulate(
     config: FleetConfig,
     goal: Sequence[float],
@@ -694,16 +719,8 @@ def simulate(
             obs: Array | None = None
             if obstacles or grid is not None:
                 query = np.vstack([pts, cen[None, :], true[:, :2]])  # (2n + 1, 2) [m]
-                near = np.full(len(query), math.inf)
-                if obstacles:
-                    cp, dist = closest_all(obstacles, query)
-                    near = dist.min(axis=0)
-                    obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1],
-                                 config.safety.sensing_range)
-                if grid is not None:  # the map's cells, as the daemon senses them
-                    near = np.minimum(near, grid.clearance(query))
-                    cells = grid.sense(query[: geo.n + 1], config.safety.sensing_range, sectors)
-                    obs = cells if obs is None else np.vstack([obs, cells])
+                near, obs = _sense_world(obstacles, grid, query, geo.n + 1,
+                                         config.safety.sensing_range, sectors)
                 cl_p, tick_team, cl_c = near[: geo.n], float(near[geo.n]), near[geo.n + 1 :]
                 min_clear = min(min_clear, float(cl_p.min()))
                 min_clear_c = min(min_clear_c, float(cl_c.min()))
@@ -1180,16 +1197,8 @@ def simulate_job(
             obs: Array | None = None
             if obstacles or grid is not None:
                 query = np.vstack([pts, geo.centroid(pts)[None, :], true[:, :2]])
-                near = np.full(len(query), math.inf)
-                if obstacles:
-                    cp, dist = closest_all(obstacles, query)
-                    near = dist.min(axis=0)
-                    obs = sensed(cp[:, : geo.n + 1], dist[:, : geo.n + 1],
-                                 config.safety.sensing_range)
-                if grid is not None:  # the map's cells, as the daemon senses them
-                    near = np.minimum(near, grid.clearance(query))
-                    cells = grid.sense(query[: geo.n + 1], config.safety.sensing_range, sectors)
-                    obs = cells if obs is None else np.vstack([obs, cells])
+                near, obs = _sense_world(obstacles, grid, query, geo.n + 1,
+                                         config.safety.sensing_range, sectors)
                 worst = np.minimum(near[: geo.n], near[geo.n + 1:])
                 min_clear = min(min_clear, float(worst.min()))
                 if float(worst.min()) < half or float(worst.min()) <= 0.0:
