@@ -410,23 +410,13 @@ def check_goal(config: FleetConfig, goal: Goal, what: str = "goal") -> None:
             ``config.safety.team`` [m] of an obstacle.
 
     """
-    x, y, _ = goal
-    ws = config.workspace
-    if ws is not None and not ws.contains(x, y):
-        raise ControlError(
-            f"{what} ({x:g}, {y:g}) lies outside the workspace x={list(ws.x)}, y={list(ws.y)}"
-        )
-    p = np.array([x, y])
-    for k, o in enumerate(config.obstacle_shapes()):
-        d = o.distance(p)
-        if d < config.safety.team:
-            raise ControlError(
-                f"{what} ({x:g}, {y:g}) is {d:.3f} m from obstacle {k}, closer than "
-                f"safety.team = {config.safety.team} m"
-            )
-    if config.map is not None:  # issue 21: the site's map
-        from fleetd.control.planner import goal_refusal
+    from fleetd.control.planner import goal_refusal, place_refusal
 
+    x, y, _ = goal
+    why = place_refusal(config.workspace, config.obstacle_shapes(), config.safety.team, x, y)
+    if why is not None:
+        raise ControlError(f"{what} {why}")
+    if config.map is not None:  # issue 21: the site's map
         grid = config.grid_map()
         assert grid is not None
         rel = np.asarray(config.formation.shape, dtype=float)

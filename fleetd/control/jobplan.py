@@ -45,7 +45,7 @@ import numpy as np
 from fleetd.control import assign as asg
 from fleetd.control import docking as dk
 from fleetd.control.legs import Leg
-from fleetd.control.planner import Plan, TeamPlanner, goal_refusal
+from fleetd.control.planner import Plan, TeamPlanner, goal_refusal, place_refusal
 from fleetd.control.tasks.base import Array
 from fleetd.control.tasks.separation import CENTRE_SHARE, signed_distance
 from fleetd.errors import ControlError, JobError, PlanningError
@@ -342,19 +342,9 @@ class _Site:
 def _check_place(site: _Site, name: str, pose: Pose) -> None:
     cfg = site.config
     x, y, _ = pose
-    ws = cfg.workspace
-    if ws is not None and not ws.contains(x, y):
-        raise JobError(
-            f"the {name} ({x:g}, {y:g}) lies outside the workspace x={list(ws.x)}, y={list(ws.y)}"
-        )
-    p = np.array([x, y])
-    for k, o in enumerate(site.obstacles):
-        d = o.distance(p)
-        if d < cfg.safety.team:
-            raise JobError(
-                f"the {name} ({x:g}, {y:g}) is {d:.3f} m from obstacle {k}, closer than "
-                f"safety.team = {cfg.safety.team} m"
-            )
+    why = place_refusal(cfg.workspace, site.obstacles, cfg.safety.team, x, y)
+    if why is not None:
+        raise JobError(f"the {name} {why}")
     if site.grid is not None:  # as the map refuses a goal (the daemon checks it first, too)
         # the formation's fit there is the slots' check (each slot named)
         why = goal_refusal(site.grid, pose, cfg.safety.team, site.individual, np.zeros((0, 2)))

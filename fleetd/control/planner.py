@@ -698,6 +698,32 @@ def waypoints_along(
     return Plan(arr, tuple(wps), tuple(legs), length, direct)
 
 
+def place_refusal(
+    workspace: Any, obstacles: Sequence[Obstacle], team: float, x: float, y: float
+) -> str | None:
+    """Why the workspace or the configured obstacles refuse the position ``(x, y)`` [m], or None.
+
+    Args:
+        workspace: ``config.workspace`` (None: no bounds).
+        obstacles: the configured obstacles.
+        team: ``safety.team`` [m]: the least distance from any of them.
+        x: the position's x [m].
+        y: the position's y [m].
+
+    The reason starts with the position, e.g. ``(4, 2) lies outside the workspace ...``.
+    """
+    if workspace is not None and not workspace.contains(x, y):
+        return (f"({x:g}, {y:g}) lies outside the workspace x={list(workspace.x)}, "
+                f"y={list(workspace.y)}")
+    p = np.array([x, y])
+    for k, o in enumerate(obstacles):
+        d = o.distance(p)
+        if d < team:
+            return (f"({x:g}, {y:g}) is {d:.3f} m from obstacle {k}, closer than "
+                    f"safety.team = {team} m")
+    return None
+
+
 def goal_refusal(grid: GridMap, goal: Sequence[float], team: float, individual: float,
                  shape: Array) -> str | None:
     """Why the map refuses a goal ``(x [m], y [m], theta [rad])``, or None (it is fine).
