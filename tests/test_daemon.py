@@ -310,7 +310,11 @@ def test_bad_samples_dropped_and_counted(harness: Callable[..., Harness]) -> Non
     bad = [
         (k.pose("r1"), b'{"t": 1, "seq": 1, "x": NaN, "y": 0, "theta": 0}'),
         (k.pose("r1"), bytes(range(256))),
-        (k.pose("r1"), json.dumps({"t": now, "seq": 1, "x": x + 3.0, "y": y, "theta": 0.0})),
+        # stamped 90 ms ahead (within watchdog.future_tolerance_ms, 100 ms): newer than any pose
+        # the robot published before it arrives, even on a loaded machine, so a jump, not
+        # "backwards" (it is dropped, so the robot's later poses are not judged against it)
+        (k.pose("r1"), json.dumps({"t": now + 0.09, "seq": 1, "x": x + 3.0, "y": y,
+                                   "theta": 0.0})),
         (k.pose("r1"), json.dumps({"t": now - 100, "seq": 1, "x": x, "y": y, "theta": 0.0})),
         (k.pose("r1"), json.dumps({"t": now + 100, "seq": 1, "x": x, "y": y, "theta": 0.0})),
         (k.wheels("r1"), json.dumps({"t": now, "seq": 1, "left": "fast", "right": 0})),
