@@ -36,7 +36,7 @@ from fleetd.config import FleetConfig, parse_config
 from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Measure
 from fleetd.runtime.record import read_record
-from tests.conftest import Proc, Procs, config_data, read_lines, wait_for
+from tests.conftest import Proc, Procs, config_data, wait_for
 from tests.zenoh_util import client_conf, free_port
 
 IDS = ("r1", "r2", "r3", "r4")
@@ -154,6 +154,46 @@ class LocalDriver:
         self.session.close()
 
 
+
+class RecordReader:
+    """Driver records read as they grow: each call parses only the lines appended since.
+
+    What :func:`tests.conftest.read_lines` returns (a torn line is skipped), without parsing a
+    whole record on every poll: a test that polls the records every 50 ms late in a module
+    parsed thousands of lines a poll, and the CPU (and interpreter lock) it took starved the
+    in-process driver of the same process until its poses were late.
+    """
+
+    def __init__(self) -> None:
+        self._read: dict[Path, tuple[int, list[dict[str, Any]]]] = {}
+
+    def lines(self, path: Path) -> list[dict[str, Any]]:
+        """Every complete JSON-object line of ``path`` so far, in order (none: no file)."""
+        done, lines = self._read.get(path, (0, []))
+        try:
+            with path.open("rb") as f:
+                f.seek(done)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        end = data.rfind(b"\n") + 1  # the lines ended so far; the rest may still be written
+        for raw in data[:end].splitlines():
+            obj = _json_object(raw)
+            if obj is not None:
+                lines.append(obj)
+        self._read[path] = (done + end, lines)
+        last = _json_object(data[end:]) if data[end:].strip() else None
+        return [*lines, last] if last is not None else list(lines)
+
+
+def _json_object(raw: bytes) -> dict[str, Any] | None:
+    """``raw`` parsed when it is one JSON object, else None (a torn or foreign line)."""
+    try:
+        obj = json.loads(raw.decode(errors="replace"))
+    except json.JSONDecodeError:
+        return None
+    return obj if isinstance(obj, dict) else None
+
 @dataclass
 class Fleet:
     """A fleet of real processes on one loopback router, and an operator session.
@@ -177,6 +217,7 @@ class Fleet:
     daemon: Proc | None = None
     records: dict[str, list[Path]] = field(default_factory=dict)
     daemon_records: list[Path] = field(default_factory=list)
+    record_reader: RecordReader = field(default_factory=lambda: RecordReader())
     session: zenoh.Session | None = None
 
     def __post_init__(self) -> None:
@@ -322,7 +363,7 @@ class Fleet:
         """Every line of robot ``rid``'s records (all its runs), in order."""
         out: list[dict[str, Any]] = []
         for path in self.records.get(rid, []):
-            out += read_lines(path)
+            out += self.record_reader.lines(path)
         return out
 
     def tracks(self) -> dict[str, Track]:
