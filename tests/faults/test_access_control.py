@@ -117,25 +117,40 @@ def subscribe(session: zenoh.Session, keys: list[str]) -> tuple[Inbox, list[Any]
     return box, [session.declare_subscriber(k, box.callback) for k in keys]
 
 
-def deliver(session: zenoh.Session, key: str, payload: bytes, box: Inbox, what: str) -> None:
-    """Put ``payload`` on ``key`` every 0.2 s until ``box`` has it (fail after :data:`TIMEOUT`)."""
+def _put_until_heard(
+    session: zenoh.Session, key: str, payload: bytes, boxes: list[Inbox], what: str
+) -> None:
+    """Put ``payload`` on ``key`` every 0.2 s until every inbox has it (fail after :data:`TIMEOUT`).
+
+    Again and again: on a loaded machine a subscriber declared just before may not have reached
+    the router when the first copy passes it.
+    """
+
+    def heard() -> bool:
+        return all(box.got(key, payload) for box in boxes)
+
     end = time.monotonic() + TIMEOUT
-    while time.monotonic() < end:
+    while time.monotonic() < end and not heard():
         session.put(key, payload, congestion_control=BLOCK)
         again = time.monotonic() + 0.2
-        while time.monotonic() < again:
-            if box.got(key, payload):
-                return
+        while time.monotonic() < again and not heard():
             time.sleep(0.01)
-    box.wait(key, payload, what)  # fails, naming what did not arrive
+    for box in boxes:
+        box.wait(key, payload, what)  # fails, naming what did not arrive
+
+
+def deliver(session: zenoh.Session, key: str, payload: bytes, box: Inbox, what: str) -> None:
+    """Put ``payload`` on ``key`` until ``box`` has it (fail after :data:`TIMEOUT`)."""
+    _put_until_heard(session, key, payload, [box], what)
 
 
 def barrier(session: zenoh.Session, who: str, boxes: list[Inbox]) -> None:
-    """Put an e-stop from ``session`` and wait until every inbox has it (see module docstring)."""
-    m = marker(who)
-    session.put(KEYS.estop, m, congestion_control=BLOCK)
-    for box in boxes:
-        box.wait(KEYS.estop, m, what=f"the e-stop barrier of {who}")
+    """Put an e-stop marker from ``session`` until every inbox has it (see module docstring).
+
+    Any copy that arrives was put after every earlier put of ``session``, so the ordering
+    argument holds whichever copy it is.
+    """
+    _put_until_heard(session, KEYS.estop, marker(who), boxes, f"the e-stop barrier of {who}")
 
 
 @dataclass
