@@ -384,10 +384,8 @@ def test_unauthorized_cmd_and_goal_puts_never_arrive_while_authorized_ones_do(ne
     assert a.daemon.other_than(set()) == [], "an unauthorized put reached the daemon"
     # positive controls, same sessions: the daemon's command and the operator's goal do arrive
     good_cmd, good_goal = cmd_payload(0.3), goal_payload(11.0)
-    net.open("fleetd").put(KEYS.cmd("r1"), good_cmd, congestion_control=BLOCK)
-    net.open("operator").put(KEYS.goal, good_goal, congestion_control=BLOCK)
-    a.driver.wait(KEYS.cmd("r1"), good_cmd, "the daemon's command at the driver")
-    a.daemon.wait(KEYS.goal, good_goal, "the operator's goal at the daemon")
+    deliver(net.open("fleetd"), KEYS.cmd("r1"), good_cmd, a.driver, "the daemon's command")
+    deliver(net.open("operator"), KEYS.goal, good_goal, a.daemon, "the operator's goal")
     assert a.driver.other_than({good_cmd}) == []
     assert a.daemon.other_than({good_goal}) == []
 
@@ -441,7 +439,9 @@ def test_the_pages_goals_pass_the_router_as_the_console_identity_only(
     box, _subs = subscribe(daemon, [KEYS.goal, KEYS.resume, KEYS.confirm, KEYS.estop])
     sent = {}
     for who in ("viewer", "console"):
-        state, server, url = _page(fleet, pw_net.open(who))
+        session = pw_net.open(who)
+        barrier(session, who, [box])  # the daemon's subscribers are known to this session
+        state, server, url = _page(fleet, session)
         try:
             code, cookie = _post(url, "/api/login", {"token": "a" * 24})
             assert code == 200, who
@@ -450,8 +450,12 @@ def test_the_pages_goals_pass_the_router_as_the_console_identity_only(
             for path, body in (("/api/goal", goal), ("/api/resume", {}), ("/api/confirm", {})):
                 assert _post(url, path, body, c)[0] == 200, (who, path)
             assert _post(url, "/api/estop", {})[0] == 200, who  # the barrier: allowed for all
-            wait_for(lambda: sum(k == KEYS.estop for k, _, _ in box.items) == len(sent) + 1,
-                     TIMEOUT, what=f"{who}'s e-stop at the daemon")
+            wait_for(
+                lambda: len([i for i in box.other_than(set()) if i[0] == KEYS.estop])
+                == len(sent) + 1,
+                TIMEOUT,
+                what=f"{who}'s e-stop at the daemon",
+            )
             sent[who] = K.encode(goal)
         finally:
             server.shutdown()
@@ -473,8 +477,7 @@ def test_a_foxglove_goal_put_by_the_daemon_reaches_the_daemon_only(pw_net: Net) 
     own, _s1 = subscribe(daemon, [KEYS.goal, KEYS.estop])
     other, _s2 = subscribe(op, [KEYS.goal, KEYS.estop])
     goal = goal_payload(7.0)
-    daemon.put(KEYS.goal, goal, congestion_control=BLOCK)
-    own.wait(KEYS.goal, goal, "the daemon's own goal in its process")
+    deliver(daemon, KEYS.goal, goal, own, "the daemon's own goal in its process")
     barrier(daemon, "fleetd", [own, other])
     assert other.other_than(set()) == [], "the daemon's goal put passed the router"
 
@@ -533,13 +536,11 @@ def test_driver_cannot_put_another_robots_keys(net: Net) -> None:
         r2.put(KEYS.robot("r1", leaf), pose_payload(1.0), congestion_control=BLOCK)
     r2.put(KEYS.robot_wildcard("pose"), pose_payload(2.0), congestion_control=BLOCK)
     own = pose_payload(3.0)
-    r2.put(KEYS.pose("r2"), own, congestion_control=BLOCK)  # same session: arrives after the rest
-    box.wait(KEYS.pose("r2"), own, "driver-r2's own pose")
+    deliver(r2, KEYS.pose("r2"), own, box, "driver-r2's own pose")  # same session: after the rest
     assert box.other_than({own}) == []
     # and the driver of r1 may put r1's pose
     mine = pose_payload(4.0)
-    net.open("driver-r1").put(KEYS.pose("r1"), mine, congestion_control=BLOCK)
-    box.wait(KEYS.pose("r1"), mine, "driver-r1's own pose")
+    deliver(net.open("driver-r1"), KEYS.pose("r1"), mine, box, "driver-r1's own pose")
 
 
 def test_driver_subscribes_only_to_its_own_robot(net: Net) -> None:
@@ -563,12 +564,9 @@ def test_driver_subscribes_only_to_its_own_robot(net: Net) -> None:
     r2.put(KEYS.pose("r2"), pose_payload(1.0), congestion_control=BLOCK)
     daemon.put(KEYS.cmd("r2"), cmd_payload(0.1), congestion_control=BLOCK)
     mine, status, resume = cmd_payload(0.4), b'{"stage": "IDLE"}', b"{}"
-    daemon.put(KEYS.cmd("r1"), mine, congestion_control=BLOCK)
-    daemon.put(KEYS.status, status, congestion_control=BLOCK)
-    op.put(KEYS.resume, resume, congestion_control=BLOCK)
-    box.wait(KEYS.cmd("r1"), mine, "r1's own command")
-    box.wait(KEYS.status, status, "the status")
-    box.wait(KEYS.resume, resume, "the operator's resume")
+    deliver(daemon, KEYS.cmd("r1"), mine, box, "r1's own command")
+    deliver(daemon, KEYS.status, status, box, "the status")
+    deliver(op, KEYS.resume, resume, box, "the operator's resume")
     barrier(r2, "driver-r2", [box])
     got = {k for k, _, p in box.items if not p.startswith(b"barrier")}
     assert got == {KEYS.cmd("r1"), KEYS.status, KEYS.resume}
@@ -599,10 +597,8 @@ def test_custom_localization_keys_reach_their_driver_only(tmp_path: Path) -> Non
         time.sleep(0.5)  # declarations reach the router before the puts
         viewer.put("site/mocap/r1", pose_payload(9.0), congestion_control=BLOCK)
         fix, shared = pose_payload(1.0), pose_payload(2.0)
-        loc.put("site/mocap/r1", fix, congestion_control=BLOCK)
-        loc.put("site/mocap/all", shared, congestion_control=BLOCK)
-        r1_box.wait("site/mocap/r1", fix, "the localizer's fix on r1's custom key")
-        r2_box.wait("site/mocap/all", shared, "the localizer's fix on the shared key")
+        deliver(loc, "site/mocap/r1", fix, r1_box, "the localizer's fix on r1's custom key")
+        deliver(loc, "site/mocap/all", shared, r2_box, "the localizer's fix on the shared key")
         barrier(viewer, "viewer", [r1_box, r2_box_estop])
         barrier(loc, "localizer", [r1_box, r2_box_estop])
         assert r1_box.other_than({fix}) == []  # not the viewer's
@@ -619,13 +615,8 @@ def test_every_identity_can_put_estop(net: Net, fleet: FleetConfig) -> None:
     daemon = net.open("fleetd")
     dbox, _dsubs = subscribe(daemon, [KEYS.estop])
     for who in sz.identities(fleet):
-        s = net.open(who)
-        m = marker(who)
-        s.put(KEYS.estop, m, congestion_control=BLOCK)
-        if who != "driver-r1":
-            box.wait(KEYS.estop, m, f"the e-stop of {who} at driver-r1")
-        if who != "fleetd":
-            dbox.wait(KEYS.estop, m, f"the e-stop of {who} at the daemon")
+        boxes = [b for b, owner in ((box, "driver-r1"), (dbox, "fleetd")) if owner != who]
+        _put_until_heard(net.open(who), KEYS.estop, marker(who), boxes, f"the e-stop of {who}")
 
 
 def test_presence_and_status_cannot_be_spoofed(net: Net) -> None:
@@ -730,10 +721,8 @@ def test_both_needs_the_password_and_the_certificate_of_one_identity(
         impostor.put(KEYS.estop, b"impostor", congestion_control=BLOCK)
         # positive control: the real identities' puts arrive
         good_cmd, good_pose = cmd_payload(0.25), pose_payload(1.5)
-        net.open("fleetd").put(KEYS.cmd("r1"), good_cmd, congestion_control=BLOCK)
-        driver.put(KEYS.pose("r1"), good_pose, congestion_control=BLOCK)
-        box.wait(KEYS.cmd("r1"), good_cmd, "the daemon's command")
-        dbox.wait(KEYS.pose("r1"), good_pose, "driver-r1's pose")
+        deliver(net.open("fleetd"), KEYS.cmd("r1"), good_cmd, box, "the daemon's command")
+        deliver(driver, KEYS.pose("r1"), good_pose, dbox, "driver-r1's pose")
         # the impostor's puts reached the router before these (it sent them first); give any
         # stragglers the time of a barrier from a third session before looking
         barrier(net.open("operator"), "operator", [box, dbox])
@@ -1004,9 +993,8 @@ def beta_attack(net: Net, heard: bool) -> tuple[Inbox, Inbox, Inbox]:
             else:
                 s.put(key, payload, congestion_control=BLOCK)
         s.put(f"{BETA.prefix}/**", goal_payload(), congestion_control=BLOCK)
-        m = marker(who)
-        s.put(ALPHA.estop, m, congestion_control=BLOCK)
-        wbox.wait(ALPHA.estop, m, f"the e-stop barrier of {who} at the site operator")
+        what = f"the e-stop barrier of {who} at the site operator"
+        _put_until_heard(s, ALPHA.estop, marker(who), [wbox], what)
     return dbox, rbox, wbox
 
 
@@ -1027,16 +1015,12 @@ def test_a_team_cannot_reach_another_teams_goal_estop_or_commands(
         assert [i for i in wbox.other_than(set()) if i[0] != ALPHA.estop] == []
         # positive controls: beta's operator, beta's daemon and the site operator reach beta
         goal, cmd, site_goal = goal_payload(10.0), cmd_payload(0.3), goal_payload(9.0)
-        net.open("beta.operator").put(BETA.goal, goal, congestion_control=BLOCK)
-        net.open("beta.fleetd").put(BETA.cmd("r1"), cmd, congestion_control=BLOCK)
+        deliver(net.open("beta.operator"), BETA.goal, goal, dbox, "beta's operator's goal")
+        deliver(net.open("beta.fleetd"), BETA.cmd("r1"), cmd, rbox, "beta's daemon's command")
         site_op = net.open("site-operator")
-        site_op.put(BETA.goal, site_goal, congestion_control=BLOCK)
-        site_op.put(BETA.estop, b"site stop", congestion_control=BLOCK)
-        dbox.wait(BETA.goal, goal, "beta's operator's goal at beta's daemon")
-        dbox.wait(BETA.goal, site_goal, "the site operator's goal at beta's daemon")
-        dbox.wait(BETA.estop, b"site stop", "the site operator's e-stop at beta's daemon")
-        rbox.wait(BETA.cmd("r1"), cmd, "beta's daemon's command at beta's driver")
-        rbox.wait(BETA.estop, b"site stop", "the site operator's e-stop at beta's driver")
+        deliver(site_op, BETA.goal, site_goal, dbox, "the site operator's goal at beta's daemon")
+        stop = b"site stop"
+        _put_until_heard(site_op, BETA.estop, stop, [dbox, rbox], "the site operator's e-stop")
 
 
 def test_the_same_cross_team_attack_arrives_without_access_control(tmp_path: Path) -> None:
@@ -1074,8 +1058,8 @@ def test_a_daemon_reads_only_the_poses_of_the_teams_it_avoids(tmp_path: Path) ->
 
         wait_for(sent_and_got, TIMEOUT, interval=0.1, what="beta's pose at alpha's daemon")
         alpha_pose = pose_payload(2.0)
-        net.open("alpha.driver-r1").put(ALPHA.pose("r1"), alpha_pose, congestion_control=BLOCK)
-        poses.wait(ALPHA.pose("r1"), alpha_pose, "alpha's own pose at alpha's daemon")
+        alpha_driver = net.open("alpha.driver-r1")
+        deliver(alpha_driver, ALPHA.pose("r1"), alpha_pose, poses, "alpha's own pose at its daemon")
         bd = net.open("beta.fleetd")
         q = bd.declare_queryable(BETA.status, lambda q: q.reply(BETA.status, b'{"stage": "IDLE"}'))
         for key, payload in (
@@ -1091,13 +1075,9 @@ def test_a_daemon_reads_only_the_poses_of_the_teams_it_avoids(tmp_path: Path) ->
 
         wait_for(lambda: answers(beta_viewer), TIMEOUT, what="beta's status at beta's viewer")
         assert answers(ad) == [] and answers(viewer) == []
-        m = marker("alpha.operator")
-        net.open("alpha.operator").put(ALPHA.estop, m, congestion_control=BLOCK)
-        rest.wait(ALPHA.estop, m, "alpha's barrier at alpha's daemon")
-        spy.wait(ALPHA.estop, m, "alpha's barrier at alpha's viewer")
-        mb = marker("beta.fleetd")
-        bd.put(BETA.estop, mb, congestion_control=BLOCK)
-        bpose.wait(BETA.estop, mb, "beta's barrier at beta's daemon")
+        what = "alpha's barrier at alpha's daemon and viewer"
+        _put_until_heard(net.open("alpha.operator"), ALPHA.estop, marker("a"), [rest, spy], what)
+        _put_until_heard(bd, BETA.estop, marker("beta.fleetd"), [bpose], "beta's barrier")
         assert rest.other_than(set()) == [], "alpha's daemon read beta's keys"
         assert spy.other_than(set()) == [], "alpha's viewer read beta's keys"
         assert bpose.other_than({first}) == [], "beta's daemon read alpha's poses"
