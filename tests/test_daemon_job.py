@@ -266,11 +266,13 @@ def test_dock_waits_for_confirm_then_carries(
     assert st["plan"]["status"] in ("direct", "planned") and st["plan"]["replans"] == 0
     assert st["goal"] is None
     h.wait_stage("S2", 20.0)  # a stall is a lack of progress in S2
+    # a loaded machine may have reported a slow ASSEMBLE as a stall (stall_s is 1 s): counted
+    stalls = h.status()["counters"]["stalls"]
     h.fleet.frozen = True  # against a wall the sensors do not see
     st = wait_for(lambda: (s := h.status())["plan"]["replans"] == 1 and s["stalled_s"] and s,
                   20.0, what="the stalled carry replanned")
     assert st["job"]["phase"] == "CARRY" and "no progress" in st["reason"]
-    assert st["counters"]["stalls"] == 1
+    assert st["counters"]["stalls"] == stalls + 1
     wait_for(lambda: h.status()["plan"]["status"] != "planning", 20.0, what="the replan done")
     h.put(h.keys.goal, json.dumps({"cancel": True}))
     line = job_phase(h, "CANCELLED", 10.0)
