@@ -136,6 +136,9 @@ class CanConfig(_Model):
     """TPDO event timer written to the drives when SYNC is off [ms]."""
     state_timeout_ms: Positive = 500.0
     """Each CiA 402 state transition (and the fault reset) must complete within this [ms]."""
+    sdo_timeout_ms: Positive = 300.0
+    """How long each SDO request waits for the drive's answer [ms] (canopen's own default; the
+    request is then aborted, not sent again); a CAN gateway over a network may want more."""
     eds: str | None = None
     """EDS/DCF file of the drives (path, relative to the working directory): it decides which
     objects the backend writes, within its limits; None = ask each drive (read sub-index 0,

@@ -27,6 +27,7 @@ import zenoh
 
 from drivers.backends.base import get_backend
 from drivers.backends.cia402 import Cia402Backend, DriveUnits
+from drivers.backends.cia402_dict import SdoError
 from drivers.cli import main as driver_main
 from drivers.devices import cia402_od as od402
 from drivers.devices.cia402_od import State
@@ -46,9 +47,10 @@ KEYS = Keys("demo")
 UNITS = {"counts_per_rev": 1000, "gear_ratio": 10, "velocity_units_per_count": 0.5}
 
 
-# The drives of these tests share the process with the backend: a generous host timeout and
-# feedback timeout ride out scheduling stalls; the watchdog and feedback tests set theirs.
-RELAXED = {"host_timeout_ms": 3000, "feedback_timeout_ms": 2000}
+# The drives of these tests share the process with the backend: a generous host timeout, feedback
+# timeout and SDO timeout ride out scheduling stalls (a drive thread held up for 0.3 s on a loaded
+# machine left an SDO read unanswered); the watchdog and feedback tests set theirs.
+RELAXED = {"host_timeout_ms": 3000, "feedback_timeout_ms": 2000, "sdo_timeout_ms": 1500}
 
 
 def make_config(channel: str, **can_fields: Any) -> FleetConfig:
@@ -112,6 +114,30 @@ def backend(channel: str, drives: list[Cia402Drive]) -> Iterator[Cia402Backend]:
     b.open()
     try:
         yield b
+    finally:
+        b.close()
+
+
+@pytest.mark.parametrize("sdo_timeout_ms", [300.0, 1500.0])
+def test_sdo_timeout_ms_is_how_long_a_request_waits_for_its_answer(
+    channel: str, drives: list[Cia402Drive], sdo_timeout_ms: float
+) -> None:
+    """``can.sdo_timeout_ms``: a drive that answers an SDO read 0.8 s late.
+
+    Waited for 1.5 s, the read gets its answer; waited for canopen's default 0.3 s, it is
+    ``no answer``, naming the drive and the object.
+    """
+    b = Cia402Backend(make_config(channel, sdo_timeout_ms=sdo_timeout_ms), 0)
+    b.open()
+    try:
+        port = b._wheels[0].od.port
+        drives[0].delay_sdo(0.8)
+        if sdo_timeout_ms > 800.0:
+            assert int.from_bytes(port.upload(od402.MODES_DISPLAY, 0), "little") == 3
+        else:
+            with pytest.raises(SdoError, match=r"CAN node 1 \(left\): 0x6061:00 .*no answer"):
+                port.upload(od402.MODES_DISPLAY, 0)
+            time.sleep(1.2)  # the late answers arrive and are dropped before the backend closes
     finally:
         b.close()
 

@@ -865,6 +865,7 @@ class Cia402Backend(MotorBackend):
             eds = self._dictionaries[side]
             name = f"CAN node {node_id} ({side})"
             node = canopen.RemoteNode(node_id, eds[1] if eds else od402.make_od(node_id))
+            node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_ms / 1000.0  # [s], per node
             net.add_node(node)
             port = SdoPort(node, name, eds[1] if eds else None)
             dictionary = DriveDictionary(port, eds[1] if eds else None, eds[0] if eds else "probed")

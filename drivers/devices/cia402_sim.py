@@ -42,7 +42,8 @@ Faults to inject: :meth:`Cia402Drive.inject_fault` (statusword fault bit, EMCY, 
 :meth:`set_heartbeat` (heartbeat and guarding replies lost), :meth:`set_silent` (the drive sends
 nothing: no heartbeat, no SDO answers, no guarding replies, no PDOs, no EMCY),
 :meth:`mute_tpdos` (its TPDOs stop, the rest goes on), :meth:`repeat_guard_toggle` (a guarding
-reply with the toggle bit unchanged). :attr:`sdo_aborts` records every transfer it refused.
+reply with the toggle bit unchanged), :meth:`delay_sdo` (its next SDO answers come late).
+:attr:`sdo_aborts` records every transfer it refused.
 
 Everything is time-stamped on the drive's ``time.monotonic()``: :attr:`history` (402 states),
 :attr:`host_signal_t` (the host's last heartbeat or guarding frame), :attr:`trips`,
@@ -189,6 +190,7 @@ class Cia402Drive:
         """SDO transfers the drive aborted: ``("read" | "write", index, sub-index, code)``."""
         self._sdo_request: tuple[str, int, int] = ("read", 0, 0)
         self._tpdos_muted = False
+        self._sdo_delays: deque[float] = deque()  # the next requests' answer delays [s]
         self._watch: tuple[dict[int, float], float] | None = None  # consumers, life time
         self._hb_seen: dict[int, float] = {}  # watched node -> its last heartbeat [s]
         self._rtr_t: float | None = None  # the last guarding RTR, None = not guarding [s]
@@ -414,7 +416,24 @@ class Cia402Drive:
         self._store(od402.ERROR_REGISTER, 0x01 | (0x02 if self._fault_code >> 12 == 2 else 0))
         self._emcy(self._fault_code, 0x01)
 
+    def delay_sdo(self, seconds: float, count: int = 1) -> None:
+        """Answer the next ``count`` SDO requests ``seconds`` late (a slow gateway, a busy CPU)."""
+        with self._lock:
+            self._sdo_delays.extend([float(seconds)] * count)
+
     def _on_sdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
+        if self._silent or self.node is None:
+            return
+        with self._lock:
+            delay = self._sdo_delays.popleft() if self._sdo_delays else 0.0
+        if delay > 0.0:
+            late = threading.Timer(delay, self._answer_sdo, (can_id, bytearray(data), timestamp))
+            late.daemon = True
+            late.start()
+            return
+        self._answer_sdo(can_id, data, timestamp)
+
+    def _answer_sdo(self, can_id: int, data: bytearray, timestamp: float) -> None:
         if self._silent or self.node is None:
             return
         if len(data) >= 4 and data[0] & 0xE0 in (0x20, 0x40):  # initiate download / upload
