@@ -41,8 +41,10 @@ lint: $(STAMP)
 
 # Two phases: everything on $(TEST_WORKERS) pytest-xdist workers, then the `serial` tests alone
 # (timing-sensitive under load: an e-stop's latency under a flood, a late-tick share).
+# ruff and mypy (33 s on a fresh clone) run beside `warm` (numba's kernels, 20 s): two cores.
 TEST_WORKERS ?= 2
-test: lint warm
+test: $(STAMP)
+	$(MAKE) --no-print-directory -j2 lint warm
 	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) --dist worksteal --durations=30
 	$(BIN)/pytest -q -m "serial and not slow and not hardware"
 
