@@ -281,12 +281,14 @@ def test_a_crashed_team_parked_in_the_path_is_kept_away_from(
         wait_for(lambda: a.status()["site"]["teams"] == {"beta": 4}, 10.0, what="beta seen")
         parked.crash()
         t_crash = time.monotonic()
-        st = wait_for(
-            lambda: (s := a.status())["site"]["robots"]["beta"]["r1"]["stale"] and s, 10.0,
-            what="beta's robots listed stale",
-        )
+
+        def all_stale() -> dict[str, Any] | None:  # their last poses were put one after another
+            s = a.status()
+            return s if all(r["stale"] for r in s["site"]["robots"]["beta"].values()) else None
+
+        st = wait_for(all_stale, 10.0, what="beta's robots listed stale")
         assert st["site"]["teams"] == {"beta": 4}
-        assert st["site"]["robots"]["beta"]["r3"]["age_ms"] >= 500.0
+        assert min(r["age_ms"] for r in st["site"]["robots"]["beta"].values()) >= 500.0
         watcher.start()
         a.put(a.keys.goal, json.dumps({"x": 12.0, "y": 0.0, "theta_deg": 0.0}))
         a.wait_stage(("S1", "S2"))
