@@ -258,13 +258,14 @@ def test_a_fleet_that_stops_progressing_in_s2_is_reported_stalled(
     """S2 without progress for stages.stall_s -> status stalled_s and reason, commands unchanged.
 
     The robots stop moving while their poses stay fresh (blocked); once they move again the
-    stall is over. The daemon counts it once and never zeroes the commands for it.
+    stall is over. The daemon counts it once per stay in S2 (a HOLD tick of a loaded machine
+    restarts the watch, docs/control.md) and never zeroes the commands for it.
     """
     # planner none: with the planner the daemon replans at the first stall (test_planning)
     h = harness(config(stages={**BASE.stages.model_dump(), "stall_s": 1.0}, planner="none"))
     h.wait_stage("IDLE")
     h.put(h.keys.goal, json.dumps({"x": 9.0, "y": -2.0, "theta_deg": 0.0}))
-    h.wait_stage("S2", 30.0)
+    since = int(h.wait_stage("S2", 30.0)["tick"]) - 1
     with h.fleet.lock:
         h.fleet.frozen = True
     st = wait_for(
@@ -274,7 +275,8 @@ def test_a_fleet_that_stops_progressing_in_s2_is_reported_stalled(
     )
     assert st["stage"] == "S2" and st["stalled_s"] >= 1.0
     assert "no progress towards the goal" in st["reason"], st["reason"]
-    assert st["counters"]["stalls"] == 1
+    stalls = st["counters"]["stalls"]
+    assert 1 <= stalls <= s2_stays(h, since), "one stall counted once"
     assert h.fleet.moving(), "a stall must not change the commands"
     with h.fleet.lock:
         h.fleet.frozen = False
@@ -283,7 +285,23 @@ def test_a_fleet_that_stops_progressing_in_s2_is_reported_stalled(
         10.0,
         what="the stall to end",
     )
-    assert "no progress" not in st["reason"] and st["counters"]["stalls"] == 1
+    assert "no progress" not in st["reason"] and st["counters"]["stalls"] == stalls
+
+
+def s2_stays(h: Harness, since: int) -> int:
+    """How many stays in S2 the telemetry shows after tick ``since`` (1 without interruption).
+
+    A tick that is not S2 ends a stay, and so does a gap in the tick numbers (a line lost).
+    """
+    with h.tel_lock:
+        lines = [ln for ln in h.telemetry if int(ln.get("tick", -1)) > since]
+    stays, prev = 0, None
+    for ln in lines:
+        s2 = ln.get("stage") == "S2"
+        if s2 and (prev is None or not prev[1] or int(ln["tick"]) != prev[0] + 1):
+            stays += 1
+        prev = (int(ln["tick"]), s2)
+    return stays
 
 
 def test_hold_on_lost_token(harness: Callable[..., Harness]) -> None:
