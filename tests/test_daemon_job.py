@@ -28,7 +28,7 @@ from fleetd.runtime.plan_worker import ThreadPlanWorker
 from fleetd.runtime.record import read_record
 from tests import maps
 from tests.conftest import Procs, query_status, read_lines, wait_for
-from tests.test_daemon import Harness, harness  # noqa: F401  (the fixture)
+from tests.test_daemon import Harness, harness, s2_stays  # noqa: F401  (the fixture)
 from tests.zenoh_util import client_conf, free_port
 
 IDS = ("r1", "r2", "r3")
@@ -265,14 +265,14 @@ def test_dock_waits_for_confirm_then_carries(
     assert st["counters"]["confirms"] == 1
     assert st["plan"]["status"] in ("direct", "planned") and st["plan"]["replans"] == 0
     assert st["goal"] is None
-    h.wait_stage("S2", 20.0)  # a stall is a lack of progress in S2
+    since = int(h.wait_stage("S2", 20.0)["tick"]) - 1  # a stall is a lack of progress in S2
     # a loaded machine may have reported a slow ASSEMBLE as a stall (stall_s is 1 s): counted
     stalls = h.status()["counters"]["stalls"]
     h.fleet.frozen = True  # against a wall the sensors do not see
     st = wait_for(lambda: (s := h.status())["plan"]["replans"] == 1 and s["stalled_s"] and s,
                   20.0, what="the stalled carry replanned")
     assert st["job"]["phase"] == "CARRY" and "no progress" in st["reason"]
-    assert st["counters"]["stalls"] == stalls + 1
+    assert 1 <= st["counters"]["stalls"] - stalls <= s2_stays(h, since)  # once per stay in S2
     wait_for(lambda: h.status()["plan"]["status"] != "planning", 20.0, what="the replan done")
     h.put(h.keys.goal, json.dumps({"cancel": True}))
     line = job_phase(h, "CANCELLED", 10.0)
