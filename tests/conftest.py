@@ -354,12 +354,16 @@ def read_lines(path: Path) -> list[dict[str, Any]]:
     """Read a driver record (JSON lines); a torn line (the writer was killed) is skipped."""
     if not path.exists():
         return []
-    out: list[dict[str, Any]] = []
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(obj, dict):
-            out.append(obj)
-    return out
+    lines = (json_object(line) for line in path.read_text(errors="replace").splitlines())
+    return [obj for obj in lines if obj is not None]
+
+
+def json_object(line: str | bytes) -> dict[str, Any] | None:
+    """One record line parsed when it is a JSON object, else None (a torn or foreign line)."""
+    if isinstance(line, bytes):
+        line = line.decode(errors="replace")
+    try:
+        obj = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return obj if isinstance(obj, dict) else None

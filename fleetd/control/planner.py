@@ -50,7 +50,7 @@ from fleetd.errors import ControlError, PlanningError
 from fleetd.geometry import Circle, Obstacle, Polygon
 
 if TYPE_CHECKING:
-    from fleetd.config import FleetConfig
+    from fleetd.config import FleetConfig, Workspace
     from fleetd.gridmap import GridMap
 
 Array = NDArray[np.float64]
@@ -699,7 +699,7 @@ def waypoints_along(
 
 
 def place_refusal(
-    workspace: Any, obstacles: Sequence[Obstacle], team: float, x: float, y: float
+    workspace: Workspace | None, obstacles: Sequence[Obstacle], team: float, x: float, y: float
 ) -> str | None:
     """Why the workspace or the configured obstacles refuse the position ``(x, y)`` [m], or None.
 

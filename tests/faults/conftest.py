@@ -36,7 +36,7 @@ from fleetd.config import FleetConfig, parse_config
 from fleetd.runtime import keys as K
 from fleetd.runtime.daemon import Measure
 from fleetd.runtime.record import read_record
-from tests.conftest import Proc, Procs, config_data, wait_for
+from tests.conftest import Proc, Procs, config_data, json_object, wait_for
 from tests.zenoh_util import client_conf, free_port
 
 IDS = ("r1", "r2", "r3", "r4")
@@ -154,7 +154,6 @@ class LocalDriver:
         self.session.close()
 
 
-
 class RecordReader:
     """Driver records read as they grow: each call parses only the lines appended since.
 
@@ -178,21 +177,13 @@ class RecordReader:
             return []
         end = data.rfind(b"\n") + 1  # the lines ended so far; the rest may still be written
         for raw in data[:end].splitlines():
-            obj = _json_object(raw)
+            obj = json_object(raw)
             if obj is not None:
                 lines.append(obj)
         self._read[path] = (done + end, lines)
-        last = _json_object(data[end:]) if data[end:].strip() else None
+        last = json_object(data[end:]) if data[end:].strip() else None
         return [*lines, last] if last is not None else list(lines)
 
-
-def _json_object(raw: bytes) -> dict[str, Any] | None:
-    """``raw`` parsed when it is one JSON object, else None (a torn or foreign line)."""
-    try:
-        obj = json.loads(raw.decode(errors="replace"))
-    except json.JSONDecodeError:
-        return None
-    return obj if isinstance(obj, dict) else None
 
 @dataclass
 class Fleet:
@@ -217,7 +208,7 @@ class Fleet:
     daemon: Proc | None = None
     records: dict[str, list[Path]] = field(default_factory=dict)
     daemon_records: list[Path] = field(default_factory=list)
-    record_reader: RecordReader = field(default_factory=lambda: RecordReader())
+    record_reader: RecordReader = field(default_factory=RecordReader)
     session: zenoh.Session | None = None
 
     def __post_init__(self) -> None:
