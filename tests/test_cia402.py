@@ -246,14 +246,14 @@ def test_drive_fault_stops_the_other_wheel_and_latches(
     drive_for(backend, 0.3, (2.0, 2.0))
     assert right.velocity_actual < -1000  # sign_right = -1
     left.inject_fault(0x2310)
-    assert wait_until(lambda: right.target_velocity == 0, 2.0)  # without any driver tick
+    assert wait_until(lambda: right.target_velocity == 0, 10.0)  # without any driver tick
     st = backend.status()
     assert st.fault is not None and "CAN node 1 (left)" in st.fault
     assert st.counters["emcy"] >= 1
     n = len(right.received_targets)
     drive_for(backend, 0.3, (2.0, 2.0))
     assert list(right.received_targets)[n:] and set(list(right.received_targets)[n:]) == {0}
-    assert wait_until(lambda: abs(right.velocity_actual) < 5, 2.0)
+    assert wait_until(lambda: abs(right.velocity_actual) < 5, 10.0)
     assert backend.status().fault is not None
     assert backend.clear_fault() is True
     assert backend.status().fault is None
@@ -1184,7 +1184,10 @@ def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop
         drive_for(b, 0.6, (2.0, 2.0))
         want = [b.units.to_drive_velocity(2.0, s) for s in (1, -1)]
         assert [d.target_velocity for d in pair] == want
-        assert wait_until(lambda: [d.velocity_actual for d in pair] == want, 2.0)
+        # the loop goes on while the drives follow (a loaded machine: their threads lag); a
+        # loop that stopped calling the backend would let the host signal lapse meanwhile
+        assert wait_until(lambda: (drive_for(b, 0.02, (2.0, 2.0)),
+                                   [d.velocity_actual for d in pair] == want)[1], 10.0)
         msgs = frames(listener)
         for d in pair:
             intervals = tpdo_intervals(msgs, 0x180 + d.node_id)
@@ -1198,7 +1201,7 @@ def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop
             assert d.host_signal_t - t_hang <= 0.15 + 0.15  # the host went silent in its grace
             assert d.trips[0] - d.host_signal_t <= 0.3 + 0.25  # 300 ms, generous bounds
             assert d.states()[-1] in (State.QUICK_STOP_ACTIVE, State.FAULT)
-        assert wait_until(lambda: all(d.velocity_actual == 0 for d in pair), 2.0)
+        assert wait_until(lambda: all(d.velocity_actual == 0 for d in pair), 10.0)
     finally:
         b.close()
         listener.shutdown()

@@ -202,13 +202,18 @@ def _page(loopback: Loopback, **kw: Any) -> Iterator[Page]:
     threading.Thread(target=server.serve_forever, daemon=True).start()
     page = Page(f"http://127.0.0.1:{server.server_address[1]}/", server, state)
 
-    def record(s: zenoh.Sample) -> None:
-        att = s.attachment
-        page.puts.append((str(s.key_expr), s.payload.to_bytes(),
-                          None if att is None else att.to_bytes()))
-
     leaves = ("goal", "resume", "confirm", "estop")
-    subs = [rec_session.declare_subscriber(f"fleet/demo/{leaf}", record) for leaf in leaves]
+    wanted = {f"fleet/demo/{leaf}" for leaf in leaves}
+
+    def record(s: zenoh.Sample) -> None:
+        key = str(s.key_expr)
+        if key in wanted:
+            att = s.attachment
+            page.puts.append((key, s.payload.to_bytes(), None if att is None else att.to_bytes()))
+
+    # One subscriber, so one callback thread: the samples are appended in the order they came
+    # (a subscriber per key has a thread per key, which a loaded machine schedules in any order).
+    subs = [rec_session.declare_subscriber("fleet/demo/*", record)]
     # The subscriptions reach the page's session through the router a moment later (under load,
     # later still): a probe on each key until it arrives, so no put of a test meets no route.
     def routed(key: str, probe: bytes) -> bool:
@@ -419,12 +424,17 @@ def test_an_operator_logs_in_acts_and_logs_out(op_page: Page) -> None:
         code, out, _ = p.post(path, body, cookie=cookie)
         assert code == 200 and out["ok"], (path, out)
     p.estop_barrier()
-    assert p.keys() == ["fleet/demo/goal", "fleet/demo/goal", "fleet/demo/resume",
-                        "fleet/demo/confirm", "fleet/demo/estop"]
-    assert json.loads(p.puts[0][1]) == goal and json.loads(p.puts[1][1]) == {"cancel": True}
-    assert all(json.loads(a) == {"via": "fleetd view", "operator": "alice"}
-               for _, _, a in p.puts[:4] if a is not None)
-    assert json.loads(p.puts[4][2] or b"{}") == {"via": "fleetd view"}  # e-stop: anonymous
+    # the e-stop goes at a higher priority than the rest: it may overtake them on the way
+    wait_for(lambda: len([k for k in p.keys() if k != "fleet/demo/estop"]) >= 4, 10.0,
+             what="the operator's four puts")
+    acts = [put for put in p.puts if put[0] != "fleet/demo/estop"]
+    stops = [put for put in p.puts if put[0] == "fleet/demo/estop"]
+    assert [k for k, _, _ in acts] == ["fleet/demo/goal", "fleet/demo/goal", "fleet/demo/resume",
+                                       "fleet/demo/confirm"] and len(stops) == 1
+    assert json.loads(acts[0][1]) == goal and json.loads(acts[1][1]) == {"cancel": True}
+    assert all(a is not None and json.loads(a) == {"via": "fleetd view", "operator": "alice"}
+               for _, _, a in acts)
+    assert json.loads(stops[0][2] or b"{}") == {"via": "fleetd view"}  # e-stop: anonymous
     assert p.post("/api/logout", {}, cookie=cookie)[0] == 200
     assert p.post("/api/goal", goal, cookie=cookie)[0] == 401  # the session is gone
 
