@@ -11,7 +11,7 @@ export MKL_NUM_THREADS := 1
 # where the machine sets PYTHONDONTWRITEBYTECODE (as here): see the README.
 unexport PYTHONDONTWRITEBYTECODE
 
-.PHONY: venv warm collect test test-workers test-slow lint demo bench clean
+.PHONY: venv warm collect test test-slow lint demo bench clean
 
 venv: $(STAMP)
 
@@ -44,19 +44,16 @@ lint: $(STAMP)
 	$(BIN)/ruff check fleetd drivers tools tests
 	$(BIN)/mypy
 
-# Three steps: numba's kernels (20 s on a fresh clone) beside the collection (15 s); then ruff and
-# mypy (33 s) beside everything but the `serial` tests on $(TEST_WORKERS) pytest-xdist workers;
-# then the `serial` tests alone (timing-sensitive under load: an e-stop's latency under a flood,
-# a late-tick share). `make test` fails when any of them fails.
+# ruff and mypy (33 s on a fresh clone) beside numba's kernels (20 s) and pytest's collection
+# (15 s), on two cores; then everything but the `serial` tests on $(TEST_WORKERS) pytest-xdist
+# workers; then the `serial` tests alone (timing-sensitive under load: an e-stop's latency under
+# a flood, a late-tick share).
 TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(MAKE) --no-print-directory -j2 warm collect
-	$(MAKE) --no-print-directory -j2 lint test-workers
-	$(BIN)/pytest -q -m "serial and not slow and not hardware"
-
-test-workers: $(STAMP)
+	$(MAKE) --no-print-directory -j2 lint warm collect
 	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) \
 	  --dist worksteal --durations=30
+	$(BIN)/pytest -q -m "serial and not slow and not hardware"
 
 # Everything but the hardware checks, slow ones included, with hypothesis drawing new examples.
 test-slow: lint warm
