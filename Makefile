@@ -48,7 +48,7 @@ lint: $(STAMP)
 # (15 s), on two cores; then everything but the `serial` tests on $(TEST_WORKERS) pytest-xdist
 # workers; then the `serial` tests alone (timing-sensitive under load: an e-stop's latency under
 # a flood, a late-tick share).
-TEST_WORKERS ?= 2
+TEST_WORKERS ?= 3
 test: $(STAMP)
 	$(MAKE) --no-print-directory -j2 lint warm collect
 	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) \

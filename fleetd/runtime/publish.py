@@ -5,8 +5,12 @@
 publish, and no motion command leaves after an e-stop was received (the loop checks the latch
 under the same lock). Every command published, zeros included, is reported to ``sent`` (the
 prediction's command history, the deadman watch), so what the robots were told is known.
-The commands are put with Zenoh's real-time priority and express (not batched), so that they
-leave ahead of the telemetry and reach the drivers with no wait for a batch to fill.
+The commands are put with Zenoh's real-time priority, so that they leave ahead of the telemetry
+on the same links. They are not express: zenoh's transmission thread sends them at once anyway
+(it sends what is queued whenever it is idle), and an express put writes the message out in the
+loop's own thread. Measured with ``make bench``'s end-to-end run, four runs of each, interleaved
+on a loaded machine: without express the daemon used 15.3-18.2 % of a core (with: 19.3-22.2 %),
+pose-to-command p50 3.0-4.1 ms (with: 4.5-8.8 ms) and 0-5 late ticks in 500 (with: 12-52).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import zenoh
 from fleetd.runtime import keys as K
 
 CMD_PRIORITY = zenoh.Priority.REAL_TIME
-"""Zenoh priority of the ``cmd`` publications (the highest; express as well)."""
+"""Zenoh priority of the ``cmd`` publications (the highest)."""
 
 
 class Outputs:
@@ -54,11 +58,10 @@ class Outputs:
         self.lock = threading.Lock()
         """The e-stop latch and the command publishing."""
         self.seq = 0
-        # Commands are the loop's reason to be: sent at once (express: not held for a batch)
-        # and ahead of the samples and telemetry on the same links (real-time priority).
+        # Commands are the loop's reason to be: ahead of the samples and telemetry on the same
+        # links (real-time priority); not express (see the module's docstring).
         self._cmd: list[Any] = [
-            session.declare_publisher(keys.cmd(i), priority=CMD_PRIORITY, express=True)
-            for i in ids
+            session.declare_publisher(keys.cmd(i), priority=CMD_PRIORITY) for i in ids
         ]
         self._status = session.declare_publisher(keys.status)
         self._telemetry = session.declare_publisher(keys.telemetry)
