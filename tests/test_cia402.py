@@ -79,6 +79,19 @@ def drive_for(b: Cia402Backend, seconds: float, cmd: tuple[float, float] | None 
         time.sleep(0.02)
 
 
+def drive_until(
+    b: Cia402Backend, cmd: tuple[float, float] | None, cond: Callable[[], Any],
+    timeout: float = 10.0,
+) -> Any:
+    """Run the backend as the driver loop does until ``cond()`` holds (its value, else falsy).
+
+    For what must happen while the loop runs: the simulated drives' threads answer late on a
+    loaded machine (enabling, the first targets, the feedback), and a loop that stopped
+    calling the backend would let its host signal lapse meanwhile.
+    """
+    return wait_until(lambda: (drive_for(b, 0.02, cmd), cond())[1], timeout)
+
+
 @pytest.fixture(autouse=True)
 def no_leaks() -> Iterator[None]:
     """Every test shuts its virtual CAN buses and threads down."""
@@ -243,8 +256,7 @@ def test_drive_fault_stops_the_other_wheel_and_latches(
 ) -> None:
     """A drive fault zeroes both targets at once; commands stay 0 until clear_fault()."""
     left, right = drives
-    drive_for(backend, 0.3, (2.0, 2.0))
-    assert right.velocity_actual < -1000  # sign_right = -1
+    assert drive_until(backend, (2.0, 2.0), lambda: right.velocity_actual < -1000)  # sign -1
     left.inject_fault(0x2310)
     assert wait_until(lambda: right.target_velocity == 0, 10.0)  # without any driver tick
     st = backend.status()
@@ -258,8 +270,8 @@ def test_drive_fault_stops_the_other_wheel_and_latches(
     assert backend.clear_fault() is True
     assert backend.status().fault is None
     assert [d.state for d in drives] == [State.OPERATION_ENABLED] * 2
-    drive_for(backend, 0.2, (2.0, 2.0))
-    assert (left.target_velocity, right.target_velocity) == (1592, -1592)
+    assert drive_until(backend, (2.0, 2.0),
+                       lambda: (left.target_velocity, right.target_velocity) == (1592, -1592))
 
 
 def test_persistent_fault_keeps_the_robot_stopped(
@@ -931,9 +943,11 @@ def test_state_says_which_drive_watchdog_is_armed(channel: str, drives: list[Cia
                         100,
                         30,
                     )
-                drive_for(b, 0.3, (1.0, 1.0))
-                assert b.status().counters["guard_replies"] > 2
-                assert all(d.counters["guard_replies"] > 2 for d in drives)
+                def guarded(b: Cia402Backend = b) -> bool:
+                    return b.status().counters["guard_replies"] > 2 and all(
+                        d.counters["guard_replies"] > 2 for d in drives)
+
+                assert drive_until(b, (1.0, 1.0), guarded)
         finally:
             b.close()
 
@@ -989,8 +1003,8 @@ def test_node_guarding_stops_the_drives_when_the_loop_hangs(
     b = Cia402Backend(make_config(channel, watchdog="guarding", host_timeout_ms=300), 0)
     b.open()
     try:
-        drive_for(b, 0.3, (2.0, 2.0))
-        assert all(abs(d.velocity_actual) > 1000 for d in drives)
+        assert drive_until(b, (2.0, 2.0), lambda: all(abs(d.velocity_actual) > 1000
+                                                       for d in drives))
         t_hang = time.monotonic()
         assert wait_until(lambda: all(d.trips for d in drives), 5.0)
         for d in drives:
@@ -1183,11 +1197,8 @@ def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop
         frames(listener)
         drive_for(b, 0.6, (2.0, 2.0))
         want = [b.units.to_drive_velocity(2.0, s) for s in (1, -1)]
-        assert [d.target_velocity for d in pair] == want
-        # the loop goes on while the drives follow (a loaded machine: their threads lag); a
-        # loop that stopped calling the backend would let the host signal lapse meanwhile
-        assert wait_until(lambda: (drive_for(b, 0.02, (2.0, 2.0)),
-                                   [d.velocity_actual for d in pair] == want)[1], 10.0)
+        assert drive_until(b, (2.0, 2.0), lambda: [d.target_velocity for d in pair] == want
+                           and [d.velocity_actual for d in pair] == want)
         msgs = frames(listener)
         for d in pair:
             intervals = tpdo_intervals(msgs, 0x180 + d.node_id)
@@ -1292,8 +1303,8 @@ def test_without_an_eds_the_drive_is_probed_before_anything_is_written(channel: 
             assert [a for a in d.sdo_aborts if a[0] == "write"] == []
             assert ("read", 0x1800, 5) not in [a[:3] for a in d.sdo_aborts]  # known from sub 0
             assert d.value(0x1800, 2) == 1 and d.value(0x1801, 1) == 0x40000280 + d.node_id
-        drive_for(b, 0.3, (1.0, 1.0))
-        assert pair[0].target_velocity == b.units.to_drive_velocity(1.0, 1)
+        assert drive_until(b, (1.0, 1.0),
+                           lambda: pair[0].target_velocity == b.units.to_drive_velocity(1.0, 1))
     finally:
         b.close()
         for d in pair:
