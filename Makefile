@@ -44,13 +44,14 @@ lint: $(STAMP)
 	$(BIN)/ruff check fleetd drivers tools tests
 	$(BIN)/mypy
 
-# ruff and mypy (33 s on a fresh clone) beside numba's kernels (20 s) and pytest's collection
-# (15 s), on two cores; then everything but the `serial` tests on $(TEST_WORKERS) pytest-xdist
-# workers; then the `serial` tests alone (timing-sensitive under load: an e-stop's latency under
-# a flood, a late-tick share).
+# ruff and mypy (30 s on a fresh clone) beside numba's kernels and pytest's collection (about
+# 45 s for the three on two cores); then everything but the `serial` tests on $(TEST_WORKERS)
+# pytest-xdist workers (the machine's two cores busy: a fleet test waits on its real-time fleet,
+# while another worker computes); then the `serial` tests alone (timing-sensitive under load: an
+# e-stop's latency under a flood, a late-tick share).
 TEST_WORKERS ?= 3
 test: $(STAMP)
-	$(MAKE) --no-print-directory -j2 lint warm collect
+	$(MAKE) --no-print-directory -j3 lint warm collect
 	$(BIN)/pytest -q -m "not slow and not hardware and not serial" -n $(TEST_WORKERS) \
 	  --dist worksteal --durations=30
 	$(BIN)/pytest -q -m "serial and not slow and not hardware"
