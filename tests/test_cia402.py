@@ -847,7 +847,7 @@ def test_one_failed_heartbeat_send_does_not_stop_the_host_heartbeat(
     listener = can.Bus(interface="virtual", channel=channel)
     try:
         failing = FailingSends(b, 0x77F, times=1)
-        assert wait_until(lambda: (drive_for(b, 0.05), failing.failed)[1], 3.0)
+        assert drive_until(b, None, lambda: failing.failed, 3.0)
         t_fail = time.time()
         drive_for(b, 2.0, (0.0, 0.0))
         after = [m for m in frames(listener) if m.arbitration_id == 0x77F]
@@ -874,7 +874,7 @@ def test_heartbeat_sends_failing_in_a_row_warn_then_fault_once_the_bus_is_gone(
             3.0,
         )
         assert warned and b.status().fault is None  # a warning only, before the outage ends
-        assert wait_until(lambda: (drive_for(b, 0.05), b.status().fault)[1], 3.0)
+        assert drive_until(b, None, lambda: b.status().fault, 3.0)
         fault = b.status().fault or ""
         assert "host heartbeat: no frame sent for" in fault and "the CAN bus is gone" in fault
         assert failing.failed[-1] - failing.failed[0] >= 0.8 - 0.15
@@ -900,7 +900,7 @@ def test_clear_fault_starts_the_host_heartbeat_again(
     b.open()
     try:
         failing = FailingSends(b, 0x77F, times=1)  # before issue 20 the thread ended here
-        assert wait_until(lambda: (drive_for(b, 0.05), failing.failed)[1], 3.0)
+        assert drive_until(b, None, lambda: failing.failed, 3.0)
         signals = getattr(b, "_signals", None)
         if signals is not None:
             signals.stop()  # and now it is gone anyway: clear_fault() must start it again
@@ -962,7 +962,7 @@ def test_feedback_older_than_the_timeout_is_a_fault(
         drive_for(b, 0.2, (1.0, 1.0))
         assert b.status().fault is None
         drives[0].mute_tpdos(True)
-        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        assert drive_until(b, None, lambda: b.status().fault, 3.0)
         fault = b.status().fault or ""
         assert (
             "CAN node 1 (left): feedback (TPDO" in fault and "can.feedback_timeout_ms 300" in fault
@@ -1024,7 +1024,7 @@ def test_a_missing_guarding_reply_is_a_fault(channel: str, drives: list[Cia402Dr
     try:
         drive_for(b, 0.2, (1.0, 1.0))
         drives[1].set_heartbeat(False)  # no more replies
-        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        assert drive_until(b, None, lambda: b.status().fault, 3.0)
         assert "CAN node 2 (right): no node guarding reply for" in (b.status().fault or "")
         assert wait_until(lambda: drives[0].target_velocity == 0)
         drives[1].set_heartbeat(True)
@@ -1043,7 +1043,7 @@ def test_a_guarding_reply_with_an_unchanged_toggle_bit_is_a_fault(
         drive_for(b, 0.3, (1.0, 1.0))
         assert b.status().fault is None
         drives[0].repeat_guard_toggle()
-        assert wait_until(lambda: (drive_for(b, 0.02), b.status().fault)[1], 3.0)
+        assert drive_until(b, None, lambda: b.status().fault, 3.0)
         fault = b.status().fault or ""
         assert "CAN node 1 (left): node guarding reply with the toggle bit unchanged" in fault
         assert b.status().counters["guard_toggle_errors"] == 1
