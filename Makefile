@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml constraints.txt
 # The compiled S2 tick and the map's kernels (issue 21), loaded (compiled after a change) once,
 # before the processes that use them.
 warm: $(STAMP)
-	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.control.gridplan"
+	$(BIN)/python -c "import fleetd.control.compiled, fleetd.gridmap_kernels, fleetd.geometry_kernels, fleetd.control.gridplan"
 
 # pytest's rewritten test modules, written once before the workers load them.
 collect: $(STAMP)

@@ -7,8 +7,14 @@ Importing this module does not import numba (the drivers' config check never nee
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
+
+
+def enabled() -> bool:
+    """Whether the compiled paths are on: ``FLEETD_JIT`` is not ``0`` in the environment."""
+    return os.environ.get("FLEETD_JIT", "1") != "0"
 
 
 def njit(signature: str | None = None) -> Callable[[Any], Any]:
@@ -29,4 +35,4 @@ def njit(signature: str | None = None) -> Callable[[Any], Any]:
     return deco
 
 
-__all__ = ["njit"]
+__all__ = ["enabled", "njit"]

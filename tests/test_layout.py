@@ -22,8 +22,8 @@ FLOORS: dict[str, tuple[str, ...]] = {
     # the leaves every floor may use: errors, config, geometry, the shared encoders and options
     "leaf": (
         "fleetd", "fleetd.errors", "fleetd.config", "fleetd.kinematics", "fleetd.geometry",
-        "fleetd.graph", "fleetd.gridmap", "fleetd.gridmap_kernels", "fleetd.team",
-        "fleetd.encoding", "fleetd.args", "fleetd.jit",
+        "fleetd.graph", "fleetd.gridmap", "fleetd.gridmap_kernels", "fleetd.geometry_kernels",
+        "fleetd.team", "fleetd.encoding", "fleetd.args", "fleetd.jit",
     ),
     # the pure core: no I/O, no clocks, no Zenoh
     "safety": ("fleetd.safety.*",),

@@ -17,13 +17,13 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-import os
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from fleetd import jit
 from fleetd.control import linalg
 from fleetd.control import stages as st
 from fleetd.control.hqp import HQPSolution, HQPSolver, Level, build_problem, objective_key
@@ -274,7 +274,7 @@ class Controller:
         """The :class:`~fleetd.control.compiled.FastS2` of this controller, or None."""
         if wanted is False:
             return None
-        if os.environ.get("FLEETD_JIT", "1") == "0":
+        if not jit.enabled():
             if wanted:
                 raise ControlError("compiled=True, but FLEETD_JIT=0 in the environment")
             return None

@@ -22,14 +22,16 @@ Pure: arrays in, arrays out.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
+from fleetd import jit
 from fleetd.geometry import Obstacle, nearest_per_sector, sense
-from fleetd.kinematics import offset_points
 
 if TYPE_CHECKING:
     from fleetd.gridmap import GridMap
@@ -77,6 +79,9 @@ class ObstacleMap:
         sectors: ``sensing.sectors`` per query point; 0 = no reduction.
         known: add the known shapes' points (``sensing.known_obstacles``), and the map's.
         grid: the site's map (``FleetConfig.grid_map()``), or None.
+        compiled: reduce with the compiled :func:`fleetd.geometry_kernels.nearest_per_sector`
+            (the same indices); default: when the compiled paths are on
+            (:func:`fleetd.jit.enabled`).
     """
 
     def __init__(
@@ -87,17 +92,34 @@ class ObstacleMap:
         sectors: int,
         known: bool = True,
         grid: GridMap | None = None,
+        compiled: bool | None = None,
     ) -> None:
         self.shapes = list(shapes) if known else []
         self.grid = grid if known else None
         self.offsets = np.asarray(offsets, dtype=float)
         self.sensing_range = float(sensing_range)
         self.sectors = int(sectors)
+        self._offsets = self.offsets.tolist()
+        self._reduce: Callable[[Array, Array, float, int], NDArray[np.int64]] = nearest_per_sector
+        if compiled if compiled is not None else jit.enabled():
+            from fleetd import geometry_kernels  # numba: loaded here, never inside a tick
+
+            self._reduce = geometry_kernels.nearest_per_sector
 
     def queries(self, poses: Array) -> Array:
-        """The sensor's query points ``(n + 1, 2)``: every offset point, then the centroid [m]."""
-        pts = offset_points(np.asarray(poses, dtype=float), self.offsets)
-        return np.vstack([pts, pts.mean(axis=0, keepdims=True)])
+        """The sensor's query points ``(n + 1, 2)``: every offset point, then the centroid [m].
+
+        The offset points of eq. 4 (``x + l cos(theta), y + l sin(theta)``), in scalars: a
+        handful of numbers, where numpy's calls cost more than the arithmetic.
+        """
+        rows = [
+            [x + off * math.cos(th), y + off * math.sin(th)]
+            for (x, y, th), off in zip(np.asarray(poses, dtype=float).tolist(), self._offsets,
+                                       strict=True)
+        ]
+        n = len(rows)
+        rows.append([sum(r[0] for r in rows) / n, sum(r[1] for r in rows) / n])
+        return np.array(rows, dtype=float)
 
     def points(self, poses: Array, sensed: Array) -> tuple[Array, ObstacleStats]:
         """The obstacle points for ``Controller.step`` and what was done to get them.
@@ -119,7 +141,7 @@ class ObstacleMap:
             known = np.vstack([known, cells]) if len(known) else cells
         cloud = np.vstack([known, sensed]) if len(sensed) else known
         if reduce and len(cloud):
-            cloud = cloud[nearest_per_sector(cloud, q, self.sensing_range, self.sectors)]
+            cloud = cloud[self._reduce(cloud, q, self.sensing_range, self.sectors)]
         total = len(known) + len(sensed)
         return cloud, ObstacleStats(len(sensed), len(known), len(cloud), total - len(cloud))
 
