@@ -699,7 +699,7 @@ def test_a_dead_fake_lidar_publishes_no_points_and_reports_sensor_stale(
 ) -> None:
     """fail_lidar(): no obstacle points after it, state sensor_stale with sensor and its age."""
     s, op = net
-    cfg = make_config(obstacles=NEAR)
+    cfg = make_config(obstacles=NEAR, fake={"lidar_hz": 1000.0})  # a scan every tick
     wall = WallClock()
     backend = FakeBackend(cfg, 0)
     obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
@@ -737,6 +737,32 @@ def test_a_dead_fake_lidar_publishes_no_points_and_reports_sensor_stale(
     driver.shutdown()
 
 
+def test_the_fake_lidar_is_published_once_per_scan_at_its_rate(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """fake.lidar_hz 10 at a 50 Hz driver: a scan every 5th tick, never stale between scans."""
+    s, op = net
+    cfg = make_config(obstacles=NEAR)
+    assert cfg.fake.lidar_hz == 10.0  # the default
+    wall = WallClock()
+    obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
+    driver = Driver(cfg, "r1", FakeBackend(cfg, 0), s, wall_clock=wall)
+    connected(driver, op)
+    mono = time.monotonic()
+    for _ in range(50):  # 1 s of ticks
+        mono += 0.02
+        wall.now += 0.02
+        driver.tick(mono)
+        st = driver.state()
+        assert not st.sensor_stale and st.sensor_age_ms is not None
+        assert st.sensor_age_ms <= 100.0 + 1e-6
+    time.sleep(0.3)
+    assert 9 <= len(obstacles.msgs) <= 11
+    stamps = [m.t for m in obstacles.msgs]
+    assert stamps == sorted(set(stamps))  # each scan once
+    driver.shutdown()
+
+
 class LateScanBackend(FakeBackend):
     """The fake, its lidar's scans reaching the backend 150 ms after they were taken."""
 
@@ -750,7 +776,7 @@ def test_obstacle_points_carry_the_stamp_of_their_scan(
 ) -> None:
     """A scan taken 150 ms before the tick: its points are stamped then, not at publishing."""
     s, op = net
-    cfg = make_config(obstacles=NEAR)
+    cfg = make_config(obstacles=NEAR, fake={"lidar_hz": 1000.0})  # a scan every tick
     wall = WallClock()
     obstacles = Collector(op, KEYS.obstacles("r1"), ObstaclesMsg)
     driver = Driver(cfg, "r1", LateScanBackend(cfg, 0), s, wall_clock=wall)

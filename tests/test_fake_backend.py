@@ -341,8 +341,8 @@ def test_fail_lidar_keeps_the_last_scan_with_its_old_stamp_until_restored() -> N
 
 def test_lidar_fails_after_the_configured_distance() -> None:
     """fake.lidar_fail_after_m: fresh scans until the robot truly travelled that far."""
-    cfg = make_config(obstacles=NEAR, fake={"lidar_fail_after_m": 0.2})
-    b, clock = fake(cfg)
+    cfg = make_config(obstacles=NEAR, fake={"lidar_fail_after_m": 0.2, "lidar_hz": 1000.0})
+    b, clock = fake(cfg)  # (a scan at every 20 ms step)
     start = b.true_pose[:2]
     b.set_wheel_speeds(2.0, 2.0)  # 0.33 m/s
     last = None
@@ -355,6 +355,26 @@ def test_lidar_fails_after_the_configured_distance() -> None:
     gone = b.read_scan()
     assert b.lidar_failed and gone is not None and gone.t < clock.now
     assert last is not None and gone.t - last.t <= 0.1
+
+
+def test_the_lidar_scans_at_its_rate_and_gives_the_same_scan_between() -> None:
+    """fake.lidar_hz: one new scan per period of the clock; between, the last one, its stamp."""
+    for hz in (10.0, 25.0):
+        b, clock = fake(make_config(obstacles=NEAR, fake={"lidar_hz": hz}))
+        b.set_wheel_speeds(2.0, 2.0)
+        stamps = []
+        for _ in range(200):  # 4 s of 20 ms steps
+            advance(b, clock, 0.02)
+            sc = b.read_scan()
+            assert sc is not None and sc.t <= clock.now
+            stamps.append(sc.t)
+        new = sorted(set(stamps))
+        assert len(new) == pytest.approx(4.0 * hz, abs=1)
+        gaps = np.diff(new)
+        assert gaps.min() >= 1.0 / hz - 0.02 - 1e-9 and gaps.max() <= 1.0 / hz + 0.02 + 1e-9
+    with pytest.raises(ConfigError, match="lidar_hz"):
+        make_config(fake={"lidar_hz": 1.5})  # every scan stale before the next (500 ms)
+    make_config(fake={"lidar_hz": 1.5, "lidar": False})  # no lidar: no rate to check
 
 
 def test_lidar_fails_after_the_configured_time_option_over_config() -> None:

@@ -16,6 +16,8 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 - ``seed``: seed of the noise and loss generator (None: from the OS).
 - ``lidar`` (config only): false = no lidar (``scan()`` is None, the driver publishes no
   obstacle points), like a hardware backend.
+- ``lidar_hz`` [Hz] (config ``fake.lidar_hz``, 10): the lidar's scan rate; the driver publishes
+  each scan once;
 - ``lidar_fail_after_m`` [m], ``lidar_fail_after_s`` [s] (fault injection, ``fleet-driver
   --lidar-fail-after-m`` / ``--lidar-fail-after-s``): the lidar goes silent once the robot has
   truly travelled this far, or this long after the first step: no new scan, the last one keeps
@@ -33,6 +35,7 @@ Test options (``config.fake``, overridden by keyword options / the CLI):
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -101,6 +104,8 @@ class FakeBackend(MotorBackend):
         self._first_step: float | None = None  # time of the first step [s]
         self._lidar_failed = False
         self._last_scan: Scan | None = None
+        self._scan_period = 1.0 / _option(options, "lidar_hz", fake.lidar_hz, 1e-3, None)  # [s]
+        self._scan_slot: int | None = None  # the period of the last scan on the clock
         # [s]; 0 = no drive watchdog; never within three driver ticks (the driver sets every tick)
         self._drive_timeout_s = (
             max(fake.drive_timeout_ms / 1e3, 3.0 / config.driver.rate_hz)
@@ -224,6 +229,9 @@ class FakeBackend(MotorBackend):
     def read_scan(self) -> Scan | None:
         """A scan of the ideal lidar at the true pose, stamped with the last step's time.
 
+        A new scan once per ``1 / fake.lidar_hz`` of the backend's clock (the periods counted
+        from its epoch), the same scan, with its stamp, in between.
+
         Closest point of each obstacle within ``sensing_range`` of the true centre ``(k, 2)``
         [m]. Once the lidar failed (:meth:`fail_lidar`, ``lidar_fail_after_m``,
         ``lidar_fail_after_s``) the last scan, with its old stamp (None if there was none).
@@ -243,6 +251,10 @@ class FakeBackend(MotorBackend):
                 self._lidar_failed = by_m or by_s
             if self._lidar_failed:
                 return self._last_scan
+            slot = math.floor(t / self._scan_period)
+            if slot == self._scan_slot and self._last_scan is not None:
+                return self._last_scan  # the lidar's next scan is not due yet (lidar_hz)
+            self._scan_slot = slot
             x, y = float(self._pose[0]), float(self._pose[1])
         scan = Scan(points=sense(self._obstacles, np.array([[x, y]]), self._range), t=t)
         with self._lock:

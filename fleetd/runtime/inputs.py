@@ -1,8 +1,14 @@
 """The daemon's view of the drivers: the latest valid sample of every robot, and its health.
 
-Zenoh callbacks call :meth:`FleetInputs.on_sample` and :meth:`FleetInputs.on_alive`; they only
-parse, validate and store (under a lock). The loop calls :meth:`FleetInputs.snapshot` once per
-tick and gets the poses, obstacle points, ages and the robots' problems.
+:meth:`FleetInputs.on_sample` parses, validates and stores one sample (under a lock);
+:meth:`FleetInputs.on_alive` notes a liveliness token. The daemon's pose callback only stamps and
+queues each pose (:meth:`FleetInputs.receive`), waking the loop once every live robot has one
+of the period; the loop validates the queue in one go (:meth:`FleetInputs.take_received`, from
+:meth:`FleetInputs.wait_fresh` and before its snapshot): on this kind of machine a thread's work
+right after it wakes costs several times its cost in a busy loop, so the parsing belongs in the
+loop's one burst per tick, not in a callback thread's burst per pose (issue 24). The loop calls
+:meth:`FleetInputs.snapshot` once per tick and gets the poses, obstacle points, ages and the
+robots' problems.
 
 Checks (defaults from ``config.watchdog``):
 
@@ -38,6 +44,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -65,6 +72,9 @@ THIN_FACTOR = 4
 """A dense scan is thinned at receipt to this many times ``sensing.sectors`` around its robot."""
 MAX_UNKNOWN_IDS = 32
 """Distinct unknown robot ids counted by name; the rest only in the total."""
+RECEIVED_MAX = 1024
+"""Samples :meth:`FleetInputs.receive` holds for the loop; a flood of more drops the oldest
+before they are parsed (counted in :attr:`FleetInputs.received_dropped`)."""
 
 
 @dataclass(slots=True)
@@ -181,6 +191,12 @@ class FleetInputs:
         self.fresh = threading.Condition(self.lock)
         """Notified when the pose :meth:`wait_fresh` waits for is accepted."""
         self._waiting_since: float | None = None
+        self._received: deque[tuple[str, str, bytes, float, float]] = deque(maxlen=RECEIVED_MAX)
+        """Samples received, not yet validated: ``(leaf, id, payload, rx_mono, rx_wall)``."""
+        self._rx_pose: dict[str, float] = {}
+        """Receipt time of each robot's latest pose received, valid or not [s, monotonic]."""
+        self.received_dropped = 0
+        """Received samples dropped unparsed because the loop had not taken them in time."""
         self.slots = {r.id: RobotSlot(id=r.id, index=i) for i, r in enumerate(config.robots)}
         self.order = config.robot_ids()
         self.unknown_total = 0
@@ -205,25 +221,26 @@ class FleetInputs:
         """Each robot's deadman while commanded (guarded by ``lock``)."""
 
     # ---------------------------------------------------------------- callbacks (any thread)
-    def on_sample(self, leaf: str, robot_id: str, payload: bytes) -> str | None:
+    def on_sample(
+        self, leaf: str, robot_id: str, payload: bytes, rx: tuple[float, float] | None = None
+    ) -> str | None:
         """Validate and store one driver sample.
 
         Args:
             leaf: ``pose``, ``wheels`` or ``obstacles``.
             robot_id: the ``<id>`` of the key.
             payload: the raw payload.
+            rx: its receipt time ``(monotonic, wall)`` [s]; default: now.
 
         Returns:
             None when accepted, else the reason it was dropped.
 
         """
-        rx_mono, rx_wall = self.clock(), self.wall()
+        rx_mono, rx_wall = (self.clock(), self.wall()) if rx is None else rx
         model = LEAVES.get(leaf)
         if robot_id not in self.slots or model is None:
             with self.lock:
-                self.unknown_total += 1
-                if robot_id in self.unknown or len(self.unknown) < MAX_UNKNOWN_IDS:
-                    self.unknown[robot_id] = self.unknown.get(robot_id, 0) + 1
+                self._count_unknown(robot_id)
             return "unknown_robot"
         # Parse outside the lock: a flood of big payloads must not hold up the loop's snapshot.
         msg: Any = None
@@ -267,12 +284,56 @@ class FleetInputs:
                 self.deadman.state(robot_id, msg.deadman, excused, rx_mono)
             return None
 
+    def receive(self, leaf: str, robot_id: str, payload: bytes) -> None:
+        """Stamp one driver sample and hold it for the loop (any thread; validated later).
+
+        The receipt time is taken now, as :meth:`on_sample` would take it. A pose wakes
+        :meth:`wait_fresh` once every live robot has a pose received since the time it waits
+        for (valid or not: the loop then validates them, and waits on if one was refused).
+        Samples of robots that are not in the fleet are counted and dropped at once.
+        """
+        rx_mono, rx_wall = self.clock(), self.wall()
+        with self.lock:
+            if robot_id not in self.slots:
+                self._count_unknown(robot_id)
+                return
+            if len(self._received) == RECEIVED_MAX:
+                self.received_dropped += 1  # the oldest goes: the deque's maxlen
+            self._received.append((leaf, robot_id, payload, rx_mono, rx_wall))
+            if leaf == "pose":
+                self._rx_pose[robot_id] = rx_mono
+                since = self._waiting_since
+                if since is not None and self._all_fresh(since, self._rx_pose):
+                    self.fresh.notify_all()
+
+    def _count_unknown(self, robot_id: str) -> None:
+        """Count a sample of a robot that is not in the fleet (the caller holds the lock)."""
+        self.unknown_total += 1
+        if robot_id in self.unknown or len(self.unknown) < MAX_UNKNOWN_IDS:
+            self.unknown[robot_id] = self.unknown.get(robot_id, 0) + 1
+
+    def take_received(self) -> int:
+        """Validate and store every sample :meth:`receive` holds, in order (the loop's thread).
+
+        Returns:
+            How many were taken.
+        """
+        with self.lock:
+            if not self._received:
+                return 0
+            taken = list(self._received)
+            self._received.clear()
+        for leaf, rid, payload, rx_mono, rx_wall in taken:
+            self.on_sample(leaf, rid, payload, (rx_mono, rx_wall))
+        return len(taken)
+
     def wait_fresh(self, since: float, deadline: float) -> bool:
         """Wait until every live robot has a pose received at or after ``since``.
 
         The daemon calls it at the start of a tick so that it computes from the poses the
         drivers published at this period's boundary rather than the previous period's. Robots
-        whose liveliness token is gone are not waited for (the fleet holds anyway).
+        whose liveliness token is gone are not waited for (the fleet holds anyway). The samples
+        held by :meth:`receive` are validated here, in the caller's thread.
 
         Args:
             since: monotonic time [s]; a pose received before it is not fresh.
@@ -281,23 +342,34 @@ class FleetInputs:
         Returns:
             True when every live robot had a fresh pose, False on the deadline.
         """
-        with self.fresh:
-            self._waiting_since = since
-            try:
-                while True:
-                    if self._all_fresh(since):
-                        return True
-                    left = deadline - self.clock()
-                    if left <= 0.0:
-                        return False
+        while True:
+            self.take_received()
+            with self.fresh:
+                if self._all_fresh(since):
+                    return True
+                left = deadline - self.clock()
+                if left <= 0.0:
+                    return False
+                if self._received:
+                    continue  # arrived meanwhile: validate them first
+                self._waiting_since = since
+                try:
                     self.fresh.wait(left)
-            finally:
-                self._waiting_since = None
+                finally:
+                    self._waiting_since = None
 
-    def _all_fresh(self, since: float) -> bool:
-        """Whether every live robot has a pose received at or after ``since`` (under the lock)."""
+    def _all_fresh(self, since: float, rx: dict[str, float] | None = None) -> bool:
+        """Whether every live robot has a pose received at or after ``since`` (under the lock).
+
+        ``rx``: receipt times per robot to judge by (default: its latest accepted pose's).
+        """
         for s in self.slots.values():
             if s.alive is not False:
+                if rx is not None:
+                    t = rx.get(s.id)
+                    if t is None or t < since:
+                        return False
+                    continue
                 p = s.latest.get("pose")
                 if p is None or p.rx_mono < since:
                     return False

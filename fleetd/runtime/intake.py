@@ -3,10 +3,12 @@
 :class:`Intake` declares the daemon's subscribers, its liveliness subscriber and token and the
 status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
 
-* the drivers' poses (``robot/*/pose``) go to :meth:`FleetInputs.on_sample
-  <fleetd.runtime.inputs.FleetInputs.on_sample>` from their subscriber's callback, which parses,
-  validates and stores them at once (their receipt time is the pose's observation time without
-  synchronized clocks, and the loop waits for them: :meth:`Intake.wait_fresh`);
+* the drivers' poses (``robot/*/pose``) are stamped and held by their subscriber's callback
+  (:meth:`FleetInputs.receive <fleetd.runtime.inputs.FleetInputs.receive>`: their receipt time
+  is the pose's observation time without synchronized clocks), which wakes the loop once every
+  live robot's pose of the period is in (:meth:`Intake.wait_fresh`); the loop validates them
+  (:meth:`FleetInputs.on_sample <fleetd.runtime.inputs.FleetInputs.on_sample>`) in its own
+  burst of work rather than the callback thread in one burst per pose (issue 24);
 * the drivers' other samples (``wheels``, ``obstacles``, ``state``) wait in ring channels
   (:data:`SAMPLE_RING` each, the newest kept) that the loop drains (:meth:`Intake.drain`) into
   the same :meth:`FleetInputs.on_sample`, before it waits for the period's poses and when it
@@ -154,15 +156,25 @@ class Intake:
         return wrapped
 
     def _sample_cb(self, leaf: str) -> Callable[[zenoh.Sample], None]:
+        rids = self._rids
+
         def cb(sample: zenoh.Sample) -> None:
-            if sample.kind != zenoh.SampleKind.PUT:
+            if sample.kind != _PUT:
                 return
-            rid = self.keys.robot_id_of(str(sample.key_expr))
-            if rid is None:
-                return
-            self.inputs.on_sample(leaf, rid, sample.payload.to_bytes())
+            rid = self._robot_id(str(sample.key_expr), rids)
+            if rid is not None:
+                self.inputs.receive(leaf, rid, sample.payload.to_bytes())
 
         return cb
+
+    def _robot_id(self, key: str, rids: dict[str, str]) -> str | None:
+        """The robot id of a driver key, remembered for the fleet's own keys (any thread)."""
+        rid = rids.get(key)
+        if rid is None:
+            rid = self.keys.robot_id_of(key)
+            if rid is not None and len(rids) < MAX_KEYS:  # a stranger's keys bounded
+                rids[key] = rid
+        return rid
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         rid = self.keys.robot_id_of(str(sample.key_expr))
@@ -174,9 +186,12 @@ class Intake:
         """Hand every sample waiting in the ring channels to the inputs; returns how many.
 
         Each is stamped with the time it is taken (its receipt time for the inputs: at most a
-        tick late, which the ages of ``wheels``, ``obstacles`` and ``state`` allow for).
+        tick late, which the ages of ``wheels``, ``obstacles`` and ``state`` allow for). The
+        poses the callback held (:meth:`FleetInputs.receive
+        <fleetd.runtime.inputs.FleetInputs.receive>`) are validated first, with their own
+        receipt times.
         """
-        taken = 0
+        taken = self.inputs.take_received()
         rids = self._rids
         for leaf, sub in self._rings:
             for _ in range(SAMPLE_RING):
@@ -186,14 +201,9 @@ class Intake:
                         break
                     if sample.kind != _PUT:
                         continue
-                    key = str(sample.key_expr)
-                    rid = rids.get(key)
+                    rid = self._robot_id(str(sample.key_expr), rids)
                     if rid is None:
-                        rid = self.keys.robot_id_of(key)
-                        if rid is None:
-                            continue
-                        if len(rids) < MAX_KEYS:  # the fleet's own keys, a stranger's bounded
-                            rids[key] = rid
+                        continue
                     self.inputs.on_sample(leaf, rid, sample.payload.to_bytes())
                     taken += 1
                 except Exception:  # like a callback: never into the loop
