@@ -446,6 +446,77 @@ def test_wait_fresh_waits_for_every_live_robot_pose_of_the_period() -> None:
     assert inp.wait_fresh(mark, time.monotonic() + 30.0)
 
 
+def test_received_poses_keep_their_receipt_time_and_are_validated_by_the_taker() -> None:
+    """FleetInputs.receive stamps and holds; take_received validates, in order, with the stamps."""
+    inp, c = make()
+    for rid in inp.order:
+        inp.on_alive(rid, True)
+    inp.receive("pose", "r1", pose(c, 1.0))
+    inp.receive("pose", "r1", b"not json")
+    inp.receive("pose", "ghost", pose(c, 1.0))  # not in the fleet: counted, not held
+    assert inp.unknown_status() == {"total": 1, "by_id": {"ghost": 1}}
+    assert "pose" not in inp.slots["r1"].latest  # nothing validated yet
+    t_rx = c.t
+    c.t += 0.15  # taken 150 ms later: the pose's age counts from its receipt
+    assert inp.take_received() == 2 and inp.take_received() == 0
+    latest = inp.slots["r1"].latest["pose"]
+    assert latest.rx_mono == t_rx and latest.msg.x == 1.0
+    assert inp.slots["r1"].dropped == {"invalid": 1}
+    snap = inp.snapshot()
+    assert snap.pose_age[0] == pytest.approx(0.15 + BASE.timing.pose_latency_ms / 1e3)
+
+
+def test_wait_fresh_is_woken_by_received_poses_and_waits_on_past_a_refused_one() -> None:
+    """The callback's receive wakes wait_fresh once all are in; an invalid one is not fresh."""
+    import threading
+    import time
+
+    inp = FleetInputs(BASE)  # real clocks: the wait blocks on a condition
+    for rid in inp.order:
+        inp.on_alive(rid, True)
+    mark = time.monotonic()
+
+    def receive_all(x: float, bad: str | None = None) -> None:
+        for k, rid in enumerate(inp.order):
+            msg = {"t": time.time(), "seq": 1, "x": float(k) + x, "y": 0.0, "theta": 0.0}
+            inp.receive("pose", rid, b"{" if rid == bad else json.dumps(msg).encode())
+
+    th = threading.Timer(0.05, receive_all, (0.0,))
+    th.start()
+    assert inp.wait_fresh(mark, time.monotonic() + 30.0)
+    th.join()
+    # r2's pose of the next period is garbage: not fresh, the wait goes on to its deadline
+    mark = time.monotonic()
+    th = threading.Timer(0.02, receive_all, (0.01, "r2"))
+    th.start()
+    t0 = time.monotonic()
+    assert not inp.wait_fresh(mark, t0 + 0.3)
+    th.join()
+    assert time.monotonic() - t0 >= 0.3 and inp.slots["r2"].dropped == {"invalid": 1}
+    # ... unless r2's valid pose comes before it
+    mark = time.monotonic()
+    th = threading.Timer(0.02, receive_all, (0.02, "r2"))
+    th2 = threading.Timer(0.1, lambda: inp.receive("pose", "r2", json.dumps(
+        {"t": time.time(), "seq": 2, "x": 1.02, "y": 0.0, "theta": 0.0}).encode()))
+    th.start()
+    th2.start()
+    assert inp.wait_fresh(mark, time.monotonic() + 30.0)
+    th.join()
+    th2.join()
+
+
+def test_a_flood_of_received_samples_keeps_only_the_newest() -> None:
+    """More than RECEIVED_MAX samples before a take: the oldest are dropped unparsed, counted."""
+    from fleetd.runtime.inputs import RECEIVED_MAX
+
+    inp, c = make()
+    for k in range(RECEIVED_MAX + 10):
+        inp.receive("pose", "r1", pose(c, 0.0, seq=k + 1))
+    assert inp.received_dropped == 10
+    assert inp.take_received() == RECEIVED_MAX
+    assert inp.slots["r1"].latest["pose"].msg.seq == RECEIVED_MAX + 10
+
+
 def test_payloads_bigger_or_deeper_than_any_valid_message_are_refused_before_parsing() -> None:
     """Size and bracket bounds per message kind: refused at once; valid maxima still parse."""
     from fleetd.runtime import keys as K
