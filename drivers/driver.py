@@ -404,8 +404,12 @@ class Driver:
             log.error("robot %s backend fault: %s", self.robot_id, reason)
 
     # --- the loop -------------------------------------------------------------------------
-    def tick(self, now: float | None = None) -> None:
+    def tick(self, now: float | None = None, wall: float | None = None) -> None:
         """One driver step at ``now`` (``time.monotonic()`` [s]).
+
+        ``wall``: the wall clock's time at ``now`` [s] (default: read now). :func:`run_drivers`
+        gives each robot of its loop the same instant on both clocks, so that a robot ticked
+        later in the turn does not stamp a state of ``now`` with a later time.
 
         Pumps the backend, checks its health, sends the wheel speeds (zero under deadman, e-stop
         or fault), reads the feedback, localizes, publishes, and writes the record line
@@ -417,7 +421,7 @@ class Driver:
         "deadman", "estopped", "fault", "localization_stale"}``.
         """
         mono = time.monotonic() if now is None else float(now)
-        wall = self._wall()
+        wall = self._wall() if wall is None else float(wall)
         self._count("ticks")
         self._tick_no += 1
         with self._backend_lock:  # the e-stop callback waits at most one tick's backend calls
@@ -785,8 +789,10 @@ def run_drivers(drivers: list[Driver], rate_hz: float, stop: threading.Event) ->
     the wall clock's period boundaries (:class:`RateTimer` with phase 0), so every driver on one
     clock publishes its pose at the same instant and the daemon, ticking just after, computes
     from fresh poses. A tick more than a period behind skips the missed slots (no burst of
-    catch-up ticks); late ticks are counted in each driver's ``late_ticks``. A driver whose own
-    :meth:`Driver.stop` was called leaves the loop alone (it is shut down at once).
+    catch-up ticks); late ticks are counted in each driver's ``late_ticks``. Every driver of a
+    turn steps and stamps at the turn's start (both clocks), however late in the turn it runs.
+    A driver whose own :meth:`Driver.stop` was called leaves the loop alone (it is shut down at
+    once).
     """
     timer = RateTimer(rate_hz, phase=0.0)
     active = list(drivers)
@@ -802,7 +808,8 @@ def run_drivers(drivers: list[Driver], rate_hz: float, stop: threading.Event) ->
                         active.remove(d)
                         continue
                     try:
-                        d.tick(now)
+                        # the turn's instant on this driver's wall clock, however late its turn
+                        d.tick(now, d._wall() - (time.monotonic() - now))
                     except Exception:  # one robot's bug must not stop the others' loop
                         log.exception("robot %s: tick failed; zeroing its wheels", d.robot_id)
                         d._latch_fault("driver tick failed (see the log)")

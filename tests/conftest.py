@@ -260,6 +260,23 @@ class Procs:
             ],
         )
 
+    def drivers(self, config: Path, *extra: str) -> Proc:
+        """``fleet-driver --config C --all --backend fake extra...``: every robot, one process.
+
+        One Zenoh session and one loop for the whole fleet, each robot with its own driver
+        (deadman, e-stop latch, ``state``, liveliness token): a fleet test that never stops,
+        kills or signals one robot's driver alone saves a process start (about 0.7 s of CPU)
+        and a process's running share per robot. ``--record F.jsonl`` writes ``F-<id>.jsonl``
+        per robot (or expands ``{robot}`` in the name); the options apply to every robot alike
+        (no per-robot ``--seed``); the log is the one process's (``drivers.log``). The robots
+        tick one after another in each loop turn, each stamping the turn's instant
+        (:func:`drivers.driver.run_drivers`).
+        """
+        return self.start(
+            "drivers",
+            ["-m", "drivers.cli", "--config", str(config), "--all", "--backend", "fake", *extra],
+        )
+
     def stop_all(self) -> None:
         """SIGINT everything still running, then kill what does not exit."""
         for p in reversed(self.procs):

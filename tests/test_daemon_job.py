@@ -2,8 +2,9 @@
 
 The fast tests run the daemon in-process over a real loopback router with in-process robots
 (:class:`tests.test_daemon.Harness`); :func:`test_job_end_to_end_with_processes` runs one whole
-job with real processes (``fleetd router``, ``fleetd run``, ``fleet-driver --backend fake``) and
-checks it from the fake drivers' own records.
+job with real processes (``fleetd router``, ``fleetd run``, and ``fleet-driver --all --backend
+fake``: the three robots' drivers in one process) and checks it from the fake drivers' own
+records.
 """
 
 from __future__ import annotations
@@ -341,8 +342,8 @@ def test_job_end_to_end_with_processes(procs: Procs, tmp_path: Path) -> None:
     keys = K.Keys(cfg.fleet)
     procs.router(port)
     recs = {rid: tmp_path / f"driver-{rid}.jsonl" for rid in IDS}
-    for rid in IDS:
-        procs.driver(cfg_path, rid, "--record", str(recs[rid]))
+    # the three robots' fake drivers in one process: --record writes driver-<id>.jsonl per robot
+    procs.drivers(cfg_path, "--record", str(tmp_path / "driver-{robot}.jsonl"))
     record = tmp_path / "record.jsonl"
     procs.daemon(cfg_path, "--record", str(record))
     s = zenoh.open(client_conf(port))

@@ -653,6 +653,40 @@ def test_several_drivers_in_one_loop_a_faulted_robot_stops_alone(
     assert b1.closed and b2.closed and b1.calls[-1][:2] == (0.0, 0.0)
 
 
+class SlowStepBackend(FakeBackend):
+    """The fake, its step taking 4 ms (a slow bus): later robots of a turn run later."""
+
+    def step(self, now: float) -> None:
+        time.sleep(0.004)
+        super().step(now)
+
+
+def test_every_robot_of_a_turn_stamps_the_turn_s_instant(
+    net: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """run_drivers: the 4th robot runs 12+ ms into the turn; its pose has the turn's stamp."""
+    s, op = net
+    ids = CFG.robot_ids()
+    drivers = [Driver(CFG, rid, SlowStepBackend(CFG, i), s) for i, rid in enumerate(ids)]
+    for d in drivers:
+        connected(d, op)
+    poses = {rid: Collector(op, KEYS.pose(rid), PoseMsg) for rid in ids}
+    stop = threading.Event()
+    th = threading.Thread(target=run_drivers, args=(drivers, 20.0, stop), daemon=True)
+    th.start()
+    try:
+        assert wait_until(lambda: all(len(c.msgs) >= 8 for c in poses.values()))
+    finally:
+        stop.set()
+        th.join(5.0)
+    by_seq = [{m.seq: m.t for m in poses[rid].msgs} for rid in ids]
+    common = set.intersection(*(set(b) for b in by_seq))
+    assert len(common) >= 6
+    for seq in common:  # the same turn: the same instant, to the clocks' reading
+        stamps = [b[seq] for b in by_seq]
+        assert max(stamps) - min(stamps) < 1e-3, stamps
+
+
 # --- nothing fails silently (issue 20) --------------------------------------------------------
 class WallClock:
     """A settable wall clock [s] for the driver (commands' ages, published stamps)."""

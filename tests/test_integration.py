@@ -36,7 +36,8 @@ SHORT_GOAL = {"x": 4.0, "y": -2.0, "theta_deg": 0.0}  # ~2 m from the start: a q
 def start_fleet(procs: Procs, config: Path, port: int, tmp: Path) -> dict[str, Any]:
     """Router, four fake drivers and the daemon (records in ``tmp``); waits for IDLE.
 
-    Used by other modules' process tests (tests/test_daemon_prediction.py).
+    Used by other modules' process tests (tests/test_daemon_prediction.py). One driver process
+    per robot, as a site runs them (the SIGINT test below signals each one).
     """
     procs.router(port)
     for rid in IDS:

@@ -3,9 +3,10 @@
 The documented topology (docs/runtime.md, "Routers"): ``fleetd router`` on the fleet PC, a router
 on the robot side (``fleetd router --connect <fleet PC>``, or rmw_zenohd), the daemon on the
 first, the drivers on the second. Here both routers run on 127.0.0.1 on two ports, as real
-processes. When the link between them drops (the robot-side router killed), the daemon holds
-and every driver's deadman stops its wheels; when the router is back, the drivers reconnect and
-the fleet re-forms and arrives.
+processes, and the four robots' drivers run in one ``fleet-driver --all`` process (each robot's
+driver with its own deadman and liveliness token, on one session). When the link between the
+routers drops (the robot-side router killed), the daemon holds and every driver's deadman stops
+its wheels; when the router is back, the drivers reconnect and the fleet re-forms and arrives.
 """
 
 from __future__ import annotations
@@ -50,8 +51,8 @@ def test_fleet_across_two_routers_holds_and_stops_when_the_link_drops_then_recov
     side = procs.router(robot, None, "--connect", endpoint(pc))
     ids = [r["id"] for r in robot_data["robots"]]
     recs = {r: tmp_path / f"driver-{r}.jsonl" for r in ids}
-    for r in ids:
-        procs.driver(robot_cfg, r, "--record", str(recs[r]))
+    # every robot's fake driver in one process (--record: driver-<id>.jsonl per robot)
+    procs.drivers(robot_cfg, "--record", str(tmp_path / "driver-{robot}.jsonl"))
     procs.daemon(pc_cfg)
     op = zenoh.open(client_conf(pc))
     try:

@@ -1,9 +1,10 @@
 """CPU budget of the record and the live view (slow: ``pytest -m slow tests/test_view_cpu.py``).
 
 The daemon's CPU time (``/proc/<pid>/stat`` utime + stime) over a window of wall time, beside a
-router and four fake drivers, idle fleet at 50 Hz: plain, with a JSON-lines record, with an MCAP
-record, and with the Foxglove server and one subscribed WebSocket client. CPU time of the one
-process is what is compared, so other load on the machine matters little.
+router and four fake drivers (one ``fleet-driver --all`` process), idle fleet at 50 Hz: plain,
+with a JSON-lines record, with an MCAP record, and with the Foxglove server and one subscribed
+WebSocket client. CPU time of the one process is what is compared, so other load on the machine
+matters little.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import zenoh
 from tests.conftest import Procs, wait_for
 from tests.zenoh_util import client_conf, free_port
 
-IDS = ["r1", "r2", "r3", "r4"]
 WINDOW_S = 12.0
 MCAP_BUDGET = 0.06
 """Most CPU an MCAP record may add to the daemon [share of one core]."""
@@ -117,8 +117,7 @@ def test_cpu_budget_of_the_record_and_the_live_view(
     port = free_port()
     cfg = write_config(port)
     procs.router(port)
-    for rid in IDS:
-        procs.driver(cfg, rid)
+    procs.drivers(cfg)  # the four robots' fake drivers, one process
     ws_port = free_port()
     measure(procs, cfg, port, [], None)  # warm-up: the drivers' start is over
     runs = {

@@ -1,11 +1,12 @@
 """`fleetd run --foxglove`: a plain WebSocket client (the Foxglove protocol, written from its spec).
 
-A real router, four fake drivers and the daemon as processes over loopback Zenoh; the client is
-``websockets`` on the subprotocol ``foxglove.sdk.v1``: it reads the advertisements, subscribes,
-decodes the binary Message Data frames, and calls the ``estop`` service with a binary Service
-Call Request (opcode 0x02: service id, call id, encoding length, encoding, payload; all
-little-endian). A client publishes with a JSON ``advertise`` of its channel, then binary Client
-Message Data frames (opcode 0x01: channel id, payload).
+A real router, four fake drivers (one ``fleet-driver --all`` process) and the daemon as
+processes over loopback Zenoh; the client is ``websockets`` on the subprotocol
+``foxglove.sdk.v1``: it reads the advertisements, subscribes, decodes the binary Message Data
+frames, and calls the ``estop`` service with a binary Service Call Request (opcode 0x02: service
+id, call id, encoding length, encoding, payload; all little-endian). A client publishes with a
+JSON ``advertise`` of its channel, then binary Client Message Data frames (opcode 0x01: channel
+id, payload).
 
 ``--foxglove-operator`` is also checked with Foxglove's own client library,
 ``@foxglove/ws-protocol`` run by node (``tests/js``; ``npm ci --prefix tests/js``, which
@@ -113,8 +114,7 @@ def test_live_client_sees_the_channels_the_ticks_and_stops_the_fleet(
     port, ws_port = free_port(), free_port()
     cfg = write_config(port)
     procs.router(port)
-    for rid in IDS:
-        procs.driver(cfg, rid)
+    procs.drivers(cfg)  # the four robots' fake drivers, one process
     daemon = procs.daemon(cfg, "--foxglove", f"127.0.0.1:{ws_port}")
     session = zenoh.open(client_conf(port))
     estops: list[bytes] = []
@@ -274,8 +274,7 @@ def test_foxglove_operator_takes_goals_and_offers_cancel_resume_confirm(
     port, ws_port = free_port(), free_port()
     cfg = write_config(port)
     procs.router(port)
-    for rid in IDS:
-        procs.driver(cfg, rid)
+    procs.drivers(cfg)  # the four robots' fake drivers, one process
     daemon = procs.daemon(cfg, "--foxglove", f"127.0.0.1:{ws_port}", "--foxglove-operator")
     session = zenoh.open(client_conf(port))
     status: dict[str, Any] = {}

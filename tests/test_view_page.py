@@ -2,8 +2,9 @@
 
 The browser tests need Debian's ``chromium`` (``/usr/bin/chromium``; ``.ci/run`` installs it) and
 Playwright's Python package (no browser download): they are skipped with the reason where either
-is missing. The fleet is real: a router, four fake drivers and the daemon as processes over
-loopback Zenoh, and ``fleetd view`` as a process too.
+is missing. The fleet is real: a router, the four robots' fake drivers (one ``fleet-driver
+--all`` process) and the daemon as processes over loopback Zenoh, and ``fleetd view`` as a
+process too.
 
 The API tests run the page's server in this process on a real Zenoh session to an in-process
 router, with a second session that records every put on the fleet's keys: a refused request
@@ -81,8 +82,7 @@ def test_page_in_headless_chromium_follows_the_fleet_and_stops_it(
     port, http_port = free_port(), free_port()
     cfg = write_config(port)
     procs.router(port)
-    for rid in IDS:
-        procs.driver(cfg, rid)
+    procs.drivers(cfg)  # the four robots' fake drivers, one process
     procs.daemon(cfg)
     view = procs.start(
         "view", ["-m", "fleetd", "view", "--config", str(cfg), "--listen", f"127.0.0.1:{http_port}"]
@@ -517,8 +517,7 @@ def test_console_in_chromium_logs_in_sends_a_clicked_goal_cancels_and_resumes(
     os.chmod(tokens, 0o600)
     record = tmp_path / "run.mcap"
     procs.router(port)
-    for rid in IDS:
-        procs.driver(cfg, rid)
+    procs.drivers(cfg)  # the four robots' fake drivers, one process
     daemon = procs.daemon(cfg, "--record", str(record))
     view = procs.start("view", ["-m", "fleetd", "view", "--config", str(cfg), "--listen",
                                 f"127.0.0.1:{http_port}", "--operator-token-file", str(tokens)])

@@ -1,10 +1,11 @@
 """Fault-suite fixtures: a whole fleet of real processes on loopback, and its records.
 
 :class:`Fleet` starts a router (``fleetd router``), four fake drivers (``fleet-driver --backend
-fake --record ...``) and the daemon (``fleetd run --record ... --state-file ...``) as
-subprocesses on a free ``tcp/127.0.0.1`` port, with multicast scouting off. The test process
-holds one operator session on the same router: it reads the status through the daemon's
-queryable (what ``zenoh get`` does) and puts on operator keys.
+fake --record ...``, one process per robot, or with ``one_process`` all four in one ``--all``
+process) and the daemon (``fleetd run --record ... --state-file ...``) as subprocesses on a free
+``tcp/127.0.0.1`` port, with multicast scouting off. The test process holds one operator
+session on the same router: it reads the status through the daemon's queryable (what ``zenoh
+get`` does) and puts on operator keys.
 
 Every fault test asserts what the robots did from the fake drivers' own records
 (:meth:`Fleet.driver_lines`): the true pose of the simulated robot and the wheel speeds in effect
@@ -194,6 +195,10 @@ class Fleet:
         folder: where configs, logs, records and the state file go.
         overrides: merged into ``config/square4.yaml``.
         driver_args: extra ``fleet-driver`` options per robot id (e.g. ``["--loss", "20"]``).
+        one_process: every robot's fake driver in one ``fleet-driver --all`` process
+            (:meth:`start_drivers`), for a test that never kills, restarts or signals one
+            robot's driver alone: ``drivers`` then maps every robot to that one process, and
+            ``driver_args`` must be the same for every robot (``--all`` takes one set).
 
     """
 
@@ -201,6 +206,7 @@ class Fleet:
     folder: Path
     overrides: dict[str, Any] = field(default_factory=dict)
     driver_args: dict[str, list[str]] = field(default_factory=dict)
+    one_process: bool = False
     port: int = 0
     keys: K.Keys = field(default_factory=lambda: K.Keys("demo"))
     drivers: dict[str, Proc] = field(default_factory=dict)
@@ -229,20 +235,47 @@ class Fleet:
     def start(self, local: tuple[str, ...] = ()) -> dict[str, Any]:
         """Start router, drivers and daemon; wait for IDLE with every robot healthy.
 
-        The robots in ``local`` get an in-process driver (:meth:`start_local_driver`).
+        The robots in ``local`` get an in-process driver (:meth:`start_local_driver`); with
+        ``one_process`` every robot's driver is one ``--all`` process (:meth:`start_drivers`).
         """
+        if self.one_process and local:
+            raise ValueError("one_process runs every robot's driver in one fleet-driver --all")
         self.procs.router(self.port)
         self.session = zenoh.open(client_conf(self.port))
-        for rid in self.cfg.robot_ids():
-            if rid in local:
-                self.start_local_driver(rid)
-            else:
-                self.start_driver(rid)
+        if self.one_process:
+            self.start_drivers()
+        else:
+            for rid in self.cfg.robot_ids():
+                if rid in local:
+                    self.start_local_driver(rid)
+                else:
+                    self.start_driver(rid)
         self.start_daemon()
         return self.wait_stage("IDLE", STARTUP_S)
 
+    def start_drivers(self) -> Proc:
+        """Start every robot's fake driver in one ``fleet-driver --all`` process (``one_process``).
+
+        Each robot records to its own new file, as with :meth:`start_driver` (``--record`` with
+        ``{robot}`` in the name); ``drivers`` maps every robot to the one process.
+        """
+        ids = self.cfg.robot_ids()
+        given = {tuple(self.driver_args.get(rid, [])) for rid in ids}
+        if len(given) > 1 or set(self.driver_args) - set(ids):
+            raise ValueError(f"--all takes one set of options for every robot: {self.driver_args}")
+        k = len(self.records.get(ids[0], []))
+        for rid in ids:
+            self.records.setdefault(rid, []).append(self.folder / f"driver-{rid}-{k}.jsonl")
+        rec = self.folder / f"driver-{{robot}}-{k}.jsonl"
+        p = self.procs.drivers(self.config, "--record", str(rec), *given.pop())
+        p.name = f"drivers-{k}"
+        self.drivers.update({rid: p for rid in ids})
+        return p
+
     def start_driver(self, rid: str, config: Path | None = None) -> Proc:
         """Start (or restart) robot ``rid``'s fake driver, recording to a new file."""
+        if self.one_process:
+            raise ValueError(f"one_process: robot {rid}'s driver is not a process of its own")
         files = self.records.setdefault(rid, [])
         rec = self.folder / f"driver-{rid}-{len(files)}.jsonl"
         files.append(rec)
@@ -435,9 +468,10 @@ def assert_reformed(fleet: Fleet, after: float, hold_reason: str = "") -> list[d
 
 @pytest.fixture
 def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
-    """``make_fleet(overrides=None, driver_args=None, name="fleet") -> Fleet`` (not started).
+    """``make_fleet(overrides=None, driver_args=None, name="fleet", one_process=False) -> Fleet``.
 
-    Every fleet made is stopped at teardown.
+    The fleet is not started; every fleet made is stopped at teardown. ``one_process``: see
+    :class:`Fleet`.
     """
     made: list[Fleet] = []
 
@@ -445,6 +479,7 @@ def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
         overrides: dict[str, Any] | None = None,
         driver_args: dict[str, list[str]] | None = None,
         name: str = "fleet",
+        one_process: bool = False,
     ) -> Fleet:
         folder = tmp_path / name
         folder.mkdir()
@@ -453,6 +488,7 @@ def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
             folder=folder,
             overrides=overrides or {},
             driver_args=driver_args or {},
+            one_process=one_process,
         )
         made.append(fl)
         return fl
@@ -464,9 +500,12 @@ def make_fleet(tmp_path: Path) -> Iterator[Callable[..., Fleet]]:
 
 @pytest.fixture(scope="module")
 def module_fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
-    """One started fleet shared by a whole test module (the demo config, no goal)."""
+    """One started fleet shared by a whole test module (the demo config, no goal).
+
+    Its four drivers are one ``--all`` process: no user of it stops one driver alone.
+    """
     folder = tmp_path_factory.mktemp("fleet")
-    fl = Fleet(procs=Procs(folder=folder), folder=folder)
+    fl = Fleet(procs=Procs(folder=folder), folder=folder, one_process=True)
     try:
         fl.start()
         yield fl

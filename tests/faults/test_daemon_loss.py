@@ -28,7 +28,7 @@ def test_kill_daemon_deadman_then_restart_holds_until_resume_and_arrives(
     make_fleet: Callable[..., Fleet],
 ) -> None:
     """Daemon killed (-9) -> zero from the first tick past cmd_timeout; restart: HOLD, resume."""
-    fleet = make_fleet()
+    fleet = make_fleet(one_process=True)  # the daemon is killed, never one driver
     fleet.start()
     cfg = fleet.cfg
     timeout = cfg.driver.cmd_timeout_ms / 1e3  # [s]

@@ -1,11 +1,12 @@
 """Dense scans stay within the tick (issue 11, point 2): a load test on real processes, slow.
 
-A fleet of real processes (router, daemon, four fake drivers without a lidar) is driven past two
-obstacles while a sensor process (here a thread of the test process, on its own Zenoh session)
-publishes each robot's 1000-point scan at 10 Hz on ``robot/<id>/obstacles``: the boundaries of the
-configured obstacles sampled every 2 cm, padded with clutter beyond the sensing range. The daemon
-reduces the points before they become QP rows: the control step's p99 below the period, no more
-late ticks than a run on the known obstacles alone in the same test, and the same clearances.
+A fleet of real processes (router, daemon, the four fake drivers without a lidar in one
+``fleet-driver --all`` process) is driven past two obstacles while a sensor process (here a
+thread of the test process, on its own Zenoh session) publishes each robot's 1000-point scan at
+10 Hz on ``robot/<id>/obstacles``: the boundaries of the configured obstacles sampled every 2 cm,
+padded with clutter beyond the sensing range. The daemon reduces the points before they become
+QP rows: the control step's p99 below the period, no more late ticks than a run on the known
+obstacles alone in the same test, and the same clearances.
 
 ``pytest -m slow tests/faults/test_dense_scans.py`` (``make test-slow``) prints the figures.
 """
@@ -99,7 +100,7 @@ class Scanner:
 def run(make: Callable[..., Fleet], dense: bool) -> tuple[dict[str, Any], float, float]:
     """One run to the goal; returns the final status and the least robot / team clearances."""
     over = {"obstacles": OBSTACLES, "fake": {"lidar": False}, "planner": "none"}
-    fleet = make(over, name=f"dense-{dense}")
+    fleet = make(over, name=f"dense-{dense}", one_process=True)
     fleet.start()
     scanner = Scanner(fleet) if dense else None
     try:

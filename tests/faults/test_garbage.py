@@ -1,9 +1,10 @@
 """Garbage and hostile payloads on every key the daemon or a driver listens to; bad goals.
 
-One fleet of real processes on loopback for the module (router, daemon, four fake drivers with
-records). Hostile payloads come from hypothesis (a bounded number of examples) and from a fixed
-grid that hits every key with every kind of fault once; bad goals go through the real ``zenoh``
-CLI. What the robots did is read from the fake drivers' own records.
+One fleet of real processes on loopback for the module (router, daemon, the four fake drivers
+in one ``fleet-driver --all`` process, a record per robot). Hostile payloads come from hypothesis
+(a bounded number of examples) and from a fixed grid that hits every key with every kind of
+fault once; bad goals go through the real ``zenoh`` CLI. What the robots did is read from the
+fake drivers' own records.
 """
 
 from __future__ import annotations

@@ -33,7 +33,9 @@ def test_configured_obstacles_bind_when_drivers_sense_nothing(
     """No robot within safety.individual of an obstacle, the centroid never within safety.team."""
     # planner none: the planner would route around the circle with its margin, and this test
     # is about the controller's rows binding on the known obstacles
-    fleet = make_fleet({"obstacles": OBSTACLES, "fake": {"lidar": False}, "planner": "none"})
+    fleet = make_fleet(
+        {"obstacles": OBSTACLES, "fake": {"lidar": False}, "planner": "none"}, one_process=True
+    )
     st0 = fleet.start()
     assert all(not r["dropped"] for r in st0["robots"].values())
     fleet.put(fleet.keys.goal, '{"x": 11, "y": -2, "theta_deg": 0}')

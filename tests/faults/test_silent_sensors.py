@@ -42,6 +42,7 @@ def test_dead_lidars_hold_the_fleet_before_an_unmapped_obstacle(
             "planner": "none",
         },
         driver_args={r: ["--lidar-fail-after-m", str(LIDAR_FAILS_AFTER_M)] for r in ids},
+        one_process=True,  # the same option for every robot: one fleet-driver --all
     )
     fleet.start()
     fleet.put(fleet.keys.goal, json.dumps(GOAL))
