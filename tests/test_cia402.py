@@ -1186,10 +1186,14 @@ def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop
     """Default config, each EDS: 0x60FF set, feedback median <= 15 ms, a hung loop stops it.
 
     The hung loop: nothing calls the backend; the drive's watchdog (heartbeat or node guarding)
-    trips (generous bounds here; tools/bench/can_drives.py measures the figures).
+    trips (generous bounds here; tools/bench/can_drives.py measures the figures). The host's
+    timeout is 1 s rather than the default 300 ms: this test's loop shares a loaded machine
+    with the suite's fleets, and a stall of its thread longer than the timeout trips the drive
+    while it should drive (seen once on three xdist workers).
     """
     drive, pair = real
-    cfg = default_config(channel, eds=drive.eds_path(tmp_path))
+    timeout_ms = 1000
+    cfg = default_config(channel, eds=drive.eds_path(tmp_path), host_timeout_ms=timeout_ms)
     listener = can.Bus(interface="virtual", channel=channel)
     b = Cia402Backend(cfg, 0)
     b.open()
@@ -1209,8 +1213,9 @@ def test_a_real_dictionary_drives_feeds_back_at_the_rate_and_stops_when_the_loop
         assert wait_until(lambda: all(d.trips for d in pair), 5.0)
         for d in pair:
             assert d.host_signal_t is not None
-            assert d.host_signal_t - t_hang <= 0.15 + 0.15  # the host went silent in its grace
-            assert d.trips[0] - d.host_signal_t <= 0.3 + 0.25  # 300 ms, generous bounds
+            # the host went silent within its grace (half the timeout) and one of its periods
+            assert d.host_signal_t - t_hang <= timeout_ms / 2e3 + 0.15
+            assert d.trips[0] - d.host_signal_t <= timeout_ms / 1e3 + 0.25  # generous bounds
             assert d.states()[-1] in (State.QUICK_STOP_ACTIVE, State.FAULT)
         assert wait_until(lambda: all(d.velocity_actual == 0 for d in pair), 10.0)
     finally:
