@@ -188,19 +188,25 @@ def _e2e_section(
                  f"{dprof.callbacks_us:.0f} us, encoding of the fake samples included.")
     line += (" What would close it (or give it margin)" if cpu_ok else " What would close it")
     line += (": not the step any more (the compiled S2 tick; with `FLEETD_JIT=0` the site run "
-             "measured about 0.4 % of a core more per daemon). Measured without a profiler "
-             "(2026-12-17, 4 robots in-process), a tick's Python work is about 0.7 ms (the "
-             "prediction 0.15, the obstacle points 0.14, the step 0.12, status and telemetry "
-             "0.06, publishing 0.06, the snapshot 0.05) and parsing a tick's 12 samples 0.33 ms: "
-             "about 5 % of a core at 50 Hz, so most of the daemon's share is waiting, waking "
-             "and handing the interpreter lock between its threads. Candidates: fewer threads "
-             "(the samples drained by the loop from zenoh channels instead of callbacks), the "
-             "prediction and the obstacle points compiled as the step is. The `python` threads are "
-             "zenoh-python's, one per subscriber callback: parsing and checking one sample costs "
-             "about 10 us in-process, so their share is mostly thread wake-ups and hand-offs of "
-             "the interpreter lock; running the callbacks on zenoh's own thread instead "
-             "(`zenoh.handlers.Callback(..., indirect=False)`) moved that CPU to `rx` without "
-             "reducing it.")
+             "measured about 0.4 % of a core more per daemon). Measured on 2026-12-21 (thread "
+             "CPU around each part of the loop, the daemon in-process beside a real fake fleet): "
+             "on this virtual machine a thread's work right after it wakes costs several times "
+             "its cost in a busy loop (parsing a pose's JSON: 16 us hot, 73 us after a 5 ms "
+             "sleep; validating one: 6 us hot, 100 us after a sleep), so what counts is the work "
+             "done per wake-up. Done against it (issue 24): the poses are only stamped and held "
+             "by their subscriber's callback and validated in the loop's own burst "
+             "(`FleetInputs.receive`: the callback thread's CPU went from 2.0 to 0.9 % of a core), "
+             "the fake lidar scans at `fake.lidar_hz` (10 Hz, a 2-D lidar's rate: at 50 Hz the "
+             "daemon parsed four scans more per tick, 1.5 % of a core in an ablation run), and "
+             "the obstacle points' reduction is compiled (`fleetd/geometry_kernels.py`, the same "
+             "indices). Left: each part of the tick costs 50-250 us in the process against "
+             "5-60 us hot (the step about 220, the commands' puts 155, the telemetry and status "
+             "150, the obstacle points 140, the snapshot 140, the prediction 95), and zenoh's "
+             "own threads (`rx`, `tx`, `app`) wake three to four times a tick each, as the "
+             "floor's do. Tried without a gain: one wake-up a tick instead of two (the loop "
+             "ticking on stale poses without waiting measured the same CPU), and running the "
+             "callbacks on zenoh's own thread (`zenoh.handlers.Callback(..., indirect=False)`: "
+             "the CPU moved from the `python` threads to `rx`).")
     out += [line, ""]
     e20 = next((e for e in e2e if e.n == 20 and not e.error), None)
     if e20 is not None:
