@@ -8,7 +8,9 @@ and goal validation all use it, so there is one copy of the sensor geometry
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -273,6 +275,7 @@ def nearest_per_sector(
     queries: NDArray[np.float64],
     sensing_range: float,
     sectors: int,
+    kernel: Callable[[Any, Any, float, int], Any] | None = None,
 ) -> NDArray[np.int64]:
     """Indices of the points kept when a dense cloud is reduced for the obstacle tasks.
 
@@ -287,6 +290,8 @@ def nearest_per_sector(
         queries: query points ``(q, 2)`` [m] (the offset points and the centroid).
         sensing_range: points farther than this from a query point are ignored for it [m].
         sectors: angular sectors per query point (>= 1).
+        kernel: the same rule compiled (:func:`fleetd.geometry_kernels.kept`, the same
+            indices), or None: computed here.
 
     Returns:
         Sorted unique indices into ``points``.
@@ -295,6 +300,9 @@ def nearest_per_sector(
     qs = np.asarray(queries, dtype=float).reshape(-1, 2)
     if len(pts) == 0 or len(qs) == 0:
         return np.zeros(0, dtype=np.int64)
+    if kernel is not None:
+        return np.asarray(kernel(np.ascontiguousarray(pts), np.ascontiguousarray(qs),
+                                 float(sensing_range), int(sectors)))
     if len(pts) * len(qs) <= SMALL:
         return _nearest_per_sector_small(pts, qs, sensing_range, sectors)
     # Cheap first cut: the box around the query points grown by the range.

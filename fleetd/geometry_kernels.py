@@ -3,9 +3,10 @@
 Every tick the daemon reduces its obstacle cloud around every query point
 (:class:`fleetd.safety.obstacles.ObstacleMap`); for a handful of points and query points the
 interpreted function spends its 0.1 ms on numpy's and Python's call overheads, not arithmetic.
-:func:`nearest_per_sector` here is the same rule in one compiled loop: the same box, the same
+:func:`kept` here is the same rule in one compiled loop: the same box, the same
 distances (``hypot``), the same sectors (``atan2``) and the same ties, hence the same indices
-(``tests/test_geometry_kernels.py`` compares both on random clouds).
+(``tests/test_geometry_kernels.py`` compares both on random clouds). It is given to
+:func:`~fleetd.geometry.nearest_per_sector` as its ``kernel``, which checks the input.
 
 Imported by :class:`~fleetd.safety.obstacles.ObstacleMap` when the compiled paths are on
 (:func:`fleetd.jit.enabled`), never by the drivers (their sensor model stays interpreted).
@@ -17,13 +18,17 @@ import math
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from fleetd.jit import njit
 
 
 @njit("int64[::1](float64[:, ::1], float64[:, ::1], float64, int64)")
-def _kept(pts: Any, qs: Any, rng: float, sectors: int) -> Any:  # pragma: no cover - compiled
+def kept(pts: Any, qs: Any, rng: float, sectors: int) -> Any:  # pragma: no cover - compiled
+    """The kernel of :func:`fleetd.geometry.nearest_per_sector` (``kernel=kept``).
+
+    Args: the points ``(k, 2)`` and query points ``(q, 2)`` [m], C-contiguous and non-empty;
+    the range [m]; the sectors (>= 1). Returns the sorted unique indices kept.
+    """
     k, q = pts.shape[0], qs.shape[0]
     lo_x, hi_x = math.inf, -math.inf
     lo_y, hi_y = math.inf, -math.inf
@@ -60,25 +65,4 @@ def _kept(pts: Any, qs: Any, rng: float, sectors: int) -> Any:  # pragma: no cov
     return np.flatnonzero(keep).astype(np.int64)
 
 
-def nearest_per_sector(
-    points: NDArray[np.float64],
-    queries: NDArray[np.float64],
-    sensing_range: float,
-    sectors: int,
-) -> NDArray[np.int64]:
-    """:func:`fleetd.geometry.nearest_per_sector`, compiled: the same sorted unique indices.
-
-    Args:
-        points: candidate points ``(k, 2)`` [m].
-        queries: query points ``(q, 2)`` [m].
-        sensing_range: points farther than this from a query point are ignored for it [m].
-        sectors: angular sectors per query point (>= 1).
-    """
-    pts = np.ascontiguousarray(points, dtype=float).reshape(-1, 2)
-    qs = np.ascontiguousarray(queries, dtype=float).reshape(-1, 2)
-    if len(pts) == 0 or len(qs) == 0:
-        return np.zeros(0, dtype=np.int64)
-    return np.asarray(_kept(pts, qs, float(sensing_range), int(sectors)))
-
-
-__all__ = ["nearest_per_sector"]
+__all__ = ["kept"]

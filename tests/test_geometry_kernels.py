@@ -29,7 +29,7 @@ def test_the_compiled_reduction_keeps_the_interpreted_indices(
     small = [geometry.nearest_per_sector(*c).tolist() for c in cases]
     monkeypatch.setattr(geometry, "SMALL", -1)  # the array path
     for c, ref in zip(cases, small, strict=True):
-        got = geometry_kernels.nearest_per_sector(*c)
+        got = geometry.nearest_per_sector(*c, kernel=geometry_kernels.kept)
         assert got.dtype == np.int64
         assert got.tolist() == ref == geometry.nearest_per_sector(*c).tolist()
 
@@ -37,13 +37,15 @@ def test_the_compiled_reduction_keeps_the_interpreted_indices(
 def test_nothing_in_range_and_empty_inputs_keep_nothing() -> None:
     """No points, no queries, every point out of range: nothing kept."""
     q = np.array([[0.0, 0.0]])
-    assert geometry_kernels.nearest_per_sector(np.zeros((0, 2)), q, 3.0, 8).tolist() == []
-    assert geometry_kernels.nearest_per_sector(q, np.zeros((0, 2)), 3.0, 8).tolist() == []
+    kept = geometry_kernels.kept
+    assert geometry.nearest_per_sector(np.zeros((0, 2)), q, 3.0, 8, kept).tolist() == []
+    assert geometry.nearest_per_sector(q, np.zeros((0, 2)), 3.0, 8, kept).tolist() == []
     far = np.array([[10.0, 0.0], [0.0, -3.5]])
-    assert geometry_kernels.nearest_per_sector(far, q, 3.0, 8).tolist() == []
+    assert geometry.nearest_per_sector(far, q, 3.0, 8, kept).tolist() == []
+    assert kept(far, q, 3.0, 8).dtype == np.int64
     # a non-contiguous view is accepted as the interpreted function accepts it
     cloud = np.random.default_rng(1).uniform(-3, 3, (40, 4))[:, ::2]
-    assert (geometry_kernels.nearest_per_sector(cloud, q, 3.0, 8).tolist()
+    assert (geometry.nearest_per_sector(cloud, q, 3.0, 8, kept).tolist()
             == geometry.nearest_per_sector(cloud, q, 3.0, 8).tolist())
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -79,9 +79,8 @@ class ObstacleMap:
         sectors: ``sensing.sectors`` per query point; 0 = no reduction.
         known: add the known shapes' points (``sensing.known_obstacles``), and the map's.
         grid: the site's map (``FleetConfig.grid_map()``), or None.
-        compiled: reduce with the compiled :func:`fleetd.geometry_kernels.nearest_per_sector`
-            (the same indices); default: when the compiled paths are on
-            (:func:`fleetd.jit.enabled`).
+        compiled: reduce with the compiled kernel :func:`fleetd.geometry_kernels.kept` (the
+            same indices); default: when the compiled paths are on (:func:`fleetd.jit.enabled`).
     """
 
     def __init__(
@@ -100,11 +99,11 @@ class ObstacleMap:
         self.sensing_range = float(sensing_range)
         self.sectors = int(sectors)
         self._offsets = self.offsets.tolist()
-        self._reduce: Callable[[Array, Array, float, int], NDArray[np.int64]] = nearest_per_sector
+        self._kernel: Callable[..., Any] | None = None
         if compiled if compiled is not None else jit.enabled():
             from fleetd import geometry_kernels  # numba: loaded here, never inside a tick
 
-            self._reduce = geometry_kernels.nearest_per_sector
+            self._kernel = geometry_kernels.kept
 
     def queries(self, poses: Array) -> Array:
         """The sensor's query points ``(n + 1, 2)``: every offset point, then the centroid [m].
@@ -141,7 +140,8 @@ class ObstacleMap:
             known = np.vstack([known, cells]) if len(known) else cells
         cloud = np.vstack([known, sensed]) if len(sensed) else known
         if reduce and len(cloud):
-            cloud = cloud[self._reduce(cloud, q, self.sensing_range, self.sectors)]
+            cloud = cloud[nearest_per_sector(cloud, q, self.sensing_range, self.sectors,
+                                           self._kernel)]
         total = len(known) + len(sensed)
         return cloud, ObstacleStats(len(sensed), len(known), len(cloud), total - len(cloud))
 
