@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.backends.base import MotorBackend, get_backend
-from drivers.driver import CommandFanout, Driver, run_drivers
+from drivers.driver import Driver, run_drivers
 from fleetd.args import add_connect, add_zenoh_config
 from fleetd.config import load_config
 from fleetd.errors import ConfigError, DriverError, FleetError
@@ -279,10 +279,8 @@ def main(argv: list[str] | None = None) -> int:
                         rate_hz=args.rate,
                         record=record_path(args.record, rid, several),
                         pose_latency_ms=args.pose_latency,
-                        subscribe_cmd=not several,
                     )
                 )
-            fanout = CommandFanout(session, drivers) if several else None
         except (ConfigError, DriverError, FleetError, OSError) as exc:
             print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
             for d in drivers:
@@ -290,11 +288,7 @@ def main(argv: list[str] | None = None) -> int:
             close_backends()
             return 2 if isinstance(exc, ConfigError) else 1
         rate = args.rate if args.rate is not None else config.driver.rate_hz
-        try:
-            run_drivers(drivers, rate, stop)  # returns after the stop, wheels zeroed, closed
-        finally:
-            if fanout is not None:
-                fanout.undeclare()
+        run_drivers(drivers, rate, stop)  # returns after the stop, wheels zeroed, closed
     except Exception as exc:  # last line of defence: stop the wheels and say why
         print(f"fleet-driver: error: {_one_line(exc)}", file=sys.stderr)
         code = 1

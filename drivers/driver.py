@@ -149,8 +149,6 @@ class Driver:
             default ``config.fake.pose_latency_ms`` for the fake backend, else 0.
         pose_source: the pose source; default from ``localization`` in the config.
         wall_clock: the wall clock (``time.time``) [s]: commands' ages, the stamps published.
-        subscribe_cmd: declare the robot's own ``cmd`` subscriber; False when the process's
-            :class:`CommandFanout` hands its commands over (several robots in one process).
 
     Raises:
         ConfigError: unknown robot id, or a localization source the robot cannot use.
@@ -170,7 +168,6 @@ class Driver:
         pose_latency_ms: float | None = None,
         pose_source: PoseSource | None = None,
         wall_clock: Callable[[], float] | None = None,
-        subscribe_cmd: bool = True,
     ) -> None:
         self.config = config
         self._wall: Callable[[], float] = wall_clock or time.time
@@ -241,9 +238,8 @@ class Driver:
             self._subs = [
                 session.declare_subscriber(k.estop, self._on_estop),
                 session.declare_subscriber(k.resume, self._on_resume),
+                session.declare_subscriber(k.cmd(rid), self._on_cmd),
             ]
-            if subscribe_cmd:  # else the process's CommandFanout hands them over
-                self._subs.append(session.declare_subscriber(k.cmd(rid), self._on_cmd))
             if self.sensing and not self._own_sensor:
                 self._subs.append(session.declare_subscriber(k.obstacles(rid), self._on_points))
             self._token = session.liveliness().declare_token(k.alive(rid))
@@ -782,42 +778,6 @@ class Driver:
 
     def __exit__(self, *exc: object) -> None:
         self.shutdown()
-
-
-class CommandFanout:
-    """One ``robot/*/cmd`` subscriber for the drivers of one process (``fleet-driver --all``).
-
-    The daemon puts every robot's command at once; with one subscriber per robot each command
-    woke its own callback thread, and on a loaded machine a thread's work right after it wakes
-    costs several times its work (docs/performance.md). One subscriber takes them in one burst
-    and hands each to its robot's driver (:meth:`Driver.offer_command`, the same checks); keys
-    of other robots are ignored, and so are a driver's once it has shut down. Each driver is
-    built with ``subscribe_cmd=False``.
-
-    Args:
-        session: the process's Zenoh session.
-        drivers: the process's drivers (one fleet).
-    """
-
-    def __init__(self, session: zenoh.Session, drivers: list[Driver]) -> None:
-        if not drivers:
-            raise ValueError("CommandFanout needs at least one driver")
-        self.keys = drivers[0].keys
-        self._by_id = {d.robot_id: d for d in drivers}
-        self._sub = session.declare_subscriber(self.keys.robot_wildcard("cmd"), self._on)
-
-    def _on(self, sample: zenoh.Sample) -> None:
-        rid = self.keys.robot_id_of(str(sample.key_expr))
-        d = self._by_id.get(rid) if rid is not None else None
-        if d is not None and not d._closed:
-            d._on_cmd(sample)
-
-    def undeclare(self) -> None:
-        """Undeclare the subscriber (errors ignored: the process is shutting down)."""
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
 
 
 def run_drivers(drivers: list[Driver], rate_hz: float, stop: threading.Event) -> None:

@@ -19,7 +19,7 @@ import zenoh
 
 from drivers.backends.base import BackendStatus, Scan
 from drivers.backends.fake import FakeBackend
-from drivers.driver import CommandFanout, Driver, run_drivers
+from drivers.driver import Driver, run_drivers
 from fleetd.config import FleetConfig, parse_config
 from fleetd.errors import ConfigError
 from fleetd.kinematics import to_wheels
@@ -651,40 +651,6 @@ def test_several_drivers_in_one_loop_a_faulted_robot_stops_alone(
         th.join(5.0)
     assert not th.is_alive()
     assert b1.closed and b2.closed and b1.calls[-1][:2] == (0.0, 0.0)
-
-
-def test_one_fanout_subscriber_hands_each_robot_its_own_commands(
-    net: tuple[zenoh.Session, zenoh.Session],
-) -> None:
-    """CommandFanout hands r1's and r2's commands to their drivers, and nobody else's.
-
-    Not a stranger's, not those of a driver outside it (built with subscribe_cmd=False, it takes
-    nothing on its own), not a driver's once it shut down.
-    """
-    s, op = net
-    b1, b2 = SpyBackend(CFG, 0), SpyBackend(CFG, 1)
-    d1 = Driver(CFG, "r1", b1, s, subscribe_cmd=False)
-    d2 = Driver(CFG, "r2", b2, s, subscribe_cmd=False)
-    alone = Driver(CFG, "r3", SpyBackend(CFG, 2), s, subscribe_cmd=False)  # not in the fanout
-    fan = CommandFanout(s, [d1, d2])
-    try:
-        connected(d1, op)
-        connected(d2, op)
-        assert put_cmd(d1, op, cmd(0.5, 0.0)) and put_cmd(d2, op, cmd(-0.3, 0.1))
-        assert d1._cmd is not None and d1._cmd.left == pytest.approx(wheels_of(0.5, 0.0)[0])
-        assert d2._cmd is not None and d2._cmd.left == pytest.approx(wheels_of(-0.3, 0.1)[0])
-        op.put(KEYS.cmd("r3"), cmd(0.4, 0.0))
-        op.put(KEYS.cmd("r9"), cmd(0.4, 0.0))  # not a robot of the fleet
-        assert put_cmd(d1, op, cmd(0.2, 0.0))  # (r3's and r9's were put before this one)
-        assert alone.counters["cmd_ok"] == 0 and alone._cmd is None
-        d2.shutdown()
-        op.put(KEYS.cmd("r2"), cmd(0.4, 0.0))
-        assert put_cmd(d1, op, cmd(0.3, 0.0))
-        assert d2._cmd is None  # shut down: its commands are not taken
-    finally:
-        fan.undeclare()
-        for d in (d1, d2, alone):
-            d.shutdown()
 
 
 class SlowStepBackend(FakeBackend):
