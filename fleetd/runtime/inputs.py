@@ -364,15 +364,15 @@ class FleetInputs:
         ``rx``: receipt times per robot to judge by (default: its latest accepted pose's).
         """
         for s in self.slots.values():
-            if s.alive is not False:
-                if rx is not None:
-                    t = rx.get(s.id)
-                    if t is None or t < since:
-                        return False
-                    continue
+            if s.alive is False:
+                continue
+            if rx is not None:
+                t = rx.get(s.id)
+            else:
                 p = s.latest.get("pose")
-                if p is None or p.rx_mono < since:
-                    return False
+                t = None if p is None else p.rx_mono
+            if t is None or t < since:
+                return False
         return True
 
     def on_alive(self, robot_id: str, alive: bool) -> None:
