@@ -299,7 +299,7 @@ class FakeConfig(_Model):
     """Scans per second of the fake lidar [Hz], as a 2-D lidar's (10-40 Hz): a new scan at most
     this often (and at most once per driver tick); between two scans the driver publishes no
     points and the daemon keeps the last scan's until ``sensing.max_age_ms``. Its period must
-    be shorter than ``sensing.max_age_ms``."""
+    be shorter than ``sensing.max_age_ms`` (checked when a fake backend is built)."""
     lidar_fail_after_m: NonNegative | None = None
     """Fault injection: the lidar goes silent (no new scan, the last one keeps its stamp) once
     the robot has truly travelled this far [m]; None = never."""
@@ -788,12 +788,6 @@ class FleetConfig(_Model):
             )
         for i, _ in enumerate(self.robots):
             self.robot_params(i)  # validates merged limits
-        if self.fake.lidar and 1e3 / self.fake.lidar_hz >= self.sensing.max_age_ms:
-            raise ValueError(
-                f"fake.lidar_hz ({self.fake.lidar_hz:g} Hz) scans less often than "
-                f"sensing.max_age_ms ({self.sensing.max_age_ms:g} ms): every scan would be "
-                "stale before the next"
-            )
         if self.timing.tick_wait_ms >= 1e3 / self.rate_hz:
             raise ValueError(
                 f"timing.tick_wait_ms ({self.timing.tick_wait_ms}) must be shorter than the "

@@ -372,9 +372,12 @@ def test_the_lidar_scans_at_its_rate_and_gives_the_same_scan_between() -> None:
         assert len(new) == pytest.approx(4.0 * hz, abs=1)
         gaps = np.diff(new)
         assert gaps.min() >= 1.0 / hz - 0.02 - 1e-9 and gaps.max() <= 1.0 / hz + 0.02 + 1e-9
+    slow = make_config(fake={"lidar_hz": 1.5})  # a config for other backends: not refused
     with pytest.raises(ConfigError, match="lidar_hz"):
-        make_config(fake={"lidar_hz": 1.5})  # every scan stale before the next (500 ms)
-    make_config(fake={"lidar_hz": 1.5, "lidar": False})  # no lidar: no rate to check
+        FakeBackend(slow, 0)  # every scan stale before the next (500 ms)
+    with pytest.raises(ConfigError, match="lidar_hz"):
+        FakeBackend(make_config(), 0, lidar_hz=1.5)  # the keyword option, checked alike
+    FakeBackend(make_config(fake={"lidar_hz": 1.5, "lidar": False}), 0)  # no lidar: no rate
 
 
 def test_lidar_fails_after_the_configured_time_option_over_config() -> None:

@@ -105,6 +105,12 @@ class FakeBackend(MotorBackend):
         self._lidar_failed = False
         self._last_scan: Scan | None = None
         self._scan_period = 1.0 / _option(options, "lidar_hz", fake.lidar_hz, 1e-3, None)  # [s]
+        if self._lidar and self._scan_period * 1e3 >= config.sensing.max_age_ms:
+            raise ConfigError(
+                f"fake lidar_hz ({1.0 / self._scan_period:g} Hz) scans less often than "
+                f"sensing.max_age_ms ({config.sensing.max_age_ms:g} ms): every scan would be "
+                "stale before the next"
+            )
         self._scan_slot: int | None = None  # the period of the last scan on the clock
         # [s]; 0 = no drive watchdog; never within three driver ticks (the driver sets every tick)
         self._drive_timeout_s = (
