@@ -134,3 +134,22 @@ def test_status_queries_are_answered_from_the_loops_snapshot(
     # a get right after a put already shows its effect (answered at the end of a later tick)
     h.put(h.keys.goal, json.dumps(GOAL))
     wait_for(lambda: h.status()["goal"] == GOAL, 5.0, what="the goal in the status")
+
+
+def test_a_pose_flood_past_the_loop_s_queue_is_counted_in_the_status(
+    harness: Callable[..., Harness], monkeypatch: pytest.MonkeyPatch,  # noqa: F811
+) -> None:
+    """Poses pushed out of the loop's queue unparsed: counters.samples_dropped_unparsed."""
+    from fleetd.runtime import inputs
+
+    monkeypatch.setattr(inputs, "RECEIVED_MAX", 8)  # a queue a burst of 60 overflows
+    h = harness()
+    h.wait_stage("IDLE")
+    assert h.status()["counters"]["samples_dropped_unparsed"] == 0
+
+    def dropped() -> int:
+        for _ in range(60):
+            h.put(h.keys.pose("r1"), b"{")
+        return int(h.status()["counters"]["samples_dropped_unparsed"])
+
+    assert wait_for(lambda: dropped() > 0, 20.0, what="a burst beyond the queue")

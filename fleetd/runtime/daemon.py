@@ -96,6 +96,7 @@ COUNTERS = (
     "obstacle_points_old",
     "obstacle_points_reduced",
     "obstacle_points_thinned",
+    "samples_dropped_unparsed",
 )
 """The status's ``counters``, in order."""
 
@@ -413,6 +414,7 @@ class Daemon:
         self.counters["record_dropped"] = self.sinks.dropped
         self.counters["pose_jumps"] = self.inputs.jumps.latches
         self.counters["obstacle_points_thinned"] = self.inputs.thinned
+        self.counters["samples_dropped_unparsed"] = self.inputs.received_dropped
         last_rejected, counters = self.events.snapshot()
         return Facts(
             stage=self.stage,
