@@ -245,20 +245,17 @@ class Procs:
 
     def driver(self, config: Path, robot: str, *extra: str) -> Proc:
         """``fleet-driver --config C --robot ID --backend fake extra...``."""
-        return self.start(
-            f"driver-{robot}",
-            [
-                "-m",
-                "drivers.cli",
-                "--config",
-                str(config),
-                "--robot",
-                robot,
-                "--backend",
-                "fake",
-                *extra,
-            ],
-        )
+        return self._fake_driver(f"driver-{robot}", config, ["--robot", robot], extra)
+
+    def _fake_driver(
+        self, name: str, config: Path, robots: list[str], extra: tuple[str, ...]
+    ) -> Proc:
+        """``fleet-driver --config C <robots> --backend fake extra...`` as process ``name``.
+
+        ``extra`` comes last, so that it may override the backend (``--backend ros2``).
+        """
+        return self.start(name, ["-m", "drivers.cli", "--config", str(config), *robots,
+                                 "--backend", "fake", *extra])
 
     def drivers(self, config: Path, *extra: str) -> Proc:
         """``fleet-driver --config C --all --backend fake extra...``: every robot, one process.
@@ -272,10 +269,7 @@ class Procs:
         tick one after another in each loop turn, each stamping the turn's instant
         (:func:`drivers.driver.run_drivers`).
         """
-        return self.start(
-            "drivers",
-            ["-m", "drivers.cli", "--config", str(config), "--all", "--backend", "fake", *extra],
-        )
+        return self._fake_driver("drivers", config, ["--all"], extra)
 
     def stop_all(self) -> None:
         """SIGINT everything still running, then kill what does not exit."""
