@@ -802,14 +802,17 @@ def run_drivers(drivers: list[Driver], rate_hz: float, stop: threading.Event) ->
                 now = timer.wait(stop)
                 if stop.is_set():
                     break
+                walls: dict[int, float] = {}  # the turn's instant on each wall clock, read once
                 for d in list(active):
                     if d.stopping:
                         d.shutdown()
                         active.remove(d)
                         continue
                     try:
-                        # the turn's instant on this driver's wall clock, however late its turn
-                        d.tick(now, d._wall() - (time.monotonic() - now))
+                        clock = id(d._wall)
+                        if clock not in walls:
+                            walls[clock] = d._wall() - (time.monotonic() - now)
+                        d.tick(now, walls[clock])
                     except Exception:  # one robot's bug must not stop the others' loop
                         log.exception("robot %s: tick failed; zeroing its wheels", d.robot_id)
                         d._latch_fault("driver tick failed (see the log)")
