@@ -9,14 +9,18 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import pytest
 
+from fleetd.runtime import keys as K
 from fleetd.runtime import record_writer
+from fleetd.runtime.daemon import Daemon
 from fleetd.runtime.record import read_record
-from tests.conftest import wait_for
+from tests.conftest import Loopback, wait_for
 from tests.test_daemon import BASE, GOAL, Harness, config, harness  # noqa: F401  (the fixture)
 
 
@@ -153,3 +157,53 @@ def test_a_pose_flood_past_the_loop_s_queue_is_counted_in_the_status(
         return int(h.status()["counters"]["samples_dropped_unparsed"])
 
     assert wait_for(lambda: dropped() > 0, 20.0, what="a burst beyond the queue")
+
+
+def test_the_loop_sleeps_until_the_period_s_poses_are_in_or_its_wait_ends(
+    loopback: Loopback, tmp_path: Path
+) -> None:
+    """Issue 24: one wake-up a tick. Before its deadline the loop sleeps on the poses' arrival.
+
+    ``Daemon._wait_poses`` returns once every robot's pose of the coming deadline's period came
+    in (through Zenoh), before that deadline; with none, not before the deadline plus
+    ``timing.tick_wait_ms``; before the first tick (no deadline yet) at once. It never moves
+    the timer. A 1 Hz loop, so that the margins are hundreds of milliseconds.
+    """
+    cfg = config(rate_hz=1.0, timing={**BASE.timing.model_dump(), "tick_wait_ms": 400.0})
+    keys = K.Keys(cfg.fleet)
+    session, op = loopback.client(), loopback.client()
+    dm = Daemon(cfg, session, state_file=tmp_path / "state.json")
+    seq = iter(range(1, 1000))
+
+    def publish_poses() -> None:
+        for k, rid in enumerate(cfg.robot_ids()):
+            op.put(keys.pose(rid), json.dumps(
+                {"t": time.time(), "seq": next(seq), "x": float(k), "y": 0.0, "theta": 0.0}
+            ))
+
+    try:
+        wait_s = cfg.timing.tick_wait_ms / 1e3
+        t0 = dm.clock()
+        dm._wait_poses(wait_s)
+        assert dm.timer.upcoming() is None and dm.clock() - t0 < 0.5
+        dm.timer.wait()  # the first tick's start
+        target = dm.timer.upcoming()
+        assert target is not None
+        dm._wait_poses(wait_s)  # no pose: the wait ends on its time limit
+        assert dm.clock() >= target + wait_s
+        assert dm.timer.upcoming() == target
+        dm.timer.wait()  # late: that deadline is gone; the next one
+        target = dm.timer.upcoming()
+        assert target is not None
+        # Poses sent 0.1 s after half a period before the deadline are the period's.
+        sender = threading.Timer(target - 0.4 - dm.clock(), publish_poses)
+        sender.start()
+        dm._wait_poses(wait_s)
+        woke = dm.clock()
+        sender.join()
+        assert target - 0.4 <= woke < target
+        assert dm.timer.upcoming() == target
+    finally:
+        dm.close()
+        op.close()
+        session.close()

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import threading
+from collections import deque
 
+import numpy as np
 import pytest
 
-from fleetd.runtime.rate import RateTimer
+from fleetd.runtime.rate import RateTimer, Window, percentiles
 
 
 class FakeClock:
@@ -105,3 +107,51 @@ def test_phase_must_lie_within_a_period() -> None:
     """A phase outside [0, period) is refused."""
     with pytest.raises(ValueError, match="phase"):
         RateTimer(50.0, phase=0.02)
+
+
+@pytest.mark.parametrize("count", [1, 2, 7, 10, 11, 25, 1000])
+def test_a_window_gives_numpy_s_percentiles_of_its_last_values(count: int) -> None:
+    """Window keeps the last ``size`` values; its percentiles are np.percentile's (linear)."""
+    rng = np.random.default_rng(count)
+    xs = rng.normal(0.02, 0.003, count)
+    w = Window(10)
+    for x in xs:
+        w.append(float(x))
+    kept = xs[-10:]
+    assert len(w) == len(kept)
+    assert w.values().tolist() == kept.tolist()  # oldest first
+    qs = (0.0, 50.0, 99.0, 100.0)
+    assert w.percentiles(qs) == pytest.approx(np.percentile(kept, qs).tolist(), abs=1e-15)
+    assert w.percentiles((99.0,), around=0.02) == pytest.approx(
+        [np.percentile(np.abs(kept - 0.02), 99.0)], abs=1e-15
+    )
+    # the same figures as the deque the window replaced
+    assert percentiles(w, qs) == percentiles(deque(kept.tolist()), qs)
+
+
+def test_an_empty_window_has_no_percentiles_and_a_window_holds_one_value_at_least() -> None:
+    """No value: None for each percentile; a size below 1 is refused."""
+    assert Window(5).percentiles((50.0, 99.0)) == [None, None]
+    assert len(Window(5).values()) == 0
+    with pytest.raises(ValueError, match="at least one"):
+        Window(0)
+
+
+def test_the_timer_s_statistics_come_from_its_windows() -> None:
+    """stats(): the period p50, the jitter |period - 1/rate| p99 and the work p50/p99."""
+    clk = FakeClock()
+    stop = SleepEvent(clk)
+    timer = RateTimer(50.0, clock=clk)
+    works = [0.001, 0.025, 0.004, 0.003] * 5  # a 25 ms tick: a longer period, a shorter one
+    for work in works:
+        timer.wait(stop)
+        clk.t += work
+        timer.done()
+    st = timer.stats()
+    periods = np.array(timer.periods.values())
+    assert len(periods) == len(works) - 1 and periods.max() > 0.024 > 0.016 > periods.min()
+    assert st["period_ms_p50"] == pytest.approx(1e3 * np.percentile(periods, 50))
+    assert st["period_jitter_ms_p99"] == pytest.approx(
+        1e3 * np.percentile(np.abs(periods - 0.02), 99))
+    assert st["tick_us_p50"] == pytest.approx(1e6 * np.percentile(works, 50))
+    assert st["tick_us_p99"] == pytest.approx(1e6 * np.percentile(works, 99))

@@ -454,13 +454,10 @@ class Daemon:
             wait_s = self.config.timing.tick_wait_ms / 1e3
             try:
                 while not stop.is_set():
-                    start = self.timer.wait(stop)
+                    self._wait_poses(wait_s)
+                    self.timer.wait(stop)
                     if stop.is_set():
                         break
-                    if wait_s > 0.0:
-                        # The drivers published at this boundary too: take their fresh poses.
-                        since = start - 0.5 * self.timer.period
-                        self.intake.wait_fresh(since, start + wait_s)
                     try:
                         self.tick()
                         self.health.ok()
@@ -475,6 +472,26 @@ class Daemon:
                         self.notifier.status(f"{self.stage}: {self.reason}")
             finally:
                 self.close()
+
+    def _wait_poses(self, wait_s: float) -> None:
+        """Sleep until the poses of the next deadline's period are in, or ``wait_s`` after it.
+
+        The drivers publish their poses at the period's boundary, where the next deadline is
+        (:class:`~fleetd.runtime.rate.RateTimer` with a phase): the loop sleeps on the poses'
+        arrival (:meth:`Intake.wait_fresh <fleetd.runtime.intake.Intake.wait_fresh>`) rather
+        than on the deadline and then on the poses, so that it wakes once a tick, when the last
+        pose is in (issue 24: on this machine the work right after a wake-up costs several times
+        its cost in a busy loop, and each wake-up pays it). Poses in before the deadline (a
+        driver's clock ahead) leave the timer's sleep to the deadline; none at all (``wait_s``
+        0, no deadline yet) leave the timer alone.
+        """
+        if wait_s <= 0.0:
+            return
+        target = self.timer.upcoming()
+        if target is None or target + wait_s <= self.clock():
+            return
+        # Poses received since half a period before the boundary are this period's.
+        self.intake.wait_fresh(target - 0.5 * self.timer.period, target + wait_s)
 
     def _tick_failed(self, exc: BaseException) -> None:
         """A tick raised: zero commands, and a status that says FAULT (not the last stage)."""

@@ -19,7 +19,9 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+
+import numpy as np
 
 WINDOW = 1000
 """Ticks kept for the period and work-time statistics."""
@@ -27,15 +29,24 @@ REALIGN_TICKS = 50
 """With a phase, the wall-clock alignment is re-checked this often [ticks]."""
 
 
-def percentiles(values: deque[float] | list[float], qs: tuple[float, ...]) -> list[float | None]:
+def percentiles(
+    values: deque[float] | list[float] | Window, qs: tuple[float, ...]
+) -> list[float | None]:
     """The ``q``-th percentiles of ``values`` for each ``q`` of ``qs`` (None when empty).
 
     numpy's default (linear) method, computed as numpy does it, on one sorted copy: for the
-    1000-tick windows of the status, 5 times a second, this costs a third of np.percentile.
+    1000-tick windows of the status, 5 times a second, this costs a third of np.percentile
+    (a :class:`Window` is sorted by numpy, a fifth of ``sorted`` of a deque).
     """
+    if isinstance(values, Window):
+        return values.percentiles(qs)
     if not values:
         return [None] * len(qs)
-    s = sorted(values)
+    return _linear(sorted(values), qs)
+
+
+def _linear(s: Sequence[float] | np.ndarray, qs: tuple[float, ...]) -> list[float | None]:
+    """The percentiles ``qs`` of the sorted, non-empty ``s`` by numpy's linear method."""
     n = len(s)
     out: list[float | None] = []
     for q in qs:
@@ -49,9 +60,55 @@ def percentiles(values: deque[float] | list[float], qs: tuple[float, ...]) -> li
     return out
 
 
-def percentile(values: deque[float] | list[float], q: float) -> float | None:
+def percentile(values: deque[float] | list[float] | Window, q: float) -> float | None:
     """Return the ``q``-th percentile of ``values`` (None when empty)."""
     return percentiles(values, (q,))[0]
+
+
+class Window:
+    """The last ``size`` values of a loop figure, for its percentiles (in the figure's unit).
+
+    A ring of floats in one numpy array: appending costs a store, and the percentiles sort the
+    window in numpy (the status asks for them five times a second; the loop appends every tick).
+
+    Args:
+        size: values kept (the oldest is overwritten).
+    """
+
+    def __init__(self, size: int = WINDOW) -> None:
+        if size < 1:
+            raise ValueError(f"a window holds at least one value, got {size}")
+        self._a = np.empty(int(size))
+        self._n = 0
+        self._i = 0
+
+    def append(self, x: float) -> None:
+        """Add ``x``; the oldest value goes once the window is full."""
+        self._a[self._i] = x
+        self._i = (self._i + 1) % len(self._a)
+        if self._n < len(self._a):
+            self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def values(self) -> np.ndarray:
+        """A copy of the values held, oldest first."""
+        if self._n < len(self._a):
+            return self._a[: self._n].copy()
+        return np.concatenate((self._a[self._i:], self._a[: self._i]))
+
+    def percentiles(
+        self, qs: tuple[float, ...], around: float | None = None
+    ) -> list[float | None]:
+        """The ``q``-th percentiles (numpy's linear method) of the values; None each when empty.
+
+        ``around``: the percentiles of the distances ``|x - around|`` instead (a jitter).
+        """
+        if not self._n:
+            return [None] * len(qs)
+        v = self._a[: self._n]
+        return _linear(np.sort(v if around is None else np.abs(v - around)), qs)
 
 
 class RateTimer:
@@ -102,8 +159,10 @@ class RateTimer:
         """Time between the last two tick starts [s]."""
         self.last_work: float | None = None
         """Work time of the last tick [s]."""
-        self.periods: deque[float] = deque(maxlen=WINDOW)
-        self.works: deque[float] = deque(maxlen=WINDOW)
+        self.periods = Window(WINDOW)
+        """The last tick periods [s]."""
+        self.works = Window(WINDOW)
+        """The last ticks' work times [s]."""
         self._t0: float | None = None
         self._k = 0
         self._start: float | None = None
@@ -114,6 +173,16 @@ class RateTimer:
         if self._t0 is None:
             return self.clock()
         return self._t0 + self._k * self.period
+
+    def upcoming(self) -> float | None:
+        """The deadline :meth:`wait` will sleep until next [s, monotonic]; None before the first.
+
+        Without the wall-clock re-alignment :meth:`wait` may apply at that tick (a correction
+        of the clocks' drift since the last one: microseconds).
+        """
+        if self._t0 is None:
+            return None
+        return self._t0 + (self._k + 1) * self.period
 
     def wait(self, stop: threading.Event | None = None) -> float:
         """Sleep until the next deadline (or until ``stop`` is set); returns the tick start [s]."""
@@ -170,10 +239,9 @@ class RateTimer:
         ``rate_hz``, ``ticks``, ``late_ticks``, ``skipped``, the period's p50 [ms] and jitter p99
         (``|period - 1/rate|``) [ms], and the work time p50/p99 [us].
         """
-        jit = [abs(p - self.period) for p in self.periods]
-        p50 = percentile(self.periods, 50)
-        j99 = percentile(jit, 99)
-        w50, w99 = percentiles(self.works, (50, 99))
+        p50 = self.periods.percentiles((50,))[0]
+        j99 = self.periods.percentiles((99,), around=self.period)[0]
+        w50, w99 = self.works.percentiles((50, 99))
         return {
             "rate_hz": self.rate_hz,
             "ticks": self.ticks,

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fleetd.encoding import encode_json, read_json
-from fleetd.runtime.rate import percentiles
+from fleetd.runtime.rate import Window, percentiles
 from fleetd.runtime.state import Pose
 
 log = logging.getLogger("fleetd.status")
@@ -85,7 +85,7 @@ class StatusBuilder:
         config: Any,
         key: str,
         parts: Any,
-        step_us: deque[float],
+        step_us: Window,
         clock: Callable[[], float] = time.monotonic,
         wall: Callable[[], float] = time.time,
     ) -> None:

@@ -10,7 +10,6 @@ plan and the prediction's fields.
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -20,7 +19,7 @@ from fleetd.kinematics import wrap_angle
 from fleetd.runtime.goals import GoalTracker
 from fleetd.runtime.inputs import Snapshot
 from fleetd.runtime.measure import Measure
-from fleetd.runtime.rate import RateTimer
+from fleetd.runtime.rate import RateTimer, Window
 
 STEP_WINDOW = 1000
 """The status's ``loop.step_us_p50`` / ``p99`` are over this many last steps."""
@@ -43,7 +42,7 @@ class TickLine:
         self.timer = timer
         self.wall = wall
         self.t_start = t_start
-        self.step_us: deque[float] = deque(maxlen=STEP_WINDOW)
+        self.step_us = Window(STEP_WINDOW)
         """The last steps' ``Controller.step`` times [us] (the status's percentiles)."""
 
     def build(

@@ -15,8 +15,9 @@ Figures, over a window of ``seconds`` while the fleet forms up and drives to its
 - **wait for the tick** [ms]: from the pose's receipt to the start of the daemon tick that used
   it (the tick's start = its telemetry ``wall`` minus ``tick_us``), and **tick to command**
   [ms]: from that tick's start to the command's receipt (the tick's work and the transport);
-  drivers and daemon tick on the same wall-clock boundaries, so the wait is small or negative
-  (the daemon's tick starts first and waits for the poses, ``timing.tick_wait_ms``);
+  drivers and daemon tick on the same wall-clock boundaries, so the wait is small: the daemon
+  sleeps until the period's last pose is in (at most ``timing.tick_wait_ms`` past the
+  boundary) and starts its tick then; a pose that came earlier waits for the last one;
 - **loop period jitter** p99 [ms]: ``|period_ms - 1000 / rate_hz|`` of the daemon's telemetry;
 - **daemon CPU** [% of one core]: ``utime + stime`` of the daemon process (``/proc/<pid>/stat``)
   over the window, divided by the window's length;

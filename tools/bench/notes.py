@@ -123,11 +123,11 @@ def _e2e_section(
     out.append(
         f"**Pose-to-command** (4 robots; target p50 <= 2 ms, p99 <= 10 ms): p50 {p50:.1f} ms, "
         f"p99 {p99:.1f} ms. It splits into the wait for the daemon's next tick (p50 {w50:.1f} "
-        f"ms; negative: the tick started before the pose arrived and waited for it) and the "
-        f"tick's work plus the way back (p50 {k50:.1f} ms, which includes that wait). The loops "
+        f"ms: the tick starts once the period's last pose is in, so an earlier pose waits for "
+        f"the last one) and the tick's work plus the way back (p50 {k50:.1f} ms). The loops "
         "are aligned: the drivers tick on the wall clock's period boundaries, and the daemon "
-        "ticks on the same boundaries and waits up to `timing.tick_wait_ms` (5 ms) for every "
-        "robot's pose of the period (`FleetInputs.wait_fresh`), so a pose no longer waits for a "
+        "sleeps until every robot's pose of the boundary is in, at most `timing.tick_wait_ms` "
+        "(5 ms) past it (`FleetInputs.wait_fresh`), so a pose no longer waits for a "
         "free-running daemon phase (before the alignment this run measured p50 7.6 ms, p99 "
         "45.6 ms). "
         + ("The target is met. " if p50 <= 2.0 and p99 <= 10.0 else

@@ -17,8 +17,8 @@ FILE.mcap`` would. Once the fleet drives in S2 towards a goal 15 m away, two win
 Each window's figures: **work** p50 / p99 / max [us], the time :meth:`Daemon.tick` takes (from
 the snapshot to the status, commands, telemetry and the record's queue: timed around the call
 by the bench), and from the record's own tick lines ``tick_us`` (the daemon's figure: from the
-deadline to the commands sent, so it includes the wait of up to ``timing.tick_wait_ms`` for the
-period's poses), late ticks and the period's jitter p99. The target: the loaded window's work
+start, when the period's last pose is in or ``timing.tick_wait_ms`` after the deadline, to the
+commands sent), late ticks and the period's jitter p99. The target: the loaded window's work
 p99 under half the period (10 ms at 50 Hz). The baseline window of the same run shows what the
 machine itself costs (on a machine shared with other jobs, preemption is in every figure). It
 also prints how long one replan took: what a tick would have lasted with the planning in it.
