@@ -212,13 +212,14 @@ class Intake:
         return taken
 
     def wait_fresh(self, since: float, deadline: float) -> bool:
-        """Drain the rings, then wait until every live robot has a pose received since ``since``.
+        """Wait until every live robot has a pose received since ``since``.
 
-        The loop calls it at the start of a tick so that it computes from the poses the drivers
+        The loop calls it before a tick so that it computes from the poses the drivers
         published at this period's boundary rather than the previous period's
         (:meth:`FleetInputs.wait_fresh <fleetd.runtime.inputs.FleetInputs.wait_fresh>`: robots
-        whose token is gone are not waited for). The samples already waiting are taken first,
-        so that the tick has less to do once the last pose is in.
+        whose token is gone are not waited for). The rings are not drained first: the loop
+        sleeps here from the end of the previous tick, whose snapshot drained them, and the
+        tick's snapshot drains them once the poses are in.
 
         Args:
             since: monotonic time [s]; a pose received before it is not fresh.
@@ -227,7 +228,6 @@ class Intake:
         Returns:
             True when every live robot had a fresh pose, False on the deadline.
         """
-        self.drain()
         return self.inputs.wait_fresh(since, deadline)
 
     def snapshot(self, clock: Callable[[], float]) -> Snapshot:
