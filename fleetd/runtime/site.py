@@ -108,8 +108,8 @@ class OtherTeams:
         team, rid = parts[1], parts[3]
         if team == self.fleet or (self.watch is not None and team not in self.watch):
             return False
-        try:
-            msg = K.parse(K.PoseMsg, payload)
+        try:  # the model's verdict, its common case checked on the decoded JSON (parse_pose)
+            msg = K.parse_pose(payload)
         except MessageError:
             self.invalid += 1
             return False
