@@ -365,6 +365,11 @@ def test_persistent_bad_data_makes_the_robot_stale(harness: Callable[..., Harnes
     h = harness(config(watchdog={"pose_timeout_ms": 5000.0}))  # only the bad-sample rule applies
     h.wait_stage("IDLE")
     h.fleet.pause("r4")
+    # A good pose the fleet's thread sent as it was paused may land after the garbage (another
+    # session, another link) and reset the count: wait until none came for a few periods.
+    slot = h.daemon.inputs.slots["r4"]
+    wait_for(lambda: (slot.age("pose", time.monotonic()) or 0.0) > 0.1, 10.0,
+             what="r4's poses to stop")
     for _ in range(BASE.watchdog.bad_samples_stale):
         h.put(h.keys.pose("r4"), b'{"x": "garbage"}')
     line = h.wait_stage("HOLD", 5.0)
