@@ -505,6 +505,69 @@ def test_wait_fresh_is_woken_by_received_poses_and_waits_on_past_a_refused_one()
     th2.join()
 
 
+def test_wait_fresh_counts_from_the_first_pose_when_the_fleet_comes_late_together() -> None:
+    """With ``spread`` and ``latest``: a fleet whose poses all come late is waited for.
+
+    None by the deadline: the wait goes on, up to ``latest``; the first pose moves the deadline
+    to ``spread`` after it (the rest then counts from it), never past ``latest``. The bounds
+    asserted are when the wait may end at the earliest (margins of 100 ms and more) and, far
+    off, that it did not sleep on to ``latest``.
+    """
+    import threading
+    import time
+
+    inp = FleetInputs(BASE)  # real clocks: the wait blocks on a condition
+    for rid in inp.order:
+        inp.on_alive(rid, True)
+    seq = iter(range(1, 100))
+
+    def receive(rids: list[str]) -> None:
+        for rid in rids:
+            msg = {"t": time.time(), "seq": next(seq), "x": 0.0, "y": 0.0, "theta": 0.0}
+            inp.receive("pose", rid, json.dumps(msg).encode())
+
+    first, rest = inp.order[:1], inp.order[1:]
+    # Late together: the first after the deadline, the others 0.1 s after it.
+    mark = time.monotonic()
+    timers = [threading.Timer(0.4, receive, (first,)), threading.Timer(0.5, receive, (rest,))]
+    for t in timers:
+        t.start()
+    assert inp.wait_fresh(mark, mark + 0.1, 0.3, mark + 30.0)
+    assert time.monotonic() - mark >= 0.5
+    for t in timers:
+        t.join()
+    # Only the first comes: the wait ends spread after it, without the others.
+    mark = time.monotonic()
+    timer = threading.Timer(0.2, receive, (first,))
+    timer.start()
+    assert not inp.wait_fresh(mark, mark + 0.1, 0.3, mark + 30.0)
+    assert 0.5 <= time.monotonic() - mark < 10.0  # not on latest: the first pose woke it
+    timer.join()
+    # None comes: the wait ends on latest; without spread, on the deadline.
+    mark = time.monotonic()
+    assert not inp.wait_fresh(mark, mark + 0.05, 0.05, mark + 0.4)
+    assert time.monotonic() - mark >= 0.4
+    mark = time.monotonic()
+    assert not inp.wait_fresh(mark, mark + 0.05)
+    # A first pose that comes late moves the deadline no further than latest.
+    mark = time.monotonic()
+    timer = threading.Timer(0.2, receive, (first,))
+    timer.start()
+    assert not inp.wait_fresh(mark, mark + 0.1, 5.0, mark + 0.5)
+    assert 0.5 <= time.monotonic() - mark < 4.0
+    timer.join()
+
+
+def test_the_wait_limit_is_tick_wait_counted_from_the_first_pose_within_half_a_period() -> None:
+    """wait_limit: twice tick_wait_ms, at most half a period, never below tick_wait_ms."""
+    from fleetd.runtime.daemon import wait_limit
+
+    assert wait_limit(0.005, 0.02) == pytest.approx(0.01)
+    assert wait_limit(0.002, 0.02) == pytest.approx(0.004)
+    assert wait_limit(0.015, 0.02) == pytest.approx(0.015)
+    assert wait_limit(0.0, 0.02) == 0.0
+
+
 def test_a_flood_of_received_samples_keeps_only_the_newest() -> None:
     """More than RECEIVED_MAX samples before a take: the oldest are dropped unparsed, counted."""
     from fleetd.runtime.inputs import RECEIVED_MAX

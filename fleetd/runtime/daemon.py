@@ -101,6 +101,20 @@ COUNTERS = (
 """The status's ``counters``, in order."""
 
 
+def wait_limit(wait_s: float, period: float) -> float:
+    """How long past the boundary the loop waits for the period's poses at most [s].
+
+    ``timing.tick_wait_ms`` counted from the first pose of the period may take it up to twice
+    that, or half a period when that is shorter (the tick's work must fit in what is left),
+    but never below ``tick_wait_ms`` itself.
+
+    Args:
+        wait_s: ``timing.tick_wait_ms`` [s].
+        period: the loop's period [s].
+    """
+    return max(wait_s, min(2.0 * wait_s, 0.5 * period))
+
+
 class Daemon:
     """The fleet daemon around a controller, over an open Zenoh session.
 
@@ -484,6 +498,14 @@ class Daemon:
         its cost in a busy loop, and each wake-up pays it). Poses in before the deadline (a
         driver's clock ahead) leave the timer's sleep to the deadline; none at all (``wait_s``
         0, no deadline yet) leave the timer alone.
+
+        The wait ends ``wait_s`` after the boundary, or ``wait_s`` after the first of the
+        period's poses when that is later, and never past :func:`wait_limit` after the
+        boundary (up to which it waits while none has come): on a loaded machine the whole
+        fleet's poses come late together (20 driver processes on two cores: 4-6 ms after the
+        boundary), and a wait counted from the boundary alone then ticked before they came,
+        from the previous period's poses, and kept them from being taken in time for the next
+        tick too (their callback waits for the tick's interpreter lock).
         """
         if wait_s <= 0.0:
             return
@@ -491,7 +513,9 @@ class Daemon:
         if target is None or target + wait_s <= self.clock():
             return
         # Poses received since half a period before the boundary are this period's.
-        self.intake.wait_fresh(target - 0.5 * self.timer.period, target + wait_s)
+        period = self.timer.period
+        self.intake.wait_fresh(target - 0.5 * period, target + wait_s, wait_s,
+                               target + wait_limit(wait_s, period))
 
     def _tick_failed(self, exc: BaseException) -> None:
         """A tick raised: zero commands, and a status that says FAULT (not the last stage)."""
@@ -556,4 +580,4 @@ class Daemon:
 
 
 __all__ = ["COUNTERS", "MOVING_STAGES", "STATUS_HZ", "ControllerLike", "Daemon", "GoalGate",
-           "Measure"]
+           "Measure", "wait_limit"]

@@ -191,6 +191,7 @@ class FleetInputs:
         self.fresh = threading.Condition(self.lock)
         """Notified when the pose :meth:`wait_fresh` waits for is accepted."""
         self._waiting_since: float | None = None
+        self._waiting_first = False  # the waiting loop wants the period's first pose too
         self._received: deque[tuple[str, str, bytes, float, float]] = deque(maxlen=RECEIVED_MAX)
         """Samples received, not yet validated: ``(leaf, id, payload, rx_mono, rx_wall)``."""
         self._rx_pose: dict[str, float] = {}
@@ -276,9 +277,7 @@ class FleetInputs:
             slot.accepted[leaf] = slot.accepted.get(leaf, 0) + 1
             if leaf == "pose":
                 self.jumps.accept(robot_id, msg.x, msg.y)
-                since = self._waiting_since
-                if since is not None and self._all_fresh(since):
-                    self.fresh.notify_all()  # the loop waits for this one: wake it, once
+                self._pose_in(rx_mono)
             elif leaf == "state":
                 excused = msg.estopped or msg.fault is not None or msg.hardware_estop is not None
                 self.deadman.state(robot_id, msg.deadman, excused, rx_mono)
@@ -302,9 +301,20 @@ class FleetInputs:
             self._received.append((leaf, robot_id, payload, rx_mono, rx_wall))
             if leaf == "pose":
                 self._rx_pose[robot_id] = rx_mono
-                since = self._waiting_since
-                if since is not None and self._all_fresh(since, self._rx_pose):
-                    self.fresh.notify_all()
+                self._pose_in(rx_mono, self._rx_pose)
+
+    def _pose_in(self, rx_mono: float, rx: dict[str, float] | None = None) -> None:
+        """A pose came at ``rx_mono`` [s]: wake the waiting loop if it waits for this one.
+
+        That is once all are fresh, or for the period's first (:meth:`wait_fresh`'s
+        ``spread``); the caller holds the lock. ``rx``: receipt times per robot to judge by (as
+        :meth:`_all_fresh`).
+        """
+        since = self._waiting_since
+        if since is None:
+            return
+        if (self._waiting_first and rx_mono >= since) or self._all_fresh(since, rx):
+            self.fresh.notify_all()  # the loop waits for this one: wake it, once
 
     def _count_unknown(self, robot_id: str) -> None:
         """Count a sample of a robot that is not in the fleet (the caller holds the lock)."""
@@ -327,17 +337,28 @@ class FleetInputs:
             self.on_sample(leaf, rid, payload, (rx_mono, rx_wall))
         return len(taken)
 
-    def wait_fresh(self, since: float, deadline: float) -> bool:
+    def wait_fresh(
+        self,
+        since: float,
+        deadline: float,
+        spread: float | None = None,
+        latest: float | None = None,
+    ) -> bool:
         """Wait until every live robot has a pose received at or after ``since``.
 
-        The daemon calls it at the start of a tick so that it computes from the poses the
-        drivers published at this period's boundary rather than the previous period's. Robots
-        whose liveliness token is gone are not waited for (the fleet holds anyway). The samples
-        held by :meth:`receive` are validated here, in the caller's thread.
+        The daemon calls it before a tick so that it computes from the poses the drivers
+        published at this period's boundary rather than the previous period's. Robots whose
+        liveliness token is gone are not waited for (the fleet holds anyway). The samples held
+        by :meth:`receive` are validated here, in the caller's thread.
 
         Args:
             since: monotonic time [s]; a pose received before it is not fresh.
             deadline: monotonic time [s] after which the wait gives up.
+            spread: with ``latest``, the deadline moves to ``spread`` [s] after the first fresh
+                pose received, when that is later, and to ``latest`` while none has come: the
+                fleet's poses may come late together (a loaded machine delays them all), and
+                the wait then bounds how far apart they come rather than how late.
+            latest: monotonic time [s] the wait never goes past (with ``spread``).
 
         Returns:
             True when every live robot had a fresh pose, False on the deadline.
@@ -347,16 +368,35 @@ class FleetInputs:
             with self.fresh:
                 if self._all_fresh(since):
                     return True
-                left = deadline - self.clock()
+                end, first = deadline, None
+                if spread is not None and latest is not None:
+                    first = self._first_fresh(since)
+                    end = latest if first is None else min(latest, max(deadline, first + spread))
+                left = end - self.clock()
                 if left <= 0.0:
                     return False
                 if self._received:
                     continue  # arrived meanwhile: validate them first
                 self._waiting_since = since
+                self._waiting_first = spread is not None and latest is not None and first is None
                 try:
                     self.fresh.wait(left)
                 finally:
                     self._waiting_since = None
+                    self._waiting_first = False
+
+    def _first_fresh(self, since: float) -> float | None:
+        """The first receipt time [s] at or after ``since`` of the robots' latest poses.
+
+        Held or accepted ones; None when there is none (the caller holds the lock).
+        """
+        first: float | None = None
+        for s in self.slots.values():
+            p = s.latest.get("pose")
+            for t in (self._rx_pose.get(s.id), None if p is None else p.rx_mono):
+                if t is not None and t >= since and (first is None or t < first):
+                    first = t
+        return first
 
     def _all_fresh(self, since: float, rx: dict[str, float] | None = None) -> bool:
         """Whether every live robot has a pose received at or after ``since`` (under the lock).

@@ -211,7 +211,13 @@ class Intake:
                     log.exception("error taking a %s sample", leaf)
         return taken
 
-    def wait_fresh(self, since: float, deadline: float) -> bool:
+    def wait_fresh(
+        self,
+        since: float,
+        deadline: float,
+        spread: float | None = None,
+        latest: float | None = None,
+    ) -> bool:
         """Wait until every live robot has a pose received since ``since``.
 
         The loop calls it before a tick so that it computes from the poses the drivers
@@ -224,11 +230,15 @@ class Intake:
         Args:
             since: monotonic time [s]; a pose received before it is not fresh.
             deadline: monotonic time [s] after which the wait gives up.
+            spread: the deadline moves to ``spread`` [s] after the first fresh pose, up to
+                ``latest`` [s] (:meth:`FleetInputs.wait_fresh
+                <fleetd.runtime.inputs.FleetInputs.wait_fresh>`).
+            latest: see ``spread``.
 
         Returns:
             True when every live robot had a fresh pose, False on the deadline.
         """
-        return self.inputs.wait_fresh(since, deadline)
+        return self.inputs.wait_fresh(since, deadline, spread, latest)
 
     def snapshot(self, clock: Callable[[], float]) -> Snapshot:
         """The tick's inputs: the samples waiting drained, then the snapshot at ``clock()``.
