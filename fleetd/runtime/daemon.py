@@ -492,12 +492,13 @@ class Daemon:
 
         The drivers publish their poses at the period's boundary, where the next deadline is
         (:class:`~fleetd.runtime.rate.RateTimer` with a phase): the loop sleeps on the poses'
-        arrival (:meth:`Intake.wait_fresh <fleetd.runtime.intake.Intake.wait_fresh>`) rather
-        than on the deadline and then on the poses, so that it wakes once a tick, when the last
-        pose is in (issue 24: on this machine the work right after a wake-up costs several times
-        its cost in a busy loop, and each wake-up pays it). Poses in before the deadline (a
-        driver's clock ahead) leave the timer's sleep to the deadline; none at all (``wait_s``
-        0, no deadline yet) leave the timer alone.
+        arrival (:meth:`FleetInputs.wait_fresh
+        <fleetd.runtime.inputs.FleetInputs.wait_fresh>`) rather than on the deadline and then
+        on the poses, so that it wakes once a tick, when the last pose is in (issue 24: on
+        this machine the work right after a wake-up costs several times its cost in a busy
+        loop, and each wake-up pays it). Poses in before the deadline (a driver's clock ahead)
+        leave the timer's sleep to the deadline; none at all (``wait_s`` 0, no deadline yet)
+        leave the timer alone.
 
         The wait ends ``wait_s`` after the boundary, or ``wait_s`` after the first of the
         period's poses when that is later, and never past :func:`wait_limit` after the
@@ -514,7 +515,7 @@ class Daemon:
             return
         # Poses received since half a period before the boundary are this period's.
         period = self.timer.period
-        self.intake.wait_fresh(target - 0.5 * period, target + wait_s, wait_s,
+        self.inputs.wait_fresh(target - 0.5 * period, target + wait_s, wait_s,
                                target + wait_limit(wait_s, period))
 
     def _tick_failed(self, exc: BaseException) -> None:

@@ -6,14 +6,15 @@ status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
 * the drivers' poses (``robot/*/pose``) are stamped and held by their subscriber's callback
   (:meth:`FleetInputs.receive <fleetd.runtime.inputs.FleetInputs.receive>`: their receipt time
   is the pose's observation time without synchronized clocks), which wakes the loop once every
-  live robot's pose of the period is in (:meth:`Intake.wait_fresh`); the loop validates them
+  live robot's pose of the period is in (:meth:`FleetInputs.wait_fresh
+  <fleetd.runtime.inputs.FleetInputs.wait_fresh>`); the loop validates them
   (:meth:`FleetInputs.on_sample <fleetd.runtime.inputs.FleetInputs.on_sample>`) in its own
   burst of work rather than the callback thread in one burst per pose (issue 24);
 * the drivers' other samples (``wheels``, ``obstacles``, ``state``) wait in ring channels
   (:data:`SAMPLE_RING` each, the newest kept) that the loop drains (:meth:`Intake.drain`) into
-  the same :meth:`FleetInputs.on_sample`, before it waits for the period's poses and when it
-  takes its snapshot: no thread is woken per sample, and the interpreter lock is not handed
-  back and forth while the loop works (issue 24); their receipt time is when they are drained,
+  the same :meth:`FleetInputs.on_sample` when it takes its snapshot: no thread is woken per
+  sample, and the interpreter lock is not handed back and forth while the loop works (issue
+  24); their receipt time is when they are drained,
   at most a tick after they arrived (their ages allow for it: ``sensing.max_age_ms``, the
   deadman's timeout);
 * the other teams' poses (``site.avoid_teams``) wait in ring channels that the tick drains
@@ -210,35 +211,6 @@ class Intake:
                     self.counters["callback_errors"] += 1
                     log.exception("error taking a %s sample", leaf)
         return taken
-
-    def wait_fresh(
-        self,
-        since: float,
-        deadline: float,
-        spread: float | None = None,
-        latest: float | None = None,
-    ) -> bool:
-        """Wait until every live robot has a pose received since ``since``.
-
-        The loop calls it before a tick so that it computes from the poses the drivers
-        published at this period's boundary rather than the previous period's
-        (:meth:`FleetInputs.wait_fresh <fleetd.runtime.inputs.FleetInputs.wait_fresh>`: robots
-        whose token is gone are not waited for). The rings are not drained first: the loop
-        sleeps here from the end of the previous tick, whose snapshot drained them, and the
-        tick's snapshot drains them once the poses are in.
-
-        Args:
-            since: monotonic time [s]; a pose received before it is not fresh.
-            deadline: monotonic time [s] after which the wait gives up.
-            spread: the deadline moves to ``spread`` [s] after the first fresh pose, up to
-                ``latest`` [s] (:meth:`FleetInputs.wait_fresh
-                <fleetd.runtime.inputs.FleetInputs.wait_fresh>`).
-            latest: see ``spread``.
-
-        Returns:
-            True when every live robot had a fresh pose, False on the deadline.
-        """
-        return self.inputs.wait_fresh(since, deadline, spread, latest)
 
     def snapshot(self, clock: Callable[[], float]) -> Snapshot:
         """The tick's inputs: the samples waiting drained, then the snapshot at ``clock()``.
