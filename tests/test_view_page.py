@@ -120,6 +120,21 @@ def test_page_in_headless_chromium_follows_the_fleet_and_stops_it(
                     assert (x, -y) == pytest.approx(st["robots"][rid]["pose"][:2], abs=0.05)
                 # the stage follows the fleet: a goal, then S1/S2
                 session.put("fleet/demo/goal", json.dumps(GOAL))
+                # A goal is refused while a robot's pose is stale, as designed: on a loaded
+                # worker (Chromium starting beside the fleet) a driver can stall past
+                # watchdog.pose_timeout_ms. The page is the subject here: put it again then.
+                refused: list[Any] = [None]
+
+                def moving() -> bool:
+                    if status.get("stage") in ("S1", "S2"):
+                        return True
+                    rejected = status.get("last_rejected")
+                    if rejected and rejected.get("key") == "goal" and rejected != refused[0]:
+                        refused[0] = rejected
+                        session.put("fleet/demo/goal", json.dumps(GOAL))
+                    return False
+
+                wait_for(moving, 40.0, interval=0.1, what="the fleet in S1 or S2")
                 page.wait_for_function(
                     "['S1', 'S2'].includes(document.getElementById('stage').textContent)",
                     timeout=30_000)
