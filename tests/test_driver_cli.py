@@ -317,7 +317,9 @@ def test_lidar_fail_after_s_kills_the_fake_lidar_of_a_running_driver(
         assert stale is not None
         assert stale.sensing and stale.sensor == "fake lidar"
         assert stale.sensor_age_ms is not None and stale.sensor_age_ms > 500.0
-        assert len(points) > 10  # it scanned before
+        # it scanned before: at fake.lidar_hz (10 Hz) for its first second, about 10 scans (the
+        # bound was "more than 10" when the fake lidar scanned at every 50 Hz tick)
+        assert len(points) >= 5
         n = len(points)
         time.sleep(0.5)
         assert len(points) == n  # and publishes nothing since
