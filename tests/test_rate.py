@@ -126,7 +126,7 @@ def test_a_window_gives_numpy_s_percentiles_of_its_last_values(count: int) -> No
         [np.percentile(np.abs(kept - 0.02), 99.0)], abs=1e-15
     )
     # the same figures as the deque the window replaced
-    assert percentiles(w, qs) == percentiles(deque(kept.tolist()), qs)
+    assert w.percentiles(qs) == percentiles(deque(kept.tolist()), qs)
 
 
 def test_an_empty_window_has_no_percentiles_and_a_window_holds_one_value_at_least() -> None:

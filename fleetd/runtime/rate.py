@@ -29,17 +29,12 @@ REALIGN_TICKS = 50
 """With a phase, the wall-clock alignment is re-checked this often [ticks]."""
 
 
-def percentiles(
-    values: deque[float] | list[float] | Window, qs: tuple[float, ...]
-) -> list[float | None]:
+def percentiles(values: deque[float] | list[float], qs: tuple[float, ...]) -> list[float | None]:
     """The ``q``-th percentiles of ``values`` for each ``q`` of ``qs`` (None when empty).
 
-    numpy's default (linear) method, computed as numpy does it, on one sorted copy: for the
-    1000-tick windows of the status, 5 times a second, this costs a third of np.percentile
-    (a :class:`Window` is sorted by numpy, a fifth of ``sorted`` of a deque).
+    numpy's default (linear) method, computed as numpy does it, on one sorted copy (the loop's
+    own windows are :class:`Window` s, sorted by numpy: :meth:`Window.percentiles`).
     """
-    if isinstance(values, Window):
-        return values.percentiles(qs)
     if not values:
         return [None] * len(qs)
     return _linear(sorted(values), qs)
@@ -58,11 +53,6 @@ def _linear(s: Sequence[float] | np.ndarray, qs: tuple[float, ...]) -> list[floa
         d = b - a
         out.append(b - d * (1.0 - t) if t >= 0.5 else a + d * t)  # numpy's _lerp
     return out
-
-
-def percentile(values: deque[float] | list[float] | Window, q: float) -> float | None:
-    """Return the ``q``-th percentile of ``values`` (None when empty)."""
-    return percentiles(values, (q,))[0]
 
 
 class Window:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fleetd.encoding import encode_json, read_json
-from fleetd.runtime.rate import Window, percentiles
+from fleetd.runtime.rate import Window
 from fleetd.runtime.state import Pose
 
 log = logging.getLogger("fleetd.status")
@@ -117,7 +117,7 @@ class StatusBuilder:
         heading = v.get("heading")
         herr = v.get("heading_error")
         loop = p.timer.stats()
-        loop["step_us_p50"], loop["step_us_p99"] = percentiles(self.step_us, (50, 99))
+        loop["step_us_p50"], loop["step_us_p99"] = self.step_us.percentiles((50, 99))
         loop["blas_threads"] = 1
         self.seq += 1
         sinks = p.sinks
