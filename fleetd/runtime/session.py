@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
+import os
+import re
 import socket
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -19,8 +23,20 @@ import zenoh
 from fleetd.config import ZenohConfig
 from fleetd.errors import ConfigError, FleetError
 
+log = logging.getLogger("fleetd.session")
+
 SESSION_WAIT_S = 5.0
 """How long a fleet process retries opening its Zenoh session (the router may be starting) [s]."""
+IO_THREADS = re.compile(r"(acc|app|net|rx|tx)-[0-9]+")
+"""zenoh's runtime threads by name (``/proc/self/task/<tid>/comm``): the accept, application,
+network, receive and transmit workers of its tokio runtimes."""
+BATCH_ENV = "FLEETD_ZENOH_BATCH"
+"""Environment variable: ``0`` leaves zenoh's threads under the default policy (see
+:func:`batch_io_threads`)."""
+BATCH_RESCAN_S = 1.0
+"""How often a fleet process puts zenoh's threads started meanwhile under ``SCHED_BATCH`` [s]."""
+_keeper_lock = threading.Lock()
+_keeper: threading.Thread | None = None
 
 
 def zenoh_config(
@@ -133,16 +149,86 @@ def open_session_retry(
             waited += step
 
 
-def open_session(conf: zenoh.Config) -> zenoh.Session:
+def open_session(conf: zenoh.Config, batch_io: bool = True) -> zenoh.Session:
     """Open a Zenoh session, wrapping zenoh's error.
+
+    With ``batch_io`` (and unless ``$FLEETD_ZENOH_BATCH`` is ``0``), zenoh's runtime threads
+    are then put under ``SCHED_BATCH`` (:func:`batch_io_threads`).
 
     Raises:
         FleetError: the session cannot be opened (e.g. the router's port is taken).
     """
     try:
-        return zenoh.open(conf)
+        session = zenoh.open(conf)
     except Exception as exc:
         raise FleetError(f"cannot open zenoh session: {exc}") from None
+    if batch_io and os.environ.get(BATCH_ENV, "1") != "0":
+        keep_io_threads_batched()
+    return session
+
+
+def keep_io_threads_batched(interval_s: float = BATCH_RESCAN_S) -> None:
+    """:func:`batch_io_threads` now, then every ``interval_s`` [s] for the process's life.
+
+    zenoh starts some of its runtimes when first used (the receive workers with the first
+    sample), not always from a thread already under ``SCHED_BATCH``: a daemon thread of this
+    module (one per process, however many sessions) puts them under it within
+    ``interval_s``. It reads ``/proc/self/task`` once a second: about 0.1 ms of CPU.
+    """
+    global _keeper
+    batch_io_threads()
+    with _keeper_lock:
+        if _keeper is not None and _keeper.is_alive():
+            return
+
+        def keep() -> None:
+            while True:
+                time.sleep(interval_s)
+                batch_io_threads()
+
+        _keeper = threading.Thread(target=keep, name="fleetd-io-policy", daemon=True)
+        _keeper.start()
+
+
+def batch_io_threads(pattern: re.Pattern[str] = IO_THREADS) -> int:
+    """Put this process's zenoh runtime threads under Linux's ``SCHED_BATCH``; how many changed.
+
+    A thread woken under ``SCHED_BATCH`` does not preempt the thread running on its core; it
+    runs when that one sleeps or its time slice ends (or at once on an idle core), with the
+    same share of the CPU as before. Without it, every ``put`` of a burst woke zenoh's transmit
+    thread, which preempted the putting thread at once: the daemon's loop was switched out
+    about six times a tick, and each received sample preempted whatever ran on its core (a
+    driver's tick, the router). With it the transmit thread wakes once a burst and sends the
+    burst's messages together (issue 24; measured in ``docs/performance.md``). What it costs:
+    when every core is busy, a message may wait for the running thread's slice, a few
+    milliseconds at most (``/proc/sys/kernel/sched_base_slice_ns``); with a core free, nothing.
+
+    The threads zenoh starts later from these (a runtime's workers, created when first used)
+    inherit the policy; Python's threads (the callbacks', the daemon's loop) keep theirs. Not
+    Linux, or a thread gone meanwhile: nothing changes (no error).
+
+    Args:
+        pattern: the thread names (``comm``) to change, matched whole.
+    """
+    if not hasattr(os, "SCHED_BATCH"):
+        return 0
+    changed = 0
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/comm") as f:
+                name = f.read().strip()
+            if not pattern.fullmatch(name):
+                continue
+            if os.sched_getscheduler(int(tid)) != os.SCHED_BATCH:
+                os.sched_setscheduler(int(tid), os.SCHED_BATCH, os.sched_param(0))
+                changed += 1
+        except OSError as exc:  # gone meanwhile, or refused: the default policy stays
+            log.debug("zenoh thread %s keeps its policy: %s", tid, exc)
+    return changed
 
 
 def endpoint_in_use(endpoint: str) -> bool:

@@ -320,7 +320,7 @@ def run_e2e(
                 "--rate", f"{config.rate_hz:g}"))
         zc = ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
                          multicast_scouting=False)
-        session = open_session(zenoh_config(zc))
+        session = open_session(zenoh_config(zc), batch_io=False)  # the observer: default policy
         subs = [
             session.declare_subscriber(keys.robot_wildcard("pose"), obs.on("pose")),
             session.declare_subscriber(keys.robot_wildcard("cmd"), obs.on("cmd")),

@@ -103,7 +103,7 @@ def run_site(
         group.router(port)
         zc = ZenohConfig(mode="client", connect=[f"tcp/127.0.0.1:{port}"],
                          multicast_scouting=False)
-        session = open_session(zenoh_config(zc))
+        session = open_session(zenoh_config(zc), batch_io=False)  # the observer: default policy
         subs = []
         for k in range(teams):
             data = team_data(k, port)
