@@ -162,6 +162,7 @@ def child_env(extra: dict[str, str] | None = None, compiled: bool = False) -> di
     else:
         env["FLEETD_JIT"] = "0"
     env.pop("NOTIFY_SOCKET", None)
+    env.pop("FLEETD_ZENOH_BATCH", None)  # the fleet's default policy (tests/test_session.py)
     env.update(extra or {})
     return env
 
