@@ -146,13 +146,15 @@ def test_a_pose_flood_past_the_loop_s_queue_is_counted_in_the_status(
     """Poses pushed out of the loop's queue unparsed: counters.samples_dropped_unparsed."""
     from fleetd.runtime import inputs
 
-    monkeypatch.setattr(inputs, "RECEIVED_MAX", 8)  # a queue a burst of 60 overflows
+    # a queue a burst of 200 overflows, and 8 ticks of the fleet's 4 poses do not (a loop
+    # stalled for 2 ticks on a loaded worker once overflowed a queue of 8 before the burst)
+    monkeypatch.setattr(inputs, "RECEIVED_MAX", 32)
     h = harness()
     h.wait_stage("IDLE")
     assert h.status()["counters"]["samples_dropped_unparsed"] == 0
 
     def dropped() -> int:
-        for _ in range(60):
+        for _ in range(200):
             h.put(h.keys.pose("r1"), b"{")
         return int(h.status()["counters"]["samples_dropped_unparsed"])
 
