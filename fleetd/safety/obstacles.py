@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fleetd import jit
-from fleetd.geometry import Obstacle, nearest_per_sector, sense
+from fleetd.geometry import SENSOR_MERGE, Circle, Obstacle, nearest_per_sector, sense
 
 if TYPE_CHECKING:
     from fleetd.gridmap import GridMap
@@ -100,10 +100,15 @@ class ObstacleMap:
         self.sectors = int(sectors)
         self._offsets = self.offsets.tolist()
         self._kernel: Callable[..., Any] | None = None
+        self._cloud: Callable[..., Any] | None = None
         if compiled if compiled is not None else jit.enabled():
             from fleetd import geometry_kernels  # numba: loaded here, never inside a tick
 
             self._kernel = geometry_kernels.kept
+            if self.grid is None and len(self.offsets):  # the whole tick's points, compiled
+                self._cloud = geometry_kernels.cloud
+                self._packed = _pack(self.shapes, geometry_kernels.CIRCLE,
+                                     geometry_kernels.POLYGON)
 
     def queries(self, poses: Array) -> Array:
         """The sensor's query points ``(n + 1, 2)``: every offset point, then the centroid [m].
@@ -131,6 +136,15 @@ class ObstacleMap:
             ``(points (j, 2) [m], stats)``.
         """
         sensed = np.asarray(sensed, dtype=float).reshape(-1, 2)
+        if self._cloud is not None:  # no site map: one compiled call, the same bits
+            kinds, circles, spans, verts = self._packed
+            cloud, n_known = self._cloud(
+                np.array(poses, dtype=float, order="C").reshape(-1, 3), self.offsets, kinds,
+                circles, spans, verts, np.array(sensed, order="C"), self.sensing_range,
+                self.sectors, SENSOR_MERGE)
+            total = int(n_known) + len(sensed)
+            return cloud, ObstacleStats(len(sensed), int(n_known), len(cloud),
+                                        total - len(cloud))
         q = self.queries(poses)
         known = sense(self.shapes, q, self.sensing_range)
         reduce = self.sectors > 0
@@ -144,6 +158,27 @@ class ObstacleMap:
                                            self._kernel)]
         total = len(known) + len(sensed)
         return cloud, ObstacleStats(len(sensed), len(known), len(cloud), total - len(cloud))
+
+
+def _pack(shapes: list[Obstacle], circle: int, polygon: int) -> tuple[np.ndarray, ...]:
+    """The shapes as :func:`fleetd.geometry_kernels.cloud` takes them, in their order.
+
+    Returns ``(kinds (m,), circles (m, 3) [m], spans (m, 2), vertices (v, 2) [m])``.
+    """
+    m = len(shapes)
+    kinds = np.zeros(m, dtype=np.int64)
+    circles = np.zeros((m, 3))
+    spans = np.zeros((m, 2), dtype=np.int64)
+    verts: list[tuple[float, float]] = []
+    for i, o in enumerate(shapes):
+        if isinstance(o, Circle):
+            kinds[i] = circle
+            circles[i] = (float(o.center[0]), float(o.center[1]), float(o.radius))
+        else:
+            kinds[i] = polygon
+            spans[i] = (len(verts), len(o.vertices))
+            verts += [(float(x), float(y)) for x, y in o.vertices]
+    return kinds, circles, spans, np.array(verts, dtype=float).reshape(-1, 2)
 
 
 __all__ = ["ObstacleMap", "ObstacleStats"]
