@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from fleetd.runtime import keys as K
@@ -205,6 +206,59 @@ def test_the_loop_sleeps_until_the_period_s_poses_are_in_or_its_wait_ends(
         sender.join()
         assert target - 0.4 <= woke < target
         assert dm.timer.upcoming() == target
+    finally:
+        dm.close()
+        op.close()
+        session.close()
+
+
+def test_the_measured_wheels_are_taken_after_the_commands_and_shown_in_the_same_tick(
+    loopback: Loopback, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Issue 24: the wheels decide nothing of the tick's command, so they wait until it left.
+
+    A wheels sample put through Zenoh: when the tick publishes its commands it is not yet
+    taken; the same tick's telemetry shows it (``wheels_measured``). Bad wheels samples in a
+    row still make the robot unhealthy (at the next snapshot).
+    """
+    from fleetd.runtime import publish
+
+    cfg = config()
+    keys = K.Keys(cfg.fleet)
+    session, op = loopback.client(), loopback.client()
+    dm = Daemon(cfg, session, state_file=tmp_path / "state.json")
+    seen: list[Any] = []
+    commands = publish.Outputs.commands
+
+    def spy(self: Any, *args: Any, **kw: Any) -> Any:
+        seen.append(dm.inputs.slots["r2"].latest.get("wheels"))
+        return commands(self, *args, **kw)
+
+    monkeypatch.setattr(publish.Outputs, "commands", spy)
+    try:
+        op.put(keys.wheels("r2"), json.dumps(
+            {"t": time.time(), "seq": 1, "left": 1.25, "right": -0.5}))
+
+        def shown() -> Any:
+            line = dm.tick()
+            return line if np.asarray(line["wheels_measured"])[1, 0] == 1.25 else None
+
+        line = wait_for(shown, 10.0, what="the wheels in the telemetry")
+        assert np.asarray(line["wheels_measured"])[1].tolist() == [1.25, -0.5]
+        assert seen[-1] is None  # not taken when the commands left
+        assert all(w is None for w in seen)
+        token = op.liveliness().declare_token(keys.alive("r2"))  # its driver is there
+        wait_for(lambda: dm.inputs.slots["r2"].alive, 10.0, what="r2's token")
+        n_bad = cfg.watchdog.bad_samples_stale
+        for _ in range(n_bad):
+            op.put(keys.wheels("r2"), b"{")
+
+        def unhealthy() -> bool:
+            dm.tick()
+            return "bad wheels samples" in dm.inputs.snapshot().problems.get("r2", "")
+
+        wait_for(unhealthy, 10.0, what="the bad wheels samples' problem")
+        token.undeclare()
     finally:
         dm.close()
         op.close()

@@ -20,7 +20,9 @@ deadlines, :mod:`fleetd.runtime.rate`):
    (:meth:`JobTracker.run <fleetd.runtime.jobs.JobTracker.run>`: ASSEMBLE, DOCK, CARRY,
    RELEASE, RETURN, DONE);
 5. **outputs** (:mod:`~fleetd.runtime.publish`): ``robot/<id>/cmd`` for every robot (zero
-   unless the controller ran), then ``telemetry`` (the record line,
+   unless the controller ran), then the measured wheel speeds are taken (they decide nothing
+   of the command: :meth:`Intake.late <fleetd.runtime.intake.Intake.late>`), then
+   ``telemetry`` (the record line,
    :mod:`~fleetd.runtime.telemetry`) handed to the record writer's queue as well
    (:mod:`~fleetd.runtime.record_writer`), ``status`` at 5 Hz and the status queries parked
    meanwhile (:mod:`~fleetd.runtime.status`), the state file when the goal or waypoint changed
@@ -326,6 +328,7 @@ class Daemon:
         self.safety.end(snap)
         cmd = self.control.command(res, stage, reason)
         cmd = self._publish(cmd, snap)  # 5. outputs
+        snap = self.intake.late(snap)  # the measured wheels, once the commands left
         self.timer.done()
         if cmd.stage != self.stage:
             log.info("stage %s -> %s: %s", self.stage, cmd.stage, cmd.reason)

@@ -570,7 +570,6 @@ class FleetInputs:
         poses_l: list[tuple[float, float, float]] = [(nan, nan, nan)] * n
         pose_t_l: list[float] = [nan] * n
         pose_age_l: list[float] = [nan] * n
-        wheels_l: list[tuple[float, float]] = [(nan, nan)] * n
         seqs: list[int | None] = [None] * n
         pts: list[np.ndarray] = []
         old_points = 0
@@ -579,6 +578,7 @@ class FleetInputs:
         pose_problems: dict[str, str] = {}
         with self.lock:
             self.jumps.update(now)
+            wheels = self._wheels()
             for i, rid in enumerate(self.order):
                 slot = self.slots[rid]
                 p = slot.latest.get("pose")
@@ -588,9 +588,6 @@ class FleetInputs:
                     pose_t_l[i] = float(m.t)
                     seqs[i] = int(m.seq)
                     pose_age_l[i] = max(0.0, now - p.rx_mono + p.age_at_rx)  # slot.age("pose")
-                w = slot.latest.get("wheels")
-                if w is not None:
-                    wheels_l[i] = (float(w.msg.left), float(w.msg.right))
                 o = slot.latest.get("obstacles")
                 if o is not None and o.points is not None and len(o.points):
                     o_age = slot.age("obstacles", now)
@@ -623,13 +620,27 @@ class FleetInputs:
             pose_t=np.array(pose_t_l, dtype=float),
             pose_seq=seqs,
             pose_age=np.array(pose_age_l, dtype=float),
-            wheels=np.array(wheels_l, dtype=float).reshape(n, 2),
+            wheels=wheels,
             obstacles=obstacles,
             problems=problems,
             recovering=recovering,
             obstacles_old=old_points,
             pose_problems=pose_problems,
         )
+
+    def wheels(self) -> np.ndarray:
+        """The latest accepted wheel speeds ``(n, 2)`` [rad/s] in fleet order, NaN if none."""
+        with self.lock:
+            return self._wheels()
+
+    def _wheels(self) -> np.ndarray:
+        """:meth:`wheels` (the caller holds the lock)."""
+        nan = math.nan
+        rows: list[tuple[float, float]] = []
+        for rid in self.order:
+            w = self.slots[rid].latest.get("wheels")
+            rows.append((nan, nan) if w is None else (float(w.msg.left), float(w.msg.right)))
+        return np.array(rows, dtype=float).reshape(len(self.order), 2)
 
     def _pose_problem(self, slot: RobotSlot, now: float) -> str | None:
         """Why robot ``slot`` lacks a fresh, accepted pose now, or None."""

@@ -16,7 +16,9 @@ status queryable, and takes the tick's :class:`~fleetd.runtime.inputs.Snapshot`:
   sample, and the interpreter lock is not handed back and forth while the loop works (issue
   24); their receipt time is when they are drained,
   at most a tick after they arrived (their ages allow for it: ``sensing.max_age_ms``, the
-  deadman's timeout);
+  deadman's timeout); the ``wheels`` are drained once the tick's commands left
+  (:meth:`Intake.late`: they go to the tick's telemetry, and their bad samples in a row to the
+  next snapshot's health), so that their validation is not on the way from pose to command;
 * the other teams' poses (``site.avoid_teams``) wait in ring channels that the tick drains
   (:meth:`OtherTeams.drain <fleetd.runtime.site.OtherTeams.drain>`);
 * the drivers' liveliness tokens (``alive/<id>``) go to :meth:`FleetInputs.on_alive`;
@@ -31,7 +33,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
@@ -48,6 +50,10 @@ CALLBACK_LEAVES = ("pose",)
 DRAINED_LEAVES = tuple(leaf for leaf in LEAVES if leaf not in CALLBACK_LEAVES)
 """Driver keys whose samples wait in a ring channel for the loop: ``wheels``, ``obstacles``,
 ``state``."""
+LATE_LEAVES = ("wheels",)
+"""Drained keys the tick takes after its commands left (:meth:`Intake.late`): the measured
+wheel speeds decide nothing of the tick's command (they go to its telemetry line, and their
+bad samples in a row to the next snapshot's health)."""
 MAX_KEYS = 4096
 """Keys whose robot id is kept between drains (the fleet's own: a few per robot)."""
 _PUT = zenoh.SampleKind.PUT
@@ -183,7 +189,7 @@ class Intake:
             return
         self.inputs.on_alive(rid, sample.kind == zenoh.SampleKind.PUT)
 
-    def drain(self) -> int:
+    def drain(self, late: bool | None = None) -> int:
         """Hand every sample waiting in the ring channels to the inputs; returns how many.
 
         Each is stamped with the time it is taken (its receipt time for the inputs: at most a
@@ -191,10 +197,16 @@ class Intake:
         poses the callback held (:meth:`FleetInputs.receive
         <fleetd.runtime.inputs.FleetInputs.receive>`) are validated first, with their own
         receipt times.
+
+        Args:
+            late: None: every ring; False: all but :data:`LATE_LEAVES` (the snapshot's); True:
+                only those (:meth:`late`), and not the held poses.
         """
-        taken = self.inputs.take_received()
+        taken = 0 if late else self.inputs.take_received()
         rids = self._rids
         for leaf, sub in self._rings:
+            if late is not None and (leaf in LATE_LEAVES) != late:
+                continue
             for _ in range(SAMPLE_RING):
                 try:
                     sample = sub.try_recv()
@@ -216,7 +228,8 @@ class Intake:
         """The tick's inputs: the samples waiting drained, then the snapshot at ``clock()``.
 
         The other teams' poses are drained first (:meth:`OtherTeams.drain
-        <fleetd.runtime.site.OtherTeams.drain>`), then the drivers' (:meth:`drain`).
+        <fleetd.runtime.site.OtherTeams.drain>`), then the drivers' (:meth:`drain`), but for
+        the :data:`LATE_LEAVES`, which :meth:`late` takes once the commands left.
         """
         if self._other_subs:
             try:
@@ -224,8 +237,16 @@ class Intake:
             except Exception:  # like a callback: never into the loop
                 self.counters["callback_errors"] += 1
                 log.exception("error taking the other teams' poses")
-        self.drain()
+        self.drain(late=False)
         return self.inputs.snapshot(clock())
+
+    def late(self, snap: Snapshot) -> Snapshot:
+        """The tick's snapshot with the :data:`LATE_LEAVES` drained after its commands left.
+
+        Its ``wheels`` are then the latest measured ones, as a snapshot taken now would give.
+        """
+        self.drain(late=True)
+        return replace(snap, wheels=self.inputs.wheels())
 
     def undeclare(self) -> None:
         """Undeclare every subscription, the queryable and the token (errors ignored)."""
