@@ -144,3 +144,16 @@ def test_a_site_map_keeps_the_interpreted_tick_points() -> None:
     a, sa = plain.points(poses, np.zeros((0, 2)))
     b, sb = fast.points(poses, np.zeros((0, 2)))
     assert len(a) > 1 and a.tobytes() == b.tobytes() and sa == sb
+
+
+def test_poses_that_do_not_match_the_offsets_are_an_error_compiled_or_not() -> None:
+    """One pose too few or too many: ValueError on both paths, never a read past the offsets."""
+    shapes = [Circle(center=(2.0, 0.0), radius=0.5)]
+    offsets = np.arange(6, dtype=float)[::2] * 0.1  # a strided view of three offsets
+    for compiled in (False, True):
+        om = ObstacleMap(shapes, offsets, 4.0, sectors=8, compiled=compiled)
+        for n in (2, 4):
+            with pytest.raises(ValueError):
+                om.points(np.zeros((n, 3)), np.zeros((0, 2)))
+        pts, _ = om.points(np.zeros((3, 3)), np.zeros((0, 2)))
+        assert len(pts) == 1

@@ -200,12 +200,13 @@ def batch_io_threads(pattern: re.Pattern[str] = IO_THREADS) -> int:
     about six times a tick, and each received sample preempted whatever ran on its core (a
     driver's tick, the router). With it the transmit thread wakes once a burst and sends the
     burst's messages together (issue 24; measured in ``docs/performance.md``). What it costs:
-    when every core is busy, a message may wait for the running thread's slice, a few
-    milliseconds at most (``/proc/sys/kernel/sched_base_slice_ns``); with a core free, nothing.
+    when every core is busy, a message may wait for the running thread's slice to end, at most
+    about one scheduler tick (4 ms at ``CONFIG_HZ=250``); with a core free, nothing.
 
-    The threads zenoh starts later from these (a runtime's workers, created when first used)
-    inherit the policy; Python's threads (the callbacks', the daemon's loop) keep theirs. Not
-    Linux, or a thread gone meanwhile: nothing changes (no error).
+    Threads that zenoh starts later from these inherit the policy; the others are changed by
+    the next call (:func:`keep_io_threads_batched`). Python's threads (the callbacks', the
+    daemon's loop) keep theirs. Not Linux, or a thread gone meanwhile: nothing changes (no
+    error).
 
     Args:
         pattern: the thread names (``comm``) to change, matched whole.

@@ -95,7 +95,7 @@ class ObstacleMap:
     ) -> None:
         self.shapes = list(shapes) if known else []
         self.grid = grid if known else None
-        self.offsets = np.asarray(offsets, dtype=float)
+        self.offsets = np.ascontiguousarray(offsets, dtype=float).reshape(-1)
         self.sensing_range = float(sensing_range)
         self.sectors = int(sectors)
         self._offsets = self.offsets.tolist()
@@ -138,10 +138,12 @@ class ObstacleMap:
         sensed = np.asarray(sensed, dtype=float).reshape(-1, 2)
         if self._cloud is not None:  # no site map: one compiled call, the same bits
             kinds, circles, spans, verts = self._packed
+            p = np.array(poses, dtype=float, order="C").reshape(-1, 3)
+            if len(p) != len(self.offsets):  # (the kernel does not check its bounds)
+                raise ValueError(f"{len(p)} poses for {len(self.offsets)} robots' offsets")
             cloud, n_known = self._cloud(
-                np.array(poses, dtype=float, order="C").reshape(-1, 3), self.offsets, kinds,
-                circles, spans, verts, np.array(sensed, order="C"), self.sensing_range,
-                self.sectors, SENSOR_MERGE)
+                p, self.offsets, kinds, circles, spans, verts, np.array(sensed, order="C"),
+                self.sensing_range, self.sectors, SENSOR_MERGE)
             total = int(n_known) + len(sensed)
             return cloud, ObstacleStats(len(sensed), int(n_known), len(cloud),
                                         total - len(cloud))
