@@ -153,11 +153,7 @@ def cloud(poses: Any, offsets: Any, kinds: Any, circles: Any, spans: Any, verts:
     out[:nk] = known[:nk]
     out[nk:] = sensed
     if sectors > 0 and nk + ks > 0:
-        idx = kept(out, q, rng, sectors)
-        red = np.empty((idx.shape[0], 2))
-        for r_ in range(idx.shape[0]):
-            red[r_, 0], red[r_, 1] = out[idx[r_], 0], out[idx[r_], 1]
-        return red, nk
+        return out[kept(out, q, rng, sectors)], nk
     return out, nk
 
 

@@ -189,7 +189,7 @@ class Intake:
             return
         self.inputs.on_alive(rid, sample.kind == zenoh.SampleKind.PUT)
 
-    def drain(self, late: bool | None = None) -> int:
+    def drain(self, late: bool = False) -> int:
         """Hand every sample waiting in the ring channels to the inputs; returns how many.
 
         Each is stamped with the time it is taken (its receipt time for the inputs: at most a
@@ -199,13 +199,13 @@ class Intake:
         receipt times.
 
         Args:
-            late: None: every ring; False: all but :data:`LATE_LEAVES` (the snapshot's); True:
-                only those (:meth:`late`), and not the held poses.
+            late: only the :data:`LATE_LEAVES` (:meth:`late`), and not the held poses; else
+                every other ring (the snapshot's).
         """
         taken = 0 if late else self.inputs.take_received()
         rids = self._rids
         for leaf, sub in self._rings:
-            if late is not None and (leaf in LATE_LEAVES) != late:
+            if (leaf in LATE_LEAVES) != late:
                 continue
             for _ in range(SAMPLE_RING):
                 try:
@@ -237,7 +237,7 @@ class Intake:
             except Exception:  # like a callback: never into the loop
                 self.counters["callback_errors"] += 1
                 log.exception("error taking the other teams' poses")
-        self.drain(late=False)
+        self.drain()
         return self.inputs.snapshot(clock())
 
     def late(self, snap: Snapshot) -> Snapshot:
